@@ -1,0 +1,1 @@
+"""brachyprep.cli: the `brachyprep` command (one module per subcommand)."""

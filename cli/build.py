@@ -1,0 +1,68 @@
+"""``brachyprep build [PATIENT_DIR] [-o OUT] [--scene FILE] [--force] [--until STAGE] [--jobs N]``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from brachyprep.pipeline.build import DEFAULT_OUT_ROOT, build
+from brachyprep.pipeline.runner import RunnerHooks, StageRecord
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("patient_dir", nargs="?", type=Path, help="folder with the DICOM image series and RTSTRUCT (default: the bundled sample)")
+    p.add_argument("-o", "--out", type=Path, help=f"output folder (default: ./{DEFAULT_OUT_ROOT}/<patient dir name>)")
+    p.add_argument("--scene", type=Path, help="scene TOML (default: PATIENT_DIR/scene.toml if present, else the defaults)")
+    p.add_argument("--force", action="store_true", help="ignore cached stage results")
+    p.add_argument("--until", metavar="STAGE", help="run only STAGE and the stages it needs")
+    p.add_argument("--jobs", type=int, default=1, metavar="N", help="independent stages run at once (default 1)")
+    p.add_argument("--cache-dir", type=Path, help="stage cache folder (default: OUT/.cache)")
+
+
+def _hooks(args: argparse.Namespace) -> tuple[RunnerHooks, object | None]:
+    if args.quiet or args.json or not sys.stderr.isatty():
+        return RunnerHooks(), None
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    progress = Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), transient=False)
+    tasks: dict[str, int] = {}
+
+    def start(name: str) -> None:
+        tasks[name] = progress.add_task(f"{name}", total=1)
+
+    def finish(rec: StageRecord) -> None:
+        progress.update(tasks[rec.name], completed=1, description=f"{rec.name} [{rec.status}]")
+
+    return RunnerHooks(on_start=start, on_finish=finish), progress
+
+
+def run(args: argparse.Namespace) -> int:
+    patient_dir = args.patient_dir
+    if patient_dir is None:
+        from brachyprep.samples.generate import sample_dir
+
+        patient_dir = sample_dir()
+    hooks, progress = _hooks(args)
+    if progress is not None:
+        with progress:  # type: ignore[attr-defined]
+            result = build(patient_dir, scene_file=args.scene, outdir=args.out, cache_dir=args.cache_dir,
+                           force=args.force, until=args.until, jobs=args.jobs, hooks=hooks)
+    else:
+        result = build(patient_dir, scene_file=args.scene, outdir=args.out, cache_dir=args.cache_dir,
+                       force=args.force, until=args.until, jobs=args.jobs, hooks=hooks)
+    if args.json:
+        record = json.loads(result.build_json.read_text())
+        print(json.dumps({
+            "status": record["status"],
+            "outdir": str(result.outdir),
+            "build_json": str(result.build_json),
+            "stages": {n: {"status": r.status, "seconds": round(r.seconds, 4)} for n, r in result.records.items()},
+            "warnings": result.warnings,
+        }, indent=1))
+    elif not args.quiet:
+        for name, rec in result.records.items():
+            print(f"{name:<9} {rec.status:<7} {rec.seconds:8.3f} s" + (f"  ({len(rec.warnings)} warnings)" if rec.warnings else ""))
+        print(f"wrote {result.build_json}")
+    return 0

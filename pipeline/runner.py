@@ -1,0 +1,272 @@
+"""The DAG runner: ordering, I/O, caching, timing, logging and ``build.json``.
+
+Stages never touch the file system; this module does, for them:
+
+* the source node ``patient`` is the patient directory: its file manifest
+  (relative path, size, SHA-256) keys the cache, and the files are parsed only
+  when a stage that reads them has to run;
+* each stage's cache key is the SHA-256 of (stage name, version, a hash of its
+  module's source, its configuration object, the content hashes of its inputs),
+  so changing one material's Young's modulus re-runs only the stages whose
+  configuration contains materials, and their descendants;
+* artifacts are stored in an :class:`~brachyprep.pipeline.cache.ArtifactStore`;
+* stage outputs (files) and ``build.json`` are written atomically.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import hashlib
+import json
+import logging
+import platform
+import threading
+import time
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+from brachyprep.pipeline import dag
+from brachyprep.pipeline.cache import ArtifactStore
+from brachyprep.pipeline.fsutil import atomic_write_bytes, atomic_write_text
+from brachyprep.pipeline.scene import Scene, canonical_json
+from brachyprep.runtime.errors import BrachyprepError, ConfigError, InternalError
+
+__all__ = ["BuildResult", "StageRecord", "run_build", "BUILD_JSON", "RunnerHooks", "package_versions"]
+
+log = logging.getLogger(__name__)
+
+#: Name of the build record written to the output folder.
+BUILD_JSON = "build.json"
+#: Default cache folder inside the output folder.
+CACHE_DIR_NAME = ".cache"
+
+_VERSIONED_PACKAGES = (
+    "brachyprep", "numpy", "scipy", "h5py", "pydicom", "gmsh", "meshio",
+    "trimesh", "manifold3d", "pyvista", "vtk", "jsonschema", "shapely",
+)
+
+
+class Source(Protocol):
+    """What the runner needs of the patient source (see :mod:`brachyprep.pipeline.dicomio`)."""
+
+    def manifest(self) -> list[dict[str, Any]]: ...
+    def load(self) -> Any: ...
+
+
+@dataclass
+class StageRecord:
+    name: str
+    status: str = "pending"  # ran | cached | failed | not-run
+    key: str = ""
+    digest: str = ""
+    seconds: float = 0.0
+    warnings: list[str] = field(default_factory=list)
+    summary: dict[str, Any] = field(default_factory=dict)
+    outputs: list[str] = field(default_factory=list)
+
+
+@dataclass
+class BuildResult:
+    outdir: Path
+    records: dict[str, StageRecord]
+    artifacts: dict[str, Any]
+    build_json: Path
+
+    @property
+    def ran(self) -> list[str]:
+        return [n for n, r in self.records.items() if r.status == "ran"]
+
+    @property
+    def cached(self) -> list[str]:
+        return [n for n, r in self.records.items() if r.status == "cached"]
+
+    @property
+    def warnings(self) -> list[str]:
+        return [f"{n}: {w}" for n, r in self.records.items() for w in r.warnings]
+
+
+@dataclass
+class RunnerHooks:
+    """Callbacks for progress display (all optional)."""
+
+    on_start: Callable[[str], None] = lambda name: None
+    on_finish: Callable[[StageRecord], None] = lambda rec: None
+
+
+def package_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for name in _VERSIONED_PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def _config_payload(cfg: Any) -> Any:
+    if dataclasses.is_dataclass(cfg) and not isinstance(cfg, type):
+        return {"type": type(cfg).__name__, **dataclasses.asdict(cfg)}
+    return cfg
+
+
+def stage_key(stage: dag.Stage, cfg: Any, input_digests: list[str]) -> str:
+    payload = {
+        "stage": stage.name,
+        "version": stage.version,
+        "code": stage.code_hash,
+        "config": _config_payload(cfg),
+        "inputs": input_digests,
+    }
+    return hashlib.sha256(canonical_json(payload).encode()).hexdigest()
+
+
+def run_build(
+    source: Source,
+    scene: Scene,
+    outdir: Path,
+    *,
+    cache_dir: Path | None = None,
+    force: bool = False,
+    until: str | None = None,
+    jobs: int = 1,
+    hooks: RunnerHooks | None = None,
+    stages: dict[str, dag.Stage] | None = None,
+    extra_record: dict[str, Any] | None = None,
+) -> BuildResult:
+    """Run the registered stages (or those needed for ``until``) and write ``build.json``.
+
+    Parameters
+    ----------
+    source : the patient source (manifest + lazy loader).
+    scene : the validated scene.
+    outdir : output folder (created); holds stage outputs, ``build.json`` and by
+        default the cache (``.cache/``).
+    force : ignore cache hits (entries are still rewritten).
+    until : run only this stage and its ancestors.
+    jobs : stages allowed to run at once (independent branches such as kinv/tag).
+    """
+    stages = dag.STAGES if stages is None else stages
+    hooks = hooks or RunnerHooks()
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    store = ArtifactStore(Path(cache_dir) if cache_dir is not None else outdir / CACHE_DIR_NAME)
+
+    order = dag.stage_order(stages)
+    if until is not None:
+        if until not in stages:
+            raise ConfigError(f"--until {until}: no such stage; stages: {', '.join(order)}")
+        wanted = dag.ancestors(until, stages) | {until}
+        order = [n for n in order if n in wanted]
+
+    t_build = time.perf_counter()
+    manifest = source.manifest()
+    source_digest = hashlib.sha256(canonical_json(manifest).encode()).hexdigest()
+    records = {n: StageRecord(n) for n in order}
+    artifacts: dict[str, Any] = {}
+    digests: dict[str, str] = {dag.SOURCE: source_digest}
+    lock = threading.Lock()
+    loaded_source: list[Any] = []
+
+    def get_source() -> Any:
+        with lock:
+            if not loaded_source:
+                t0 = time.perf_counter()
+                loaded_source.append(source.load())
+                log.info("read patient files in %.2f s", time.perf_counter() - t0)
+            return loaded_source[0]
+
+    def run_one(name: str) -> None:
+        stage = stages[name]
+        rec = records[name]
+        hooks.on_start(name)
+        t0 = time.perf_counter()
+        cfg = stage.configure(scene)
+        rec.key = stage_key(stage, cfg, [digests[d] for d in stage.inputs])
+        hit = None if force else store.load(name, rec.key)
+        if hit is not None:
+            value, rec.digest, rec.status = hit.value, hit.digest, "cached"
+        else:
+            args = [get_source() if d == dag.SOURCE else artifacts[d] for d in stage.inputs]
+            try:
+                value = stage.func(*args, cfg)
+            except BrachyprepError:
+                rec.status = "failed"
+                raise
+            except Exception as exc:  # a bug, not bad input
+                rec.status = "failed"
+                raise InternalError(f"stage '{name}' failed: {type(exc).__name__}: {exc}") from exc
+            saved = store.save(name, rec.key, value)
+            rec.digest, rec.status = saved.digest, "ran"
+        rec.warnings = list(getattr(value, "warnings", ()) or ())
+        summarise = getattr(value, "summary", None)
+        rec.summary = summarise() if callable(summarise) else {}
+        if stage.outputs is not None:
+            for fname, data in stage.outputs(value).items():
+                atomic_write_bytes(outdir / fname, data)
+                rec.outputs.append(fname)
+        rec.seconds = time.perf_counter() - t0
+        with lock:
+            artifacts[name] = value
+            digests[name] = rec.digest
+        for w in rec.warnings:
+            log.warning("%s: %s", name, w)
+        log.info("stage %-8s %-6s %.3f s", name, rec.status, rec.seconds)
+        hooks.on_finish(rec)
+
+    error: BaseException | None = None
+    try:
+        _schedule(order, stages, run_one, max(1, int(jobs)))
+    except BaseException as exc:
+        error = exc
+
+    for rec in records.values():
+        if rec.status == "pending":
+            rec.status = "not-run"
+    record = {
+        "brachyprep_build": 1,
+        "status": "ok" if error is None else "failed",
+        "error": None if error is None else str(error),
+        "scene": {"source": scene.source, "sha256": scene.digest, "config": scene.data},
+        "inputs": {"files": manifest, "sha256": source_digest},
+        "versions": package_versions(),
+        "machine": {"platform": platform.platform(), "processor": platform.machine()},
+        "options": {"force": force, "until": until, "jobs": jobs},
+        "seconds": round(time.perf_counter() - t_build, 4),
+        "stages": {n: dataclasses.asdict(r) for n, r in records.items()},
+        "cache_hits": [n for n, r in records.items() if r.status == "cached"],
+        "warnings": [f"{n}: {w}" for n, r in records.items() for w in r.warnings],
+        **(extra_record or {}),
+    }
+    path = atomic_write_text(outdir / BUILD_JSON, json.dumps(record, indent=1, sort_keys=False, default=str) + "\n")
+    if error is not None:
+        raise error
+    return BuildResult(outdir=outdir, records=records, artifacts=artifacts, build_json=path)
+
+
+def _schedule(order: list[str], stages: dict[str, dag.Stage], run_one: Callable[[str], None], jobs: int) -> None:
+    """Run stages respecting dependencies, up to ``jobs`` at once; stop at the first error."""
+    if jobs == 1:
+        for name in order:
+            run_one(name)
+        return
+    deps = {n: {d for d in stages[n].inputs if d != dag.SOURCE and d in order} for n in order}
+    done: set[str] = set()
+    running: dict[cf.Future, str] = {}
+    with cf.ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="stage") as pool:
+        pending = list(order)
+        while pending or running:
+            for name in [n for n in pending if deps[n] <= done][: max(0, jobs - len(running))]:
+                pending.remove(name)
+                running[pool.submit(run_one, name)] = name
+            finished, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+            for fut in finished:
+                name = running.pop(fut)
+                exc = fut.exception()
+                if exc is not None:
+                    for other in running:
+                        other.cancel()
+                    raise exc
+                done.add(name)

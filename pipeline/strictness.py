@@ -1,0 +1,45 @@
+"""How strictly DICOM and contour oddities are treated: one setting, not scattered ifs.
+
+``ignore``: repair and log at debug level; ``warn``: repair, log a warning and
+collect it for build.json; ``raise``: stop with the given error class.  Problems
+that cannot be repaired always raise, whatever the setting.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+from brachyprep.runtime.errors import BrachyprepError, ContourError
+
+__all__ = ["Issues", "STRICTNESS_LEVELS"]
+
+STRICTNESS_LEVELS = ("ignore", "warn", "raise")
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Issues:
+    """Collects repairable problems found while processing one input."""
+
+    strictness: str = "warn"
+    warnings: list[str] = field(default_factory=list)
+    notices: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.strictness not in STRICTNESS_LEVELS:
+            raise ValueError(f"strictness must be one of {STRICTNESS_LEVELS}, not {self.strictness!r}")
+
+    def repairable(self, message: str, error: type[BrachyprepError] = ContourError, hint: str | None = None) -> None:
+        """A problem brachyprep can repair (drop a point, fix winding, ...)."""
+        if self.strictness == "raise":
+            raise error(message, hint=hint or "set input.strictness = \"warn\" to repair it and go on")
+        if self.strictness == "warn":
+            self.warnings.append(message)
+        else:
+            log.debug("ignored: %s", message)
+
+    def notice(self, message: str) -> None:
+        """Information worth reporting that is never an error (e.g. skipped files)."""
+        self.notices.append(message)
+        log.info("%s", message)

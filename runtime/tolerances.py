@@ -1,0 +1,44 @@
+"""Named tolerances: the one place for numeric thresholds used by algorithms.
+
+Lengths in mm, angles in degrees, relative quantities dimensionless.  Algorithms
+import the object ``tol`` and use its attributes, never literals, so a reviewer
+can see every threshold in one file and tests can reason about them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["Tolerances", "tol"]
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    #: Contour points closer than this along the plane normal share a plane (mm).
+    #: Vendors round coordinates to 0.01-0.1 mm, so planes 2 mm apart never merge.
+    plane_merge: float = 0.1
+    #: A contour plane within this distance of an image slice lies "on" that slice (mm).
+    slice_match: float = 0.2
+    #: Consecutive contour points closer than this are exact duplicates (mm).
+    duplicate_point: float = 1e-6
+    #: Consecutive points closer than this are near-duplicates ("double clicks", mm).
+    near_duplicate_point: float = 0.5
+    #: Contour points more than this far outside the reference image's extent are errors (mm).
+    outside_image_margin: float = 20.0
+    #: Relative deviation tolerated between a contour's points and its fitted plane.
+    planarity: float = 0.05
+    #: A plane-spacing ratio beyond this counts as a gap (missing slice).
+    gap_factor: float = 1.5
+    #: Relative spread of slice spacings below which spacing counts as uniform.
+    uniform_spacing: float = 0.01
+    #: |signed area| below this makes a loop degenerate (mm^2).
+    degenerate_area: float = 1e-6
+    #: Orthonormality tolerance for ImageOrientationPatient direction cosines.
+    orientation_orthonormal: float = 1e-3
+    #: PixelSpacing values that differ by more than this (mm) make slices incompatible.
+    pixel_spacing_match: float = 1e-3
+    #: Minimum number of nodes a culled loop keeps (a triangle).
+    min_loop_nodes: int = 3
+
+
+tol = Tolerances()

@@ -1,0 +1,1 @@
+"""brachyprep.samples: synthetic sample patients and the generator that made them."""
