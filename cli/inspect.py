@@ -45,6 +45,9 @@ def run(args: argparse.Namespace) -> int:
         if r["empty"]:
             print(f"{name[:21]:<22}{_fmt(r['scene_structure']):<10}  (empty)")
             continue
+        if not r["planes"]:
+            print(f"{name[:21]:<22}{_fmt(r['scene_structure']):<10}  ({r['markers']} marker points, no closed contour)")
+            continue
         dz = "-" if r["spacing_min"] is None else (f"{r['spacing_min']:.2f}" if r["uniform_spacing"] else f"{r['spacing_min']:.1f}-{r['spacing_max']:.1f}")
         line = (f"{name[:21]:<22}{_fmt(r['scene_structure']):<10}{r['planes']:>7}{r['loops']:>6}{r['holes']:>6}{r['points']:>7}"
                 f"{r['z_min']:>9.2f}{r['z_max']:>9.2f}{dz:>12} {'yes' if r['branching'] else 'no':<7}")

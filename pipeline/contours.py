@@ -64,6 +64,9 @@ class Plane:
 class Structure:
     """A scene structure's contours, planes sorted by z.
 
+    A structure with no planes carries markers only (an ROI of POINT / OPEN
+    contours); the surface stages skip it.
+
     markers : (p, 3) float64, mm, scene frame: POINT / OPEN_* contour points kept as markers.
     """
 

@@ -298,9 +298,10 @@ def _clean_loop(xy: np.ndarray, origin: str, issues: Issues) -> np.ndarray | Non
     step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
     keep[1:] = step > tol.duplicate_point
     xy = xy[keep]
-    if len(xy) > 1 and np.linalg.norm(xy[-1] - xy[0]) <= tol.duplicate_point:
-        xy = xy[:-1]
     ndup = int((~keep).sum())
+    if len(xy) > 1 and np.linalg.norm(xy[-1] - xy[0]) <= tol.duplicate_point:
+        xy = xy[:-1]  # a repeated closing point
+        ndup += 1
     if ndup:
         issues.notice(f"{origin}: {ndup} exact duplicate point(s) removed")
     if len(xy) < 3:
@@ -413,10 +414,15 @@ def _structure(spec: StructureSpec, rois: dict[int, tuple[str, str]], raw: dict[
         loops.append((float(np.mean(local[:, 2])), xy, c.origin))
     if n_near:
         issues.notice(f"ROI '{roi_name}': {n_near} near-duplicate point pair(s) closer than {tol.near_duplicate_point} mm (double clicks); culling removes them")
+    marker_pts = np.concatenate(markers) if markers else np.zeros((0, 3))
     if not loops:
         msg = f"{rt.relpath}: structure '{spec.name}' (ROI '{roi_name}') has no usable closed contour"
         if spec.required:
-            raise ContourError(msg, hint="check the ROI's ContourGeometricType and points")
+            raise ContourError(msg + (f" (only {len(marker_pts)} marker points)" if len(marker_pts) else ""),
+                               hint="check the ROI's ContourGeometricType and points")
+        if len(marker_pts):
+            issues.notice(msg + f"; kept as {len(marker_pts)} marker point(s) only")
+            return Structure(name=spec.name, roi_name=roi_name, roi_number=num, planes=(), markers=marker_pts)
         issues.repairable(msg + "; left out of the scene")
         return None
     planes = [Plane(z=z, loops=_nest(grp)) for z, grp in _group_planes(loops)]
@@ -424,7 +430,7 @@ def _structure(spec: StructureSpec, rois: dict[int, tuple[str, str]], raw: dict[
     _check_gaps(spec, roi_name, planes, images, rt, issues)
     return Structure(
         name=spec.name, roi_name=roi_name, roi_number=num, planes=tuple(planes),
-        markers=np.concatenate(markers) if markers else np.zeros((0, 3)),
+        markers=marker_pts,
     )
 
 

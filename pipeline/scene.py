@@ -124,13 +124,27 @@ def scene_from_mapping(raw: Mapping[str, Any], source: str = "<mapping>") -> Sce
     """Default-fill and validate a scene given as a mapping (parsed TOML)."""
     schema = load_schema("scene")
     validator = jsonschema.Draft202012Validator(schema)
-    user = copy.deepcopy(dict(raw))
-    # Validate what the user wrote first, so errors point at their keys.
+    user = _merge_maps(copy.deepcopy(dict(raw)), schema)
+    # Validate what the user wrote first (one material may be given in part), so
+    # errors point at their keys rather than at filled-in defaults.
     _raise_first_error(validator, user, source, schema)
     data = _fill_defaults(user, schema, schema)
     _raise_first_error(validator, data, source, schema)
     _check_references(data, source)
     return Scene(data=data, source=source)
+
+
+def _merge_maps(user: dict, schema: Mapping[str, Any]) -> dict:
+    """Merge the user's entries of the maps in _MERGED_MAPS onto their defaults, key by key."""
+    for key in _MERGED_MAPS:
+        if key not in user or not isinstance(user[key], dict):
+            continue
+        merged = copy.deepcopy(schema["properties"][key]["default"])
+        for name, entry in user[key].items():
+            base = merged.get(name, {})
+            merged[name] = {**base, **entry} if isinstance(entry, dict) else entry
+        user[key] = merged
+    return user
 
 
 def _fill_defaults(value: Any, node: Mapping[str, Any], root: Mapping[str, Any]) -> Any:
@@ -140,13 +154,7 @@ def _fill_defaults(value: Any, node: Mapping[str, Any], root: Mapping[str, Any])
     out = dict(value)
     for key, sub in node.get("properties", {}).items():
         sub = _resolve(sub, root)
-        if key in _MERGED_MAPS and "default" in sub:
-            merged = copy.deepcopy(sub["default"])
-            for name, entry in out.get(key, {}).items():
-                base = merged.get(name, {})
-                merged[name] = {**base, **entry} if isinstance(entry, dict) else entry
-            out[key] = merged
-        elif key not in out and "default" in sub:
+        if key not in out and "default" in sub:
             out[key] = copy.deepcopy(sub["default"])
         if key in out:
             out[key] = _fill_defaults(out[key], sub, root)

@@ -1,0 +1,199 @@
+"""The DAG runner and its content-addressed cache, on small pure stages and on the sample."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass
+
+import pytest
+
+from brachyprep.pipeline import dag
+from brachyprep.pipeline.build import build
+from brachyprep.pipeline.cache import ArtifactStore
+from brachyprep.pipeline.runner import run_build
+from brachyprep.pipeline.scene import Scene, scene_from_mapping
+from brachyprep.runtime.errors import ConfigError, ContourError, InternalError
+from brachyprep.samples.generate import sample_dir
+
+
+class ListSource:
+    """A source that is just data: the manifest is the data itself."""
+
+    def __init__(self, values):
+        self.values = values
+        self.loads = 0
+
+    def manifest(self):
+        return [{"path": "values", "size": len(self.values), "sha256": str(self.values)}]
+
+    def load(self):
+        self.loads += 1
+        return list(self.values)
+
+
+@dataclass(frozen=True)
+class Cfg:
+    value: object
+
+
+def _toy_dag(calls: list[str], sleep: float = 0.0) -> dict[str, dag.Stage]:
+    """extract -> mesh -> {kinv (reads materials), tag} -> bundle: the real DAG's shape."""
+
+    def stage(name, inputs, keys, fn):
+        def run(*args):
+            calls.append(name)
+            if sleep:
+                time.sleep(sleep)
+            return fn(*args)
+
+        def configure(scene: Scene):
+            return Cfg(scene.subset(keys))
+
+        return dag.Stage(name=name, func=run, inputs=inputs, configure=configure, version="1", summary=name, code_hash="x")
+
+    return {
+        "extract": stage("extract", (dag.SOURCE,), ["input"], lambda src, cfg: sum(src)),
+        "mesh": stage("mesh", ("extract",), ["structures", "box.element_size"], lambda x, cfg: x * cfg.value["box.element_size"]),
+        "kinv": stage("kinv", ("mesh",), ["materials"], lambda m, cfg: m + cfg.value["materials"]["prostate"]["youngs_modulus"]),
+        "tag": stage("tag", ("mesh", "extract"), ["tag"], lambda m, e, cfg: m - e),
+        "bundle": stage("bundle", ("kinv", "tag"), [], lambda k, t, cfg: (k, t)),
+    }
+
+
+def test_second_run_is_all_cache_hits_and_material_change_reruns_only_kinv_and_bundle(tmp_path):
+    calls: list[str] = []
+    stages = _toy_dag(calls)
+    src = ListSource([1, 2, 3])
+    first = run_build(src, scene_from_mapping({}), tmp_path, stages=stages)
+    assert first.ran == ["extract", "mesh", "kinv", "tag", "bundle"]
+    assert first.artifacts["bundle"] == (84.06, 78)
+    calls.clear()
+    second = run_build(src, scene_from_mapping({}), tmp_path, stages=stages)
+    assert second.cached == ["extract", "mesh", "kinv", "tag", "bundle"] and calls == []
+    assert src.loads == 1  # the source is not even parsed on a full cache hit
+    third = run_build(src, scene_from_mapping({"materials": {"prostate": {"youngs_modulus": 0.5}}}), tmp_path, stages=stages)
+    assert third.ran == ["kinv", "bundle"]
+    assert third.cached == ["extract", "mesh", "tag"]
+    assert third.artifacts["bundle"] == (84.5, 78)
+    record = json.loads((tmp_path / "build.json").read_text())
+    assert record["cache_hits"] == ["extract", "mesh", "tag"]
+    assert record["stages"]["kinv"]["status"] == "ran" and record["stages"]["kinv"]["seconds"] >= 0
+
+
+def test_input_change_and_element_size_change_invalidate_downstream(tmp_path):
+    calls: list[str] = []
+    stages = _toy_dag(calls)
+    run_build(ListSource([1, 2]), scene_from_mapping({}), tmp_path, stages=stages)
+    r = run_build(ListSource([1, 2]), scene_from_mapping({"box": {"element_size": 10.0}}), tmp_path, stages=stages)
+    assert r.ran == ["mesh", "kinv", "tag", "bundle"]
+    r = run_build(ListSource([2, 1]), scene_from_mapping({"box": {"element_size": 10.0}}), tmp_path, stages=stages)
+    # the source changed, extract re-ran, but its artifact (the sum) is the same: early cut-off
+    assert r.ran == ["extract"] and r.cached == ["mesh", "kinv", "tag", "bundle"]
+
+
+def test_force_until_and_unknown_stage(tmp_path):
+    calls: list[str] = []
+    stages = _toy_dag(calls)
+    src = ListSource([1])
+    r = run_build(src, scene_from_mapping({}), tmp_path, stages=stages, until="mesh")
+    assert r.ran == ["extract", "mesh"] and set(r.records) == {"extract", "mesh"}
+    r = run_build(src, scene_from_mapping({}), tmp_path, stages=stages, force=True)
+    assert r.ran == ["extract", "mesh", "kinv", "tag", "bundle"]
+    with pytest.raises(ConfigError, match=r"--until mesher: no such stage; stages: extract, mesh, kinv, tag, bundle"):
+        run_build(src, scene_from_mapping({}), tmp_path, stages=stages, until="mesher")
+
+
+def test_corrupt_or_truncated_cache_entries_are_rebuilt_not_served(tmp_path):
+    calls: list[str] = []
+    stages = _toy_dag(calls)
+    src = ListSource([1, 2, 3])
+    first = run_build(src, scene_from_mapping({}), tmp_path, stages=stages)
+    store = ArtifactStore(tmp_path / ".cache")
+    p_mesh = store.path("mesh", first.records["mesh"].key)
+    blob = bytearray(p_mesh.read_bytes())
+    blob[-1] ^= 0xFF  # flip a payload bit: checksum mismatch
+    p_mesh.write_bytes(bytes(blob))
+    p_tag = store.path("tag", first.records["tag"].key)
+    p_tag.write_bytes(p_tag.read_bytes()[:20])  # half-written
+    calls.clear()
+    r = run_build(src, scene_from_mapping({}), tmp_path, stages=stages)
+    assert r.ran == ["mesh", "tag"]
+    assert r.artifacts["bundle"] == first.artifacts["bundle"]
+    assert store.load("mesh", first.records["mesh"].key) is not None  # rewritten whole
+
+
+def test_cache_save_is_atomic_no_temp_files_left(tmp_path):
+    store = ArtifactStore(tmp_path)
+    store.save("s", "k", {"a": 1})
+    assert [p.name for p in (tmp_path / "s").iterdir()] == ["k.art"]
+
+
+def test_jobs_run_independent_branches_concurrently(tmp_path):
+    calls: list[str] = []
+    stages = _toy_dag(calls, sleep=0.3)
+    active, peak = [0], [0]
+    lock = threading.Lock()
+    for name in ("kinv", "tag"):
+        inner = stages[name].func
+
+        def wrapped(*a, _inner=inner):
+            with lock:
+                active[0] += 1
+                peak[0] = max(peak[0], active[0])
+            try:
+                return _inner(*a)
+            finally:
+                with lock:
+                    active[0] -= 1
+
+        stages[name] = dag.Stage(**{**stages[name].__dict__, "func": wrapped})
+    r = run_build(ListSource([1]), scene_from_mapping({}), tmp_path, stages=stages, jobs=2)
+    assert peak[0] == 2  # kinv and tag overlapped
+    assert r.artifacts["bundle"] == (14.06, 13)
+
+
+def test_stage_errors_are_recorded_and_bugs_become_internal_errors(tmp_path):
+    def bad_input(src, cfg):
+        raise ContourError("ROI 'x' is empty")
+
+    def bug(src, cfg):
+        return 1 / 0
+
+    for func, exc, match in ((bad_input, ContourError, "ROI 'x'"), (bug, InternalError, "stage 'a' failed: ZeroDivisionError")):
+        stages = {"a": dag.Stage("a", func, (dag.SOURCE,), lambda s: Cfg(None), "1", "a", code_hash="x")}
+        with pytest.raises(exc, match=match):
+            run_build(ListSource([1]), scene_from_mapping({}), tmp_path, stages=stages)
+        record = json.loads((tmp_path / "build.json").read_text())
+        assert record["status"] == "failed" and record["stages"]["a"]["status"] == "failed"
+
+
+def test_cycles_and_missing_dependencies_are_config_errors():
+    s = lambda n, i: dag.Stage(n, lambda *a: None, i, lambda sc: None, "1", n)  # noqa: E731
+    with pytest.raises(ConfigError, match="cycle"):
+        dag.stage_order({"a": s("a", ("b",)), "b": s("b", ("a",))})
+    with pytest.raises(ConfigError, match="needs stage 'zz'"):
+        dag.stage_order({"a": s("a", ("zz",))})
+
+
+def test_sample_build_caches_and_reruns_only_what_a_change_touches(tmp_path):
+    out = tmp_path / "out"
+    first = build(sample_dir(), outdir=out)
+    assert first.ran == ["extract", "cull"]
+    record = json.loads((out / "build.json").read_text())
+    assert record["status"] == "ok"
+    assert {f["path"] for f in record["inputs"]["files"]} >= {"RS.dcm", "US_000.dcm", "US_011.dcm"}
+    assert all(len(f["sha256"]) == 64 for f in record["inputs"]["files"])
+    assert record["versions"]["pydicom"] != "not installed"
+    second = build(sample_dir(), outdir=out)
+    assert second.cached == ["extract", "cull"] and second.ran == []
+    # A material change touches no stage that exists yet (extract/cull read no materials).
+    scene = tmp_path / "material.toml"
+    scene.write_text((sample_dir() / "scene.toml").read_text().replace("youngs_modulus = 0.06", "youngs_modulus = 0.09"))
+    assert build(sample_dir(), outdir=out, scene_file=scene).ran == []
+    # A culling change re-runs only cull.
+    scene.write_text((sample_dir() / "scene.toml").read_text().replace("threshold = 5.0", "threshold = 4.0"))
+    third = build(sample_dir(), outdir=out, scene_file=scene)
+    assert third.ran == ["cull"] and third.cached == ["extract"]
+    assert third.artifacts["cull"].stats["prostate"]["nodes_after"] == 152
