@@ -244,9 +244,13 @@ def images(spec: SampleSpec, cont: dict[str, dict[int, np.ndarray]]) -> np.ndarr
 # ----------------------------------------------------------------------------- DICOM
 
 def _uid(*parts: object) -> str:
-    from pydicom.uid import generate_uid
+    """A deterministic DICOM UID: ``2.25.<UUID-5 of the parts as an integer>`` (PS3.5 B.2).
 
-    return generate_uid(prefix=None, entropy_srcs=["brachyprep-sample", *map(str, parts)])
+    (pydicom's ``generate_uid(prefix=None)`` ignores its entropy sources and is random.)
+    """
+    import uuid
+
+    return "2.25." + str(uuid.uuid5(uuid.NAMESPACE_OID, "brachyprep-sample/" + "/".join(map(str, parts))).int)
 
 
 def _ds(value: float) -> str:

@@ -41,9 +41,9 @@ def circle(cx: float, cy: float, r: float, n: int = 24, phase: float = 0.0) -> n
 
 
 def _uid(*parts) -> str:
-    from pydicom.uid import generate_uid
+    import uuid
 
-    return generate_uid(prefix=None, entropy_srcs=["brachyprep-tests", *map(str, parts)])
+    return "2.25." + str(uuid.uuid5(uuid.NAMESPACE_OID, "brachyprep-tests/" + "/".join(map(str, parts))).int)
 
 
 def make_patient(
