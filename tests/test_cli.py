@@ -1,0 +1,131 @@
+"""The CLI, in-process: exit codes, one-line errors, build/stages/inspect output."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from brachyprep.cli.main import main
+from brachyprep.samples.generate import sample_dir
+from helpers import make_patient, testdata
+
+
+def _one_line(err: str) -> str:
+    lines = [l for l in err.strip().splitlines() if l.strip() and not l.startswith(("INFO", "WARNING"))]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def test_build_sample_then_all_cache_hits(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["build", str(sample_dir()), "-o", str(out), "--json"]) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert first["status"] == "ok" and {s["status"] for s in first["stages"].values()} == {"ran"}
+    assert main(["build", str(sample_dir()), "-o", str(out), "--json"]) == 0
+    second = json.loads(capsys.readouterr().out)
+    assert {s["status"] for s in second["stages"].values()} == {"cached"}
+    assert (out / "build.json").is_file()
+
+
+def test_build_without_patient_dir_uses_the_bundled_sample(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["build", "-q"]) == 0
+    record = json.loads((tmp_path / "brachyprep-out" / "trus_phantom" / "build.json").read_text())
+    assert record["status"] == "ok" and record["scene"]["config"]["name"] == "trus_phantom"
+
+
+def test_until_and_force(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(["build", str(sample_dir()), "-o", str(out), "--until", "extract", "--json"]) == 0
+    assert list(json.loads(capsys.readouterr().out)["stages"]) == ["extract"]
+    assert main(["build", str(sample_dir()), "-o", str(out), "--force", "--json", "--jobs", "2"]) == 0
+    assert {s["status"] for s in json.loads(capsys.readouterr().out)["stages"].values()} == {"ran"}
+
+
+@pytest.mark.parametrize(
+    "setup, args, match",
+    [
+        ("empty", [], r"holds no files"),
+        ("missing", [], r"does not exist"),
+        ("bad_scene", [], r"scene\.toml: cull\.threshold: -2 is less than the minimum of 0"),
+        ("bad_toml", [], r"is not valid TOML"),
+        ("no_prostate", [], r"structure 'prostate' is not in the structure set .*ROIs: 'Bladder'"),
+        ("sample", ["--until", "mesher"], r"--until mesher: no such stage"),
+        ("sample", ["--scene", "nope.toml"], r"scene file nope\.toml does not exist"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, monkeypatch, setup, args, match):
+    monkeypatch.chdir(tmp_path)
+    patient = tmp_path / "patient"
+    if setup == "empty":
+        patient.mkdir()
+    elif setup in ("bad_scene", "bad_toml"):
+        shutil.copytree(sample_dir(), patient)
+        (patient / "scene.toml").write_text("[cull]\nthreshold = -2\n" if setup == "bad_scene" else "[cull\n")
+    elif setup == "no_prostate":
+        from helpers import circle
+
+        make_patient(patient, {"Bladder": {0.0: [circle(40, 40, 10)]}})
+    elif setup == "sample":
+        patient = sample_dir()
+    code = main(["build", str(patient), "-o", str(tmp_path / "out"), *args])
+    err = capsys.readouterr().err
+    assert code == 2
+    line = _one_line(err)
+    assert line.startswith("brachyprep build: error: ")
+    assert __import__("re").search(match, line), line
+
+
+def test_failed_build_leaves_a_complete_build_json(tmp_path, capsys):
+    from helpers import circle
+
+    make_patient(tmp_path / "p", {"Bladder": {0.0: [circle(40, 40, 10)]}})
+    assert main(["build", str(tmp_path / "p"), "-o", str(tmp_path / "out"), "-q"]) == 2
+    record = json.loads((tmp_path / "out" / "build.json").read_text())
+    assert record["status"] == "failed" and "prostate" in record["error"]
+    assert not list((tmp_path / "out").glob(".*.part"))
+
+
+def test_debug_shows_the_traceback(tmp_path, capsys):
+    (tmp_path / "p").mkdir()
+    assert main(["build", str(tmp_path / "p"), "--debug", "-o", str(tmp_path / "o")]) == 2
+    assert "Traceback" in capsys.readouterr().err
+
+
+def test_stages_lists_the_dag(capsys):
+    assert main(["stages"]) == 0
+    out = capsys.readouterr().out
+    assert out.splitlines()[0].startswith("extract   <- patient")
+    assert "cull      <- extract" in out
+    assert main(["stages", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["stage"] for r in rows][:2] == ["extract", "cull"]
+    assert {r["stage"] for r in rows} >= {"tile", "mesh", "renumber", "kinv", "tag", "bundle", "report"}
+
+
+def test_inspect_sample_prints_the_cull_table(capsys):
+    assert main(["inspect", str(sample_dir()), "--cull-table"]) == 0
+    out = capsys.readouterr().out
+    row = next(l for l in out.splitlines() if l.startswith("Prostate"))
+    assert row.split()[-3:] == ["193", "152", "116"]
+    assert "images:   US 12 slices 640x480" in out
+
+
+@pytest.mark.parametrize("case", ["eclipse_prostate_phantom", "dicompyler_breast", "mim_ct5", "oncentra_gyn"])
+def test_inspect_every_real_file(case, capsys):
+    assert main(["inspect", str(testdata(case)), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["rois"] and report["rtstruct"].endswith(".dcm")
+    assert main(["inspect", str(testdata(case))]) == 0
+    assert "RTSTRUCT:" in capsys.readouterr().out
+
+
+def test_version_and_help(capsys):
+    assert main(["--version"]) == 0
+    assert "brachyprep" in capsys.readouterr().out
+    assert main(["build", "--help"]) == 0
+    assert "--until STAGE" in capsys.readouterr().out
+    assert main(["frobnicate"]) == 2

@@ -1,0 +1,57 @@
+"""The README's commands are the ones CI and users run."""
+
+from __future__ import annotations
+
+import json
+import re
+import shlex
+import shutil
+
+from brachyprep.cli.main import main
+from helpers import REPO
+
+README = (REPO / "README.md").read_text()
+
+
+def _block_after(heading: str) -> str:
+    section = README.split(f"## {heading}", 1)[1]
+    return re.search(r"^    (\S.*)$", section, re.M).group(1).strip()
+
+
+def test_ci_runs_exactly_the_readme_install_and_test_commands():
+    ci = (REPO / ".ci" / "run").read_text().splitlines()
+    install, test = _block_after("Install"), _block_after("Test")
+    assert test == "python -m pytest -n 2"
+    assert f"python -m {install}" in ci
+    assert test in ci
+
+
+def test_readme_main_job_runs(tmp_path, monkeypatch, capsys):
+    command = _block_after("The main job, on the bundled sample")
+    assert command == "brachyprep build samples/trus_phantom"
+    shutil.copytree(REPO / "samples" / "trus_phantom", tmp_path / "samples" / "trus_phantom")
+    monkeypatch.chdir(tmp_path)
+    argv = shlex.split(command)
+    assert main(argv[1:]) == 0
+    record = json.loads((tmp_path / "brachyprep-out" / "trus_phantom" / "build.json").read_text())
+    assert record["status"] == "ok"
+    assert set(record["stages"]) == {"extract", "cull"}
+
+
+def test_readme_scene_example_is_valid(tmp_path):
+    from brachyprep.pipeline.scene import load_scene
+
+    toml = README.split("```toml", 1)[1].split("```", 1)[0]
+    (tmp_path / "scene.toml").write_text(toml)
+    scene = load_scene(tmp_path / "scene.toml")
+    assert scene.get("structures.urethra.inside") == "prostate"
+    assert scene.get("materials.prostate.friction_per_mm") == 0.02  # merged from the defaults
+
+
+def test_readme_cull_table_matches_the_sample(capsys):
+    row = next(l for l in README.splitlines() if l.startswith("| sample (11 contours)"))
+    numbers = [int(x) for x in re.findall(r"\d+", row.split("|", 2)[2])]
+    assert main(["inspect", str(REPO / "samples" / "trus_phantom"), "--cull-table", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    c = report["rois"]["Prostate"]["cull_nodes"]
+    assert numbers == [c["original"], c["3 mm"], c["4 mm"], c["5 mm"]]
