@@ -392,6 +392,7 @@ def _structure(spec: StructureSpec, rois: dict[int, tuple[str, str]], raw: dict[
             issues.repairable(f"{c.origin}: NaN or infinite coordinates; dropped")
             continue
         local = frames.to_scene(c.points, pfs)
+        c = _RawContour(points=c.points, kind=c.kind, origin=f"{c.origin} (z = {float(np.mean(local[:, 2])):.2f} mm)")
         if c.kind not in _SURFACE_TYPES:
             if c.kind in _MARKER_TYPES:
                 issues.notice(f"{c.origin}: {c.kind} contour kept as {len(local)} marker point(s), not a surface")

@@ -86,7 +86,7 @@ def test_mim_contours_land_on_their_ct_slices():
         assert roi["planes"] == 3
         assert not any("not on an image slice" in w for w in roi["warnings"])
         assert {roi["z_min"], roi["z_max"]} <= slices
-    assert any("ROI 4 'ROI-4' contour 2: 1 exact duplicate point(s) removed" in n for n in r["notices"])
+    assert any("ROI 4 'ROI-4' contour 2 (z = 5.00 mm): 1 exact duplicate point(s) removed" in n for n in r["notices"])
 
 
 def test_oncentra_branching_is_preserved():
@@ -171,9 +171,9 @@ def test_missing_or_empty_roi_lists_the_rois_that_exist(tmp_path):
 @pytest.mark.parametrize(
     "loops, match",
     [
-        ([np.array([[30.0, 30.0], [35.0, 30.0]])], r"contour 3: 2 distinct point\(s\), a closed contour needs 3; dropped"),
-        ([np.array([[30.0, 30.0], [45.0, 30.0], [30.0, 40.0], [40.0, 42.0]])], r"contour 3: self-intersecting contour .* repaired"),
-        ([np.array([[30.0, 30.0], [40.0, 30.0], [50.0, 30.0]])], r"contour 3: zero-area contour; dropped"),
+        ([np.array([[30.0, 30.0], [35.0, 30.0]])], r"contour 3 \(z = 5.00 mm\): 2 distinct point\(s\), a closed contour needs 3; dropped"),
+        ([np.array([[30.0, 30.0], [45.0, 30.0], [30.0, 40.0], [40.0, 42.0]])], r"contour 3 \(z = 5.00 mm\): self-intersecting contour .* repaired"),
+        ([np.array([[30.0, 30.0], [40.0, 30.0], [50.0, 30.0]])], r"contour 3 \(z = 5.00 mm\): zero-area contour; dropped"),
     ],
 )
 def test_bad_loops_warn_or_raise(tmp_path, loops, match):
@@ -215,7 +215,7 @@ def test_exact_and_near_duplicates(tmp_path):
     make_patient(tmp_path, {"Prostate": {0.0: [loop], 5.0: [circle(40, 40, 10)]}})
     cs = run(tmp_path, strictness="raise")  # duplicates are repaired silently even under "raise"
     assert len(cs.structure("prostate").planes[0].loops[0].points) == 21
-    assert any("contour 1: 2 exact duplicate point(s) removed" in n for n in cs.notices)
+    assert any("contour 1 (z = 0.00 mm): 2 exact duplicate point(s) removed" in n for n in cs.notices)
     assert any("1 near-duplicate point pair(s)" in n for n in cs.notices)
 
 
