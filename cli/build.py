@@ -26,7 +26,7 @@ def _hooks(args: argparse.Namespace) -> tuple[RunnerHooks, object | None]:
         return RunnerHooks(), None
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
-    progress = Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), transient=False)
+    progress = Progress(SpinnerColumn(), TextColumn("{task.description}", markup=False), TimeElapsedColumn(), transient=False)
     tasks: dict[str, int] = {}
 
     def start(name: str) -> None:

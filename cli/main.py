@@ -52,12 +52,15 @@ def make_parser() -> argparse.ArgumentParser:
 
 
 def _setup_logging(args: argparse.Namespace) -> None:
-    level = logging.DEBUG if args.verbose else logging.ERROR if args.quiet else logging.WARNING if args.json else logging.INFO
+    tty = sys.stderr.isatty() and not args.json
+    # On a terminal the progress display shows the stages, so the default there is warnings only.
+    level = (logging.DEBUG if args.verbose else logging.ERROR if args.quiet
+             else logging.WARNING if (args.json or tty) else logging.INFO)
     root = logging.getLogger("brachyprep")
     for h in list(root.handlers):
         root.removeHandler(h)
     handler: logging.Handler
-    if sys.stderr.isatty() and not args.json:
+    if tty:
         from rich.logging import RichHandler
 
         handler = RichHandler(show_path=False, show_time=False, markup=False)
