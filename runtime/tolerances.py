@@ -37,6 +37,25 @@ class Tolerances:
     orientation_orthonormal: float = 1e-3
     #: PixelSpacing values that differ by more than this (mm) make slices incompatible.
     pixel_spacing_match: float = 1e-3
+    #: Smallest node spacing caps and saddles aim for, whatever the culling threshold (mm).
+    min_cap_spacing: float = 1.0
+    #: Minimum angle asked of cap triangulations (degrees; triangle's -q).
+    cap_min_angle: float = 25.0
+    #: Re-slicing offset from a contour plane into the structure, so the cut is not degenerate (mm).
+    reslice_offset: float = 1e-4
+    #: Structures closer than this are reported: meshing needs small elements there (mm).
+    min_structure_gap: float = 0.5
+    #: How far the gap between structures is searched (mm); a reported gap equal to it means "at least".
+    gap_search: float = 20.0
+    #: Overlap volume between structures below this is numerical noise (mm^3).
+    overlap_volume: float = 1e-3
+    #: The level-set surface is simplified within these fractions of the target edge length,
+    #: largest first, taking the first that leaves no self-intersection.
+    levelset_simplify: tuple = (0.1, 0.04, 0.015)
+    #: The level-set grid has at most this many cells along its longest side (its spacing grows).
+    levelset_max_cells: int = 200
+    #: Two triangles cross only if an edge's ends lie farther than this off the other's plane (mm).
+    self_intersection: float = 1e-6
     #: Minimum number of nodes a culled loop keeps (a triangle).
     min_loop_nodes: int = 3
 
