@@ -43,7 +43,7 @@ from brachyprep.pipeline.tiling import cap_region, optimal_strip, split_loop
 from brachyprep.runtime.errors import SurfaceError
 from brachyprep.runtime.tolerances import tol
 
-__all__ = ["TileConfig", "Surface", "SurfaceSet", "tile", "tile_structure", "levelset_surface", "configure", "reslice_accuracy"]
+__all__ = ["TileConfig", "Surface", "SurfaceSet", "tile", "surface_files", "tile_structure", "levelset_surface", "configure", "reslice_accuracy"]
 
 log = logging.getLogger(__name__)
 
@@ -560,7 +560,17 @@ def _consistency(surfaces: dict[str, Surface], order: list[str], cfg: TileConfig
     return out, report
 
 
-@register_stage("tile", inputs=("cull",), configure=configure, version="1")
+def surface_files(result: SurfaceSet) -> dict[str, bytes]:
+    """The tiled surfaces as binary STL files (``surfaces/<structure>.stl``), for viewing."""
+    import trimesh
+
+    return {
+        f"surfaces/{s.name}.stl": trimesh.Trimesh(s.vertices, s.faces, process=False).export(file_type="stl")
+        for s in result.surfaces
+    }
+
+
+@register_stage("tile", inputs=("cull",), configure=configure, version="1", outputs=surface_files)
 def tile(culled: CullResult, cfg: TileConfig) -> SurfaceSet:
     """Closed outward surfaces from the culled contours, consistent across structures, with accuracy."""
     warnings: list[str] = []

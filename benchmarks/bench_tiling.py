@@ -1,0 +1,63 @@
+"""Tiling: method x culling threshold -> vertices, triangles, time, Hausdorff, volume error.
+
+    python benchmarks/bench_tiling.py [--repeats N]
+
+Runs on the sample's prostate and the Eclipse phantom's PTV (if ../shared is
+there).  The baseline in the same run is the level-set surface (the fallback)
+at the same culling threshold: the "x faster" column is its time over the
+optimal tiler's.  Times are medians of --repeats runs (2 noisy cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import machine_info, median_time, table  # noqa: E402
+
+from brachyprep.pipeline.cull import CullConfig, cull  # noqa: E402
+from brachyprep.pipeline.dicomio import PatientDir  # noqa: E402
+from brachyprep.pipeline.extract import configure as extract_cfg, extract  # noqa: E402
+from brachyprep.pipeline.scene import scene_from_mapping  # noqa: E402
+from brachyprep.pipeline.tile import configure as tile_cfg, tile  # noqa: E402
+from brachyprep.samples.generate import sample_dir  # noqa: E402
+
+
+def cases():
+    yield "sample prostate", sample_dir(), "Prostate"
+    eclipse = Path(__file__).resolve().parents[2] / "shared/data/rtstruct/eclipse_prostate_phantom"
+    if eclipse.exists():
+        yield "Eclipse PTV", eclipse, "PTV"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args(argv)
+    print(machine_info())
+    rows = []
+    for label, folder, roi in cases():
+        scene = scene_from_mapping({"structures": {"s": {"aliases": [roi], "material": "prostate"}}})
+        cs = extract(PatientDir(folder).load(), extract_cfg(scene))
+        for threshold in (2.0, 3.0, 4.0, 5.0, 6.0):
+            culled = cull(cs, CullConfig(threshold=threshold))
+            res = {}
+            for method in ("levelset", "optimal"):
+                cfg = dataclasses.replace(tile_cfg(scene), method=method, node_spacing=threshold)
+                t, out = median_time(lambda: tile(culled, cfg), args.repeats)
+                res[method] = (t, out.accuracy["s"])
+            for method in ("optimal", "levelset"):
+                t, a = res[method]
+                rows.append([label, threshold, method, a["vertices"], a["triangles"], t, res["levelset"][0] / t,
+                             a["hausdorff_culled_mm"], a["hausdorff_original_mm"], a["mean_original_mm"], a["volume_error_pct"]])
+    print(table(["case", "cull mm", "method", "vertices", "triangles", "time s (median)", "x faster than level-set",
+                 "Hausdorff to culled mm", "Hausdorff to original mm", "mean to original mm", "volume vs stacked %"], rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
