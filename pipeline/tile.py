@@ -4,8 +4,9 @@ Per structure, between each pair of adjacent planes:
 
 * loops are matched by overlap of their filled outlines (outer loops with outer
   loops, holes with holes);
-* a one-to-one match is tiled optimally (minimum-area tiling over all start
-  offsets, :func:`~brachyprep.pipeline.tiling.optimal_strip`);
+* a one-to-one match is tiled optimally over all start offsets
+  (:func:`~brachyprep.pipeline.tiling.optimal_strip`; ``tile.cost = "edge"``,
+  minimum sum of squared edge lengths, by default, or ``"area"``, minimum area);
 * one-to-many (and many-to-one) branching splits the single loop by a chord
   between the branches, raised to the mid-plane as a saddle, and tiles each
   part with its branch;
@@ -51,6 +52,7 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class TileConfig:
     method: str = "auto"  # auto | optimal | levelset
+    cost: str = "edge"  # edge | area (tiling objective)
     caps: str = "dome"  # flat | dome
     extra_cap_nodes: tuple[int, int] = (5, 4)  # (base, apex)
     overlap: str = "resolve"  # resolve | raise
@@ -63,7 +65,7 @@ def configure(scene: Scene) -> TileConfig:
     t = scene.get("tile")
     inside = tuple((name, s["inside"]) for name, s in scene.get("structures").items() if s.get("inside"))
     return TileConfig(
-        method=t["method"], caps=t["caps"], extra_cap_nodes=tuple(t["extra_cap_nodes"]), overlap=t["overlap"],
+        method=t["method"], cost=t["cost"], caps=t["caps"], extra_cap_nodes=tuple(t["extra_cap_nodes"]), overlap=t["overlap"],
         node_spacing=max(float(scene.get("cull.threshold")), tol.min_cap_spacing), inside=inside,
     )
 
@@ -158,9 +160,9 @@ def _components(n_lo: int, n_hi: int, edges: list[tuple[int, int]]) -> list[tupl
     return list(comps.values())
 
 
-def _strip(b: _Builder, lower: np.ndarray, upper: np.ndarray) -> None:
+def _strip(b: _Builder, lower: np.ndarray, upper: np.ndarray, cost: str = "edge") -> None:
     try:
-        tris, _ = optimal_strip(b.pos(lower), b.pos(upper))
+        tris, _ = optimal_strip(b.pos(lower), b.pos(upper), cost)
     except ValueError as exc:
         z = b.pos(lower[:1])[0, 2]
         raise _Unsupported(f"loops at z = {z:.2f} mm: {exc}") from None
@@ -173,13 +175,13 @@ def _strip(b: _Builder, lower: np.ndarray, upper: np.ndarray) -> None:
 
 
 def _branch(b: _Builder, single: np.ndarray, multi: list[np.ndarray], single_upper: bool, z_mid: float,
-            spacing: float, where: str) -> None:
+            spacing: float, where: str, cost: str = "edge") -> None:
     """Tile one loop (vertex ids ``single``) against several loops on the neighbouring plane."""
     if len(multi) == 1:
         if single_upper:
-            _strip(b, multi[0], single)
+            _strip(b, multi[0], single, cost)
         else:
-            _strip(b, single, multi[0])
+            _strip(b, single, multi[0], cost)
         return
     cents = np.array([b.pos(ids)[:, :2].mean(axis=0) for ids in multi])
     axis = cents - cents.mean(axis=0)
@@ -208,8 +210,8 @@ def _branch(b: _Builder, single: np.ndarray, multi: list[np.ndarray], single_upp
     arc21 = single[[(c2 + k) % m for k in range((c1 - c2) % m + 1)]]
     part0 = np.concatenate([arc12, mid_ids[::-1]])  # c1 -> c2 along the loop, back along the chord
     part1 = np.concatenate([arc21, mid_ids])
-    _branch(b, part0, g0, single_upper, z_mid, spacing, where)
-    _branch(b, part1, g1, single_upper, z_mid, spacing, where)
+    _branch(b, part0, g0, single_upper, z_mid, spacing, where, cost)
+    _branch(b, part1, g1, single_upper, z_mid, spacing, where, cost)
 
 
 def _lloyd_seeds(poly, n: int, rng_seed: int = 0) -> np.ndarray:
@@ -324,9 +326,9 @@ def tile_structure(s: Structure, cfg: TileConfig, slice_z: np.ndarray | None = N
                 if hole and (len(A) > 1 or len(B) > 1):
                     raise _Unsupported(f"{where}: branching holes")
                 if len(A) == 1:
-                    _branch(b, ids[k][A[0]], [ids[k + 1][j] for j in B], False, z_mid, cfg.node_spacing, where)
+                    _branch(b, ids[k][A[0]], [ids[k + 1][j] for j in B], False, z_mid, cfg.node_spacing, where, cfg.cost)
                 else:
-                    _branch(b, ids[k + 1][B[0]], [ids[k][i] for i in A], True, z_mid, cfg.node_spacing, where)
+                    _branch(b, ids[k + 1][B[0]], [ids[k][i] for i in A], True, z_mid, cfg.node_spacing, where, cfg.cost)
                 for i in A:
                     matched[k][i]["up"] = True
                 for j in B:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["optimal_strip", "split_loop", "cap_region", "tri_area"]
+__all__ = ["optimal_strip", "split_loop", "cap_region", "tri_area", "tri_edge2", "TILING_COSTS"]
 
 
 def tri_area(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -22,12 +22,23 @@ def tri_area(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=-1)
 
 
-def optimal_strip(p: np.ndarray, q: np.ndarray) -> tuple[list[tuple[str, int, int]], float]:
-    """Minimum-area tiling between closed loops p (m, 3) and q (n, 3), both oriented alike.
+def tri_edge2(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Sums of squared edge lengths of triangles, mm^2 (small for compact, well-shaped triangles)."""
+    return (np.sum((b - a) ** 2, axis=-1) + np.sum((c - b) ** 2, axis=-1) + np.sum((a - c) ** 2, axis=-1))
+
+
+#: Tiling objectives: "area" = Fuchs-Kedem-Uselton's minimum area; "edge" = minimum sum of
+#: squared edge lengths, which avoids the slivers minimum area makes along straight runs.
+TILING_COSTS = {"area": tri_area, "edge": tri_edge2}
+
+
+def optimal_strip(p: np.ndarray, q: np.ndarray, cost: str = "edge") -> tuple[list[tuple[str, int, int]], float]:
+    """Optimal tiling between closed loops p (m, 3) and q (n, 3), both oriented alike.
 
     Fuchs-Kedem-Uselton (1977): a tiling is a monotone path on the m x n toroidal
     grid; every start offset on q is tried at once (the DP runs vectorised over
-    the offsets), so the result is optimal over all of them.  Returns the
+    the offsets), so the result is optimal over all of them.  ``cost`` is a key
+    of ``TILING_COSTS``; the returned total is in its units.  Returns the
     triangle list as ("p", i, j) = (p_i, p_i+1, q_j) and ("q", i, j) = (p_i, q_j+1, q_j)
     with indices modulo m and n, and the total area.  For loops that are
     counter-clockwise seen from +z with q above p (or holes clockwise), these
@@ -37,8 +48,9 @@ def optimal_strip(p: np.ndarray, q: np.ndarray) -> tuple[list[tuple[str, int, in
     pi = np.arange(m)
     qj = np.arange(n)
     # advance on p from edge (i, j): triangle (p_i, p_i+1, q_j); advance on q: (p_i, q_j+1, q_j)
-    cost_p = tri_area(p[pi][:, None], p[(pi + 1) % m][:, None], q[qj][None, :])  # (m, n)
-    cost_q = tri_area(p[pi][:, None], q[(qj + 1) % n][None, :], q[qj][None, :])  # (m, n)
+    fn = TILING_COSTS[cost]
+    cost_p = fn(p[pi][:, None], p[(pi + 1) % m][:, None], q[qj][None, :])  # (m, n)
+    cost_q = fn(p[pi][:, None], q[(qj + 1) % n][None, :], q[qj][None, :])  # (m, n)
     offsets = np.arange(n)
     inf = np.inf
     cost = np.full((m + 1, n + 1, n), inf)

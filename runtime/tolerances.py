@@ -56,6 +56,10 @@ class Tolerances:
     levelset_max_cells: int = 200
     #: Two triangles cross only if an edge's ends lie farther than this off the other's plane (mm).
     self_intersection: float = 1e-6
+    #: Nodes this close to a box face lie on it (mm).
+    fixed_face: float = 1e-6
+    #: Remeshing a surface may change its volume by at most this much before a warning (%).
+    remesh_volume_change_pct: float = 2.0
     #: Minimum number of nodes a culled loop keeps (a triangle).
     min_loop_nodes: int = 3
 

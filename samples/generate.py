@@ -59,6 +59,7 @@ class SampleSpec:
     prostate_half_height: float = 15.0  # mm, mid-gland
     prostate_centre_y: float = 46.0  # mm
     urethra_radius: float = 2.6  # mm
+    rectum_edge_margin: float = 5.0  # mm between the rectum contour and the image's bottom edge
     patient_origin: tuple[float, float, float] = (-57.85, -60.0, -25.0)  # IPP of slice 0, patient mm
     patient_name: str = "PHANTOM^TRUS SAMPLE"  # synthetic; never copied into bundles
 
@@ -119,8 +120,8 @@ def _rectum(theta: np.ndarray, k: int, spec: SampleSpec) -> tuple[np.ndarray, np
     a, b = 17.0 + 0.3 * np.sin(0.6 * k), 12.0
     x = px + a * np.cos(theta)
     y = py + b * np.sin(theta) * np.where(np.sin(theta) < 0, 1.0, 1.25)
-    bottom = (spec.rows - 3) * spec.pixel_spacing
-    return x, np.minimum(y, bottom)
+    bottom = (spec.rows - 1) * spec.pixel_spacing - spec.rectum_edge_margin
+    return x, np.minimum(y, bottom)  # the rectum contour stops short of the image edge
 
 
 def _click(rng: np.random.Generator, curve, n: int, spec: SampleSpec) -> np.ndarray:

@@ -46,9 +46,9 @@ def test_optimal_strip_of_two_squares_is_minimal_and_offset_invariant():
     sq = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
     p = np.c_[sq, np.zeros(4)]
     q = np.c_[sq, np.ones(4)]
-    tris, area = optimal_strip(p, q)
+    tris, area = optimal_strip(p, q, cost="area")
     assert len(tris) == 8 and area == pytest.approx(4.0)  # four unit walls
-    tris2, area2 = optimal_strip(p, np.roll(q, 2, axis=0))  # any start offset on q is found
+    tris2, area2 = optimal_strip(p, np.roll(q, 2, axis=0), cost="area")  # any start offset on q is found
     assert area2 == pytest.approx(area)
 
 

@@ -1,0 +1,155 @@
+"""gmsh adapter: a context-managed session, surface remeshing and conforming multi-region meshing.
+
+Takes and returns plain arrays (points (n, 3) float64 mm; triangles (m, 3) and
+tetrahedra (k, 4) int64, 0-based).  gmsh is process-global state, so sessions
+are serialised by a lock and always finalised.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+from dataclasses import dataclass
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from brachyprep.runtime.errors import MeshingError
+
+__all__ = ["session", "remesh_surface", "VolumeSpec", "mesh_regions", "ALGORITHMS_3D"]
+
+_LOCK = threading.Lock()
+
+#: Scene names of gmsh's 3D algorithms (Mesh.Algorithm3D).
+ALGORITHMS_3D = {"delaunay": 1, "frontal": 4, "hxt": 10}
+
+
+@contextlib.contextmanager
+def session(name: str = "brachyprep", threads: int = 1) -> Iterator[object]:
+    import gmsh
+
+    with _LOCK:
+        gmsh.initialize(interruptible=False)
+        try:
+            gmsh.option.setNumber("General.Terminal", 0)
+            gmsh.option.setNumber("General.NumThreads", threads)
+            gmsh.model.add(name)
+            yield gmsh
+        finally:
+            gmsh.finalize()
+
+
+def _add_discrete_surface(gmsh, vertices: np.ndarray, faces: np.ndarray) -> int:
+    tag = gmsh.model.addDiscreteEntity(2)
+    start = int(gmsh.model.mesh.getMaxNodeTag()) + 1
+    ntags = np.arange(start, start + len(vertices), dtype=np.int64)
+    gmsh.model.mesh.addNodes(2, tag, ntags, np.asarray(vertices, float).ravel())
+    e0 = int(gmsh.model.mesh.getMaxElementTag()) + 1
+    gmsh.model.mesh.addElementsByType(tag, 2, np.arange(e0, e0 + len(faces), dtype=np.int64), ntags[np.asarray(faces)].ravel())
+    return tag
+
+
+def _collect(gmsh, dim: int, elem_type: int, entities: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray, list]:
+    """All nodes (compacted) and the elements of one type, per entity."""
+    tags, coords, _ = gmsh.model.mesh.getNodes()
+    order = np.argsort(tags)
+    tags, coords = tags[order], coords.reshape(-1, 3)[order]
+    per_entity = []
+    ents = entities if entities is not None else [t for _, t in gmsh.model.getEntities(dim)]
+    nn = {2: 3, 4: 4}[elem_type]
+    for e in ents:
+        _, enodes = gmsh.model.mesh.getElementsByType(elem_type, e)
+        per_entity.append(np.searchsorted(tags, enodes).reshape(-1, nn))
+    used = np.unique(np.concatenate([p.ravel() for p in per_entity])) if per_entity else np.zeros(0, np.int64)
+    remap = -np.ones(len(tags), np.int64)
+    remap[used] = np.arange(len(used))
+    return coords[used].copy(), remap, [remap[p] for p in per_entity]
+
+
+def remesh_surface(vertices: np.ndarray, faces: np.ndarray, size: float, feature_angle: float = 40.0) -> tuple[np.ndarray, np.ndarray]:
+    """Remesh a closed triangle surface to a target edge length (mm) with gmsh (Frontal-Delaunay 2D)."""
+    with session("remesh") as gmsh:
+        _add_discrete_surface(gmsh, vertices, faces)
+        gmsh.model.mesh.classifySurfaces(np.radians(feature_angle), True, True, np.pi)
+        gmsh.model.mesh.createGeometry()
+        gmsh.model.geo.synchronize()
+        gmsh.option.setNumber("Mesh.MeshSizeMin", 0.5 * size)
+        gmsh.option.setNumber("Mesh.MeshSizeMax", size)
+        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+        gmsh.option.setNumber("Mesh.Algorithm", 6)
+        try:
+            gmsh.model.mesh.generate(2)
+        except Exception as exc:  # gmsh raises plain Exception
+            raise MeshingError(f"gmsh could not remesh a surface at {size:.2f} mm: {exc}") from None
+        pts, _, parts = _collect(gmsh, 2, 2)
+        tris = np.concatenate(parts)
+    return pts, tris
+
+
+@dataclass(frozen=True)
+class VolumeSpec:
+    """A region: its outer closed surface (index into the surface list) and the surfaces of its holes."""
+
+    name: str
+    outer: int
+    holes: tuple[int, ...]
+    size: float  # target edge length inside, mm
+
+
+def mesh_regions(
+    surfaces: Sequence[tuple[np.ndarray, np.ndarray]],
+    volumes: Sequence[VolumeSpec],
+    *,
+    algorithm: str = "frontal",
+    optimize: bool = True,
+    size_max: float,
+    grading: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+    """Tetrahedralise regions bounded by closed triangle surfaces, keeping the surface triangles.
+
+    Each surface is shared by the regions on its two sides, so the mesh is
+    conforming across interfaces.  Returns (points (n, 3), tets (k, 4), region
+    id per tet (k,) = index into ``volumes``, the triangles of each input surface as meshed).
+    """
+    with session("regions") as gmsh:
+        stags = [_add_discrete_surface(gmsh, v, f) for v, f in surfaces]
+        vtags = []
+        for vol in volumes:
+            loops = [gmsh.model.geo.addSurfaceLoop([stags[vol.outer]])]
+            loops += [gmsh.model.geo.addSurfaceLoop([stags[h]]) for h in vol.holes]
+            vtags.append(gmsh.model.geo.addVolume(loops))
+        gmsh.model.geo.synchronize()
+        for i, (vol, vt) in enumerate(zip(volumes, vtags)):
+            gmsh.model.addPhysicalGroup(3, [vt], i + 1, name=vol.name)
+        fields = []
+        for vol, vt in zip(volumes, vtags):
+            f = gmsh.model.mesh.field.add("Constant")
+            gmsh.model.mesh.field.setNumber(f, "VIn", vol.size)
+            gmsh.model.mesh.field.setNumber(f, "VOut", size_max)
+            gmsh.model.mesh.field.setNumbers(f, "VolumesList", [vt])
+            fields.append(f)
+        fmin = gmsh.model.mesh.field.add("Min")
+        gmsh.model.mesh.field.setNumbers(fmin, "FieldsList", fields)
+        gmsh.model.mesh.field.setAsBackgroundMesh(fmin)
+        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 1)
+        gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+        gmsh.option.setNumber("Mesh.Algorithm3D", ALGORITHMS_3D[algorithm])
+        gmsh.option.setNumber("Mesh.Optimize", 1 if optimize else 0)
+        gmsh.option.setNumber("Mesh.OptimizeNetgen", 1 if optimize else 0)
+        gmsh.option.setNumber("Mesh.OptimizeThreshold", 0.3)
+        gmsh.option.setNumber("Mesh.Smoothing", 5 if optimize else 0)
+        try:
+            gmsh.model.mesh.generate(3)
+        except Exception as exc:
+            raise MeshingError(f"gmsh could not mesh the volume ({algorithm}): {exc}",
+                               hint="check the surfaces (brachyprep build --until tile writes them) or try mesh.algorithm = \"delaunay\"") from None
+        pts, remap, parts = _collect(gmsh, 3, 4, vtags)
+        tets = np.concatenate(parts)
+        region = np.concatenate([np.full(len(p), i, np.int32) for i, p in enumerate(parts)])
+        tri_parts = [gmsh.model.mesh.getElementsByType(2, st)[1] for st in stags]
+        all_tags, _, _ = gmsh.model.mesh.getNodes()
+        srt = np.sort(all_tags)
+        tris = [remap[np.searchsorted(srt, t)].reshape(-1, 3) for t in tri_parts]
+    return pts, tets, region, tris

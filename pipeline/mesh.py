@@ -1,0 +1,220 @@
+"""Stage ``mesh``: conforming multi-region tetrahedral mesh of the box and the structures (thesis 3.2-3.3).
+
+Regions: region 0 is the surrounding box (its material is ``box.material``);
+regions 1.. are the scene structures in scene order.  Every structure surface
+is one interface shared by the region inside and the region around it, so the
+mesh is conforming: each interface triangle is a face of exactly one tet on
+each side.  A structure ``inside`` another is a hole of its container's region.
+
+Each structure's surface is kept as tiled (``surface = "keep"``, the default:
+its nodes are the culled contour nodes, as in the thesis) or remeshed to its
+element size (``"remesh"``, gmsh Frontal-Delaunay 2D); either way
+the vertex-sampled Hausdorff distance and volume change against the tiled
+surface are reported.  The volume is meshed by gmsh's advancing front
+(``mesh.algorithm = "frontal"``, Mesh.Algorithm3D = 4; ``"delaunay"`` and
+``"hxt"`` selectable) with gmsh's and Netgen's optimisers, sized per region by
+constant size fields.  Fixed (Dirichlet) nodes: the thesis's patch of nodes on
+the first structure's surface (the prostate by default) around its most
+anterior point in the apical third, or the nodes on chosen box faces.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from brachyprep.pipeline import gmshio, surfcheck
+from brachyprep.pipeline.dag import register_stage
+from brachyprep.pipeline.scene import Scene
+from brachyprep.pipeline.tile import SurfaceSet
+from brachyprep.runtime.errors import MeshingError
+from brachyprep.runtime.tolerances import tol
+
+__all__ = ["MeshConfig", "MeshResult", "mesh", "configure", "box_bounds", "fixed_nodes"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    sizes: tuple[tuple[str, float], ...]  # structure -> element size, mm
+    surfaces: tuple[tuple[str, str], ...]  # structure -> "keep" | "remesh"
+    materials: tuple[tuple[str, str], ...]  # region name -> material name
+    inside: tuple[tuple[str, str], ...]
+    box_size: float = 14.0
+    box_inplane: str = "image"
+    box_inplane_margin: float = 15.0
+    box_axial_margin: float = 10.0
+    algorithm: str = "frontal"
+    optimize: bool = True
+    fixed_method: str = "prostate_patch"
+    patch_radius: float = 8.0
+    box_faces: tuple[str, ...] = ("zmin", "zmax", "ymin")
+
+
+def configure(scene: Scene) -> MeshConfig:
+    st = scene.get("structures")
+    box, m, fx = scene.get("box"), scene.get("mesh"), scene.get("fixed")
+    return MeshConfig(
+        sizes=tuple((n, float(s["element_size"])) for n, s in st.items()),
+        surfaces=tuple((n, s.get("surface", m["surface"])) for n, s in st.items()),
+        materials=(("box", box["material"]),) + tuple((n, s["material"]) for n, s in st.items()),
+        inside=tuple((n, s["inside"]) for n, s in st.items() if s.get("inside")),
+        box_size=float(box["element_size"]), box_inplane=box["inplane"], box_inplane_margin=float(box["inplane_margin"]),
+        box_axial_margin=float(box["axial_margin"]), algorithm=m["algorithm"], optimize=bool(m["optimize"]),
+        fixed_method=fx["method"], patch_radius=float(fx["patch_radius"]),
+        box_faces=tuple(fx["box_faces"]),
+    )
+
+
+@dataclass(frozen=True)
+class MeshResult:
+    """The volume mesh, before renumbering.
+
+    points : (n, 3) float64, mm, scene frame.  tets : (k, 4) int64 (any handedness).
+    region : (k,) int32 region id; region_names[id]; region_materials[id].
+    interfaces : per structure, its surface triangles (t, 3) in the mesh.
+    fixed : (f,) int64 node indices with zero displacement.
+    box : (2, 3) float64 min/max corner, mm.
+    """
+
+    points: np.ndarray
+    tets: np.ndarray
+    region: np.ndarray
+    region_names: tuple[str, ...]
+    region_materials: tuple[str, ...]
+    interfaces: tuple[tuple[str, np.ndarray], ...]
+    fixed: np.ndarray
+    box: np.ndarray
+    surface_report: dict
+    seconds: float
+    warnings: tuple[str, ...] = ()
+
+    def summary(self) -> dict:
+        return {
+            "nodes": int(len(self.points)), "tets": int(len(self.tets)), "fixed_nodes": int(len(self.fixed)),
+            "box_mm": self.box.tolist(), "regions": {n: int(np.sum(self.region == i)) for i, n in enumerate(self.region_names)},
+            "surfaces": self.surface_report, "seconds": self.seconds,
+        }
+
+
+def box_bounds(surfaces: SurfaceSet, cfg: MeshConfig, warnings: list[str]) -> np.ndarray:
+    """(2, 3) box corners: the image field of view in-plane (or the structures' bounds plus a margin),
+    the contoured planes plus ``box.axial_margin`` along z."""
+    zs = np.concatenate([s.z for s in surfaces.contours.structures if s.planes])
+    allv = np.concatenate([s.vertices for s in surfaces.surfaces])
+    lo = np.array([0.0, 0.0, zs.min() - cfg.box_axial_margin])
+    hi = np.array([0.0, 0.0, zs.max() + cfg.box_axial_margin])
+    images = surfaces.contours.images
+    if cfg.box_inplane == "image" and images is not None:
+        b = images.geometry.bounds()
+        lo[:2], hi[:2] = b[0, :2], b[1, :2]
+    else:
+        if cfg.box_inplane == "image":
+            warnings.append("no image series: the box is the structures' bounding box plus box.inplane_margin in-plane")
+        lo[:2] = allv[:, :2].min(axis=0) - cfg.box_inplane_margin
+        hi[:2] = allv[:, :2].max(axis=0) + cfg.box_inplane_margin
+    lo[2] = min(lo[2], allv[:, 2].min() - tol.min_structure_gap * 2)
+    hi[2] = max(hi[2], allv[:, 2].max() + tol.min_structure_gap * 2)
+    names = ("x", "y", "z")
+    for s in surfaces.surfaces:
+        smin, smax = s.vertices.min(axis=0), s.vertices.max(axis=0)
+        for ax in range(3):
+            if smin[ax] < lo[ax] or smax[ax] > hi[ax]:
+                raise MeshingError(
+                    f"structure '{s.name}' crosses the box along {names[ax]} ({smin[ax]:.1f}..{smax[ax]:.1f} mm, box {lo[ax]:.1f}..{hi[ax]:.1f} mm)",
+                    hint="set box.inplane = \"structures\" or enlarge box.axial_margin",
+                )
+            gap = min(smin[ax] - lo[ax], hi[ax] - smax[ax])
+            if gap < tol.min_structure_gap:
+                warnings.append(f"structure '{s.name}' comes within {gap:.2f} mm of the box along {names[ax]}; small elements there")
+    return np.stack([lo, hi])
+
+
+def _box_surface(box: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = box
+    v = np.array([[x, y, z] for z in (lo[2], hi[2]) for y in (lo[1], hi[1]) for x in (lo[0], hi[0])], float)
+    f = np.array([[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
+                  [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]], np.int64)
+    if surfcheck.volume(v, f) < 0:
+        f = f[:, ::-1].copy()
+    return v, f
+
+
+def _surface_deviation(new: tuple[np.ndarray, np.ndarray], old: tuple[np.ndarray, np.ndarray]) -> dict:
+    d1 = np.abs(surfcheck.clearance_inside(new[0], *old))
+    d2 = np.abs(surfcheck.clearance_inside(old[0], *new))
+    v0, v1 = surfcheck.volume(*old), surfcheck.volume(*new)
+    return {"hausdorff_mm": float(max(d1.max(), d2.max())), "mean_mm": float(np.concatenate([d1, d2]).mean()),
+            "volume_change_pct": 100.0 * (v1 - v0) / v0, "triangles": int(len(new[1]))}
+
+
+def fixed_nodes(points: np.ndarray, interfaces: dict[str, np.ndarray], box: np.ndarray, cfg: MeshConfig, first: str) -> np.ndarray:
+    """Dirichlet node indices (see module docstring)."""
+    if cfg.fixed_method == "box_faces":
+        lo, hi = box
+        sel = np.zeros(len(points), bool)
+        for face in cfg.box_faces:
+            ax = "xyz".index(face[0])
+            target = lo[ax] if face.endswith("min") else hi[ax]
+            sel |= np.abs(points[:, ax] - target) <= tol.fixed_face
+        out = np.nonzero(sel)[0]
+    else:
+        surf_nodes = np.unique(interfaces[first])
+        p = points[surf_nodes]
+        zmin, zmax = p[:, 2].min(), p[:, 2].max()
+        apical = p[:, 2] <= zmin + (zmax - zmin) / 3.0
+        anchor = p[apical][np.argmin(p[apical][:, 1])]  # most anterior (-y) point of the apical third
+        out = surf_nodes[np.linalg.norm(p - anchor, axis=1) <= cfg.patch_radius]
+    if len(out) < 3 or np.linalg.matrix_rank(points[out] - points[out].mean(axis=0), tol=tol.fixed_face) < 2:
+        raise MeshingError(
+            f"fixed.method = {cfg.fixed_method}: only {len(out)} fixed node(s), not enough to hold the model (need 3 not on one line)",
+            hint="enlarge fixed.patch_radius or use fixed.method = \"box_faces\"",
+        )
+    return out
+
+
+@register_stage("mesh", inputs=("tile",), configure=configure, version="1")
+def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
+    """Conforming tetrahedral mesh of the box and every scene structure (gmsh advancing front)."""
+    t0 = time.perf_counter()
+    warnings: list[str] = []
+    sizes = dict(cfg.sizes)
+    inside = dict(cfg.inside)
+    box = box_bounds(surfaces, cfg, warnings)
+    names = [s.name for s in surfaces.surfaces]
+    surf_list = [_box_surface(box)]
+    report = {}
+    surf_list[0] = gmshio.remesh_surface(*surf_list[0], cfg.box_size)  # the box is always meshed at its size
+    modes = dict(cfg.surfaces)
+    for s in surfaces.surfaces:
+        tiled = (s.vertices, s.faces)
+        new = gmshio.remesh_surface(*tiled, sizes[s.name]) if modes[s.name] == "remesh" else tiled
+        check = surfcheck.check_surface(*new)
+        if not check.ok:
+            raise MeshingError(f"structure '{s.name}': the remeshed surface is {'; '.join(check.problems())}",
+                               hint=f"set structures.{s.name}.surface = \"keep\"")
+        report[s.name] = _surface_deviation(new, tiled)
+        if abs(report[s.name]["volume_change_pct"]) > tol.remesh_volume_change_pct:
+            warnings.append(f"structure '{s.name}': remeshing changed its volume by {report[s.name]['volume_change_pct']:+.2f}%")
+        surf_list.append(new)
+    volumes = [gmshio.VolumeSpec("box", 0, tuple(1 + i for i, n in enumerate(names) if n not in inside), cfg.box_size)]
+    for i, n in enumerate(names):
+        volumes.append(gmshio.VolumeSpec(n, 1 + i, tuple(1 + j for j, m in enumerate(names) if inside.get(m) == n), sizes[n]))
+    pts, tets, region, tris = gmshio.mesh_regions(
+        surf_list, volumes, algorithm=cfg.algorithm, optimize=cfg.optimize, size_max=cfg.box_size
+    )
+    interfaces = {n: tris[1 + i] for i, n in enumerate(names)}
+    fixed = fixed_nodes(pts, interfaces, box, cfg, names[0])
+    materials = dict(cfg.materials)
+    region_names = ("box",) + tuple(names)
+    seconds = time.perf_counter() - t0
+    log.info("mesh: %d nodes, %d tets in %.2f s", len(pts), len(tets), seconds)
+    return MeshResult(
+        points=pts, tets=tets.astype(np.int64), region=region.astype(np.int32), region_names=region_names,
+        region_materials=tuple(materials[n] for n in region_names), interfaces=tuple(interfaces.items()),
+        fixed=fixed.astype(np.int64), box=box, surface_report=report, seconds=seconds, warnings=tuple(warnings),
+    )
