@@ -115,3 +115,42 @@ def summary(points: np.ndarray, tets: np.ndarray) -> dict:
         "radius_edge_table": histogram_table(m["radius_edge"], RADIUS_EDGE_BINS),
         "inverted": int(np.sum(m["volume"] < 0)),
     }
+
+
+def face_owners(tets: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(t, 2) indices of the tets on either side of each triangle (-1 where there is none).
+
+    Raises ValueError when a triangle is a face of more than two tets (a broken mesh).
+    """
+    faces = np.sort(tets[:, _FACES].reshape(-1, 3), axis=1)
+    owner = np.repeat(np.arange(len(tets)), 4)
+    tri = np.sort(np.asarray(triangles), axis=1)
+    key_dtype = np.dtype((np.void, faces.dtype.itemsize * 3))
+    fk = np.ascontiguousarray(faces).view(key_dtype).ravel()
+    tk = np.ascontiguousarray(tri.astype(faces.dtype)).view(key_dtype).ravel()
+    order = np.argsort(fk, kind="stable")
+    fk_sorted = fk[order]
+    lo = np.searchsorted(fk_sorted, tk, side="left")
+    hi = np.searchsorted(fk_sorted, tk, side="right")
+    if np.any(hi - lo > 2):
+        raise ValueError("a triangle is a face of more than two tetrahedra")
+    out = -np.ones((len(tri), 2), np.int64)
+    has1 = hi - lo >= 1
+    out[has1, 0] = owner[order[lo[has1]]]
+    has2 = hi - lo == 2
+    out[has2, 1] = owner[order[lo[has2] + 1]]
+    return out
+
+
+def conformity(tets: np.ndarray, region: np.ndarray, interfaces: dict[str, np.ndarray], inner_region: dict[str, int]) -> dict:
+    """Check every interface triangle is a face of exactly one tet inside and one outside its structure."""
+    out = {}
+    for name, tris in interfaces.items():
+        own = face_owners(tets, tris)
+        both = np.all(own >= 0, axis=1)
+        rin = inner_region[name]
+        regs = np.where(own >= 0, region[np.maximum(own, 0)], -1)
+        one_inside = np.sum(regs == rin, axis=1) == 1
+        out[name] = {"triangles": int(len(tris)), "two_sided": int(both.sum()), "one_inside_one_outside": int((both & one_inside).sum()),
+                     "conforming": bool(np.all(both & one_inside))}
+    return out

@@ -60,6 +60,9 @@ class Tolerances:
     fixed_face: float = 1e-6
     #: Remeshing a surface may change its volume by at most this much before a warning (%).
     remesh_volume_change_pct: float = 2.0
+    #: A tet whose |volume| is below this times its mean edge length cubed is degenerate.
+    #: (A regular tet has 0.118; a 2-degree sliver about 1e-3.)
+    degenerate_tet: float = 1e-8
     #: Minimum number of nodes a culled loop keeps (a triangle).
     min_loop_nodes: int = 3
 
