@@ -23,6 +23,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "build": ("brachyprep.cli.build", "build the simulation bundle for a patient directory"),
     "stages": ("brachyprep.cli.stages", "print the build DAG"),
     "inspect": ("brachyprep.cli.inspect", "summarise the contours of a patient directory"),
+    "report": ("brachyprep.cli.report", "regenerate the mesh quality report of a build output folder"),
 }
 
 

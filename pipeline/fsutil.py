@@ -11,6 +11,13 @@ from typing import Iterator
 __all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_path", "sha256_file"]
 
 
+def _file_mode() -> int:
+    """rw for everyone the umask allows (mkstemp's files are owner-only)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 @contextlib.contextmanager
 def atomic_path(target: Path) -> Iterator[Path]:
     """Yield a temporary path in ``target``'s folder; on success rename it onto ``target``.
@@ -25,6 +32,7 @@ def atomic_path(target: Path) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        os.chmod(tmp_path, _file_mode())
         os.replace(tmp_path, target)
     except BaseException:
         with contextlib.suppress(OSError):

@@ -1,0 +1,24 @@
+"""``brachyprep report OUTDIR``: regenerate quality.json and quality.html from a build's mesh."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from brachyprep.pipeline.report import regenerate
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("outdir", type=Path, help="a build output folder (holds mesh.npz)")
+
+
+def run(args: argparse.Namespace) -> int:
+    data = regenerate(args.outdir)
+    o = data["overall"]
+    if args.json:
+        print(json.dumps(data, indent=1))
+    elif not args.quiet:
+        print(f"{o['nodes']} nodes, {o['tets']} tets, dihedral {o['dihedral_min_deg']:.2f}..{o['dihedral_max_deg']:.2f} deg, "
+              f"max aspect ratio {o['aspect_ratio_max']:.2f}; wrote {args.outdir / 'quality.html'}")
+    return 0
