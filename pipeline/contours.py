@@ -9,7 +9,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Loop", "Plane", "Structure", "ImageGeometry", "ReferenceImages", "ContourSet", "signed_area", "perimeter"]
+__all__ = ["by_name", "Loop", "Plane", "Structure", "ImageGeometry", "ReferenceImages", "ContourSet", "signed_area", "perimeter"]
+
+
+def by_name(items, name: str):
+    """The item of ``items`` whose ``.name`` is ``name`` (KeyError if none)."""
+    for item in items:
+        if item.name == name:
+            return item
+    raise KeyError(name)
 
 
 def signed_area(xy: np.ndarray) -> float:
@@ -186,10 +194,7 @@ class ContourSet:
     notices: tuple[str, ...] = ()
 
     def structure(self, name: str) -> Structure:
-        for s in self.structures:
-            if s.name == name:
-                return s
-        raise KeyError(name)
+        return by_name(self.structures, name)
 
     def summary(self) -> dict:
         return {

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from brachyprep.pipeline import surfcheck
-from brachyprep.pipeline.contours import ContourSet, Structure, perimeter, signed_area, stacked_volume
+from brachyprep.pipeline.contours import ContourSet, Structure, by_name, stacked_volume
 from brachyprep.pipeline.cull import CullResult
 from brachyprep.pipeline.dag import register_stage
 from brachyprep.pipeline.scene import Scene
@@ -96,10 +96,7 @@ class SurfaceSet:
     warnings: tuple[str, ...] = ()
 
     def surface(self, name: str) -> Surface:
-        for s in self.surfaces:
-            if s.name == name:
-                return s
-        raise KeyError(name)
+        return by_name(self.surfaces, name)
 
     def summary(self) -> dict:
         return {"structures": self.accuracy, "consistency": self.consistency}
