@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from brachyprep.pipeline.contours import ContourSet, Loop, Plane, Structure, perimeter, signed_area
+from brachyprep.pipeline.contours import ContourSet, Loop, Plane, Structure, signed_area
 from brachyprep.pipeline.dag import register_stage
 from brachyprep.pipeline.scene import Scene
 from brachyprep.runtime.tolerances import tol
@@ -135,8 +135,7 @@ def cull_loop(xy: np.ndarray, cfg: CullConfig, others: list[np.ndarray] | None =
 
 def loop_deviation(original: np.ndarray, culled: np.ndarray, step: float = 0.1) -> dict:
     """Symmetric Hausdorff (max) and mean distance between two closed polygons, mm; area change, %."""
-    from shapely import LinearRing, Point, distance, points, segmentize
-    from shapely.geometry import Polygon
+    from shapely import LinearRing, distance, points, segmentize
 
     ro, rc = LinearRing(original), LinearRing(culled)
     so = np.asarray(segmentize(ro, step).coords)

@@ -31,8 +31,6 @@ def inspect_patient(patient_dir: Path, scene: Scene, cull_thresholds: tuple[floa
     scene_of = {alias: spec.name for spec in cfg.structures for alias in spec.aliases}
     # First pass: which ROIs exist (a spec that matches nothing, so only the tables are read).
     probe = extract(files, replace(cfg, structures=(), strictness="ignore"))
-    import pydicom  # noqa: F401 - extract already needed it
-
     rt = next(f for f in files.files if f.relpath == probe.rtstruct)
     numbers = {}
     for item in getattr(rt.dataset, "StructureSetROISequence", []):

@@ -374,7 +374,7 @@ def levelset_surface(s: Structure, cfg: TileConfig, target_edge: float) -> Surfa
     """Signed-distance surface of the contours (linear between planes), marching cubes, decimated."""
     import pyvista as pv
     from shapely import contains_xy, distance, points
-    from shapely.geometry import MultiPolygon, Polygon
+    from shapely.geometry import Polygon
     from shapely.ops import unary_union
 
     planes = s.planes

@@ -54,7 +54,6 @@ def test_histogram_tables_use_the_thesis_bins():
 
 
 def test_face_owners_and_conformity_on_two_tets():
-    pts = np.vstack([CORNER, [[1, 1, 1]]])
     tets = np.array([[0, 1, 2, 3], [1, 2, 3, 4]])
     own = quality.face_owners(tets, np.array([[1, 2, 3], [0, 1, 2]]))
     assert own.tolist() == [[0, 1], [0, -1]]

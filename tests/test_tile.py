@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from brachyprep.pipeline import surfcheck
-from brachyprep.pipeline.contours import ContourSet, Loop, Plane, Structure, stacked_volume
+from brachyprep.pipeline.contours import ContourSet, Loop, Plane, Structure
 from brachyprep.pipeline.cull import CullConfig, CullResult, cull
 from brachyprep.pipeline.dicomio import PatientDir
 from brachyprep.pipeline.extract import configure as extract_cfg, extract
