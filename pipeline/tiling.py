@@ -2,9 +2,9 @@
 
 Written by hand because none of the stack's libraries tiles parallel contours
 (VTK's vtkRuledSurfaceFilter is greedy and takes no branching; gmsh and
-manifold3d mesh volumes, not slices).  Caps use the ``triangle`` library
-(Shewchuk's constrained quality Delaunay triangulator), which ships with the
-stack's dependencies.
+manifold3d mesh volumes, not slices).  Caps use the ``triangle`` package
+(Shewchuk's constrained quality Delaunay triangulator, a small PyPI wheel): the
+issue names it, and gmsh would need a model per cap.
 
 All arrays: points (m, 3) float64 mm in the scene frame; faces (k, 3) int64
 indices into a structure-wide vertex table, counter-clockwise seen from outside.
