@@ -1,4 +1,5 @@
-"""Tiling: method x culling threshold -> vertices, triangles, time, Hausdorff, volume error.
+"""Tiling: method (optimal edge / optimal area / level-set) x culling threshold -> vertices, triangles,
+time, Hausdorff, volume error, minimum triangle angle.
 
     python benchmarks/bench_tiling.py [--repeats N]
 
@@ -46,16 +47,18 @@ def main(argv=None) -> int:
         for threshold in (2.0, 3.0, 4.0, 5.0, 6.0):
             culled = cull(cs, CullConfig(threshold=threshold))
             res = {}
-            for method in ("levelset", "optimal"):
-                cfg = dataclasses.replace(tile_cfg(scene), method=method, node_spacing=threshold)
+            for label_m, method, cost in (("levelset", "levelset", "edge"), ("optimal edge", "optimal", "edge"), ("optimal area", "optimal", "area")):
+                cfg = dataclasses.replace(tile_cfg(scene), method=method, cost=cost, node_spacing=threshold)
                 t, out = median_time(lambda: tile(culled, cfg), args.repeats)
-                res[method] = (t, out.accuracy["s"])
-            for method in ("optimal", "levelset"):
-                t, a = res[method]
-                rows.append([label, threshold, method, a["vertices"], a["triangles"], t, res["levelset"][0] / t,
-                             a["hausdorff_culled_mm"], a["hausdorff_original_mm"], a["mean_original_mm"], a["volume_error_pct"]])
+                res[label_m] = (t, out.accuracy["s"])
+            for label_m in ("optimal edge", "optimal area", "levelset"):
+                t, a = res[label_m]
+                rows.append([label, threshold, label_m, a["vertices"], a["triangles"], t, res["levelset"][0] / t,
+                             a["hausdorff_culled_mm"], a["hausdorff_original_mm"], a["mean_original_mm"], a["volume_error_pct"],
+                             a["min_triangle_angle_deg"]])
     print(table(["case", "cull mm", "method", "vertices", "triangles", "time s (median)", "x faster than level-set",
-                 "Hausdorff to culled mm", "Hausdorff to original mm", "mean to original mm", "volume vs stacked %"], rows))
+                 "Hausdorff to culled mm", "Hausdorff to original mm", "mean to original mm", "volume vs stacked %",
+                 "min triangle angle deg"], rows))
     return 0
 
 
