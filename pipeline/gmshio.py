@@ -25,10 +25,42 @@ ALGORITHMS_3D = {"delaunay": 1, "frontal": 4, "hxt": 10}
 
 
 @contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Send C-level stdout to a temporary file (Netgen's optimiser prints there), then log it at debug.
+
+    Without this, ``brachyprep build --json`` would have mesher chatter in its JSON.
+    """
+    import logging
+    import os
+    import sys
+    import tempfile
+
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # stdout replaced (e.g. captured): nothing to guard
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    with tempfile.TemporaryFile(mode="w+b") as sink:
+        os.dup2(sink.fileno(), fd)
+        try:
+            yield
+        finally:
+            sys.stdout.flush()
+            os.dup2(saved, fd)
+            os.close(saved)
+            sink.seek(0)
+            text = sink.read().decode(errors="replace").strip()
+            if text:
+                logging.getLogger(__name__).debug("mesher output: %s", text[:2000])
+
+
+@contextlib.contextmanager
 def session(name: str = "brachyprep", threads: int = 1) -> Iterator[object]:
     import gmsh
 
-    with _LOCK:
+    with _LOCK, _quiet_stdout():
         gmsh.initialize(interruptible=False)
         try:
             gmsh.option.setNumber("General.Terminal", 0)

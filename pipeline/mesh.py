@@ -186,6 +186,15 @@ def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
     inside = dict(cfg.inside)
     box = box_bounds(surfaces, cfg, warnings)
     names = [s.name for s in surfaces.surfaces]
+    for pair, rep in surfaces.consistency.items():
+        if "min_gap_mm" in rep and rep["min_gap_mm"] <= tol.touch_gap:
+            a, b = pair.split(" / ")
+            raise MeshingError(
+                f"structures '{a}' and '{b}' touch (gap {rep['min_gap_mm']:.3g} mm; an overlap of "
+                f"{rep['overlap_mm3']:.1f} mm^3 was cut away in tile); touching regions need one shared interface "
+                "surface, which brachyprep does not build yet",
+                hint=f"leave '{b}' out of the scene, or correct the contours so they keep apart",
+            )
     surf_list = [_box_surface(box)]
     report = {}
     surf_list[0] = gmshio.remesh_surface(*surf_list[0], cfg.box_size)  # the box is always meshed at its size

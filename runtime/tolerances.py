@@ -63,6 +63,8 @@ class Tolerances:
     #: A tet whose |volume| is below this times its mean edge length cubed is degenerate.
     #: (A regular tet has 0.118; a 2-degree sliver about 1e-3.)
     degenerate_tet: float = 1e-8
+    #: Structures closer than this (mm) touch: the mesher would need a shared interface.
+    touch_gap: float = 1e-3
     #: Minimum number of nodes a culled loop keeps (a triangle).
     min_loop_nodes: int = 3
 

@@ -129,3 +129,18 @@ def test_version_and_help(capsys):
     assert main(["build", "--help"]) == 0
     assert "--until STAGE" in capsys.readouterr().out
     assert main(["frobnicate"]) == 2
+
+
+def test_build_the_eclipse_phantom_end_to_end_and_refuse_touching_structures(tmp_path, capsys):
+    scene = tmp_path / "scene.toml"
+    scene.write_text('[structures.prostate]\naliases = ["PTV"]\n[structures.rectum]\naliases = ["Rectum"]\nrequired = false\n')
+    assert main(["build", str(testdata("eclipse_prostate_phantom")), "--scene", str(scene), "-o", str(tmp_path / "o"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)  # the mesher's own chatter must not reach stdout
+    assert out["status"] == "ok" and out["stages"]["report"]["status"] == "ran"
+    quality = json.loads((tmp_path / "o" / "quality.json").read_text())
+    assert quality["overall"]["inverted"] == 0 and all(c["conforming"] for c in quality["conformity"].values())
+    assert any("no image series" in w for w in out["warnings"])
+    scene.write_text(scene.read_text() + '[structures.bladder]\naliases = ["Bladder"]\nmaterial = "tissue"\nrequired = false\n')
+    assert main(["build", str(testdata("eclipse_prostate_phantom")), "--scene", str(scene), "-o", str(tmp_path / "o2")]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "structures 'prostate' and 'bladder' touch" in line and "fix: leave 'bladder' out of the scene" in line
