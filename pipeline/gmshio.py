@@ -16,7 +16,7 @@ import numpy as np
 
 from brachyprep.runtime.errors import MeshingError
 
-__all__ = ["session", "remesh_surface", "VolumeSpec", "mesh_regions", "ALGORITHMS_3D"]
+__all__ = ["session", "remesh_surface", "VolumeSpec", "Corridor", "mesh_regions", "ALGORITHMS_3D"]
 
 _LOCK = threading.Lock()
 
@@ -120,6 +120,18 @@ def remesh_surface(vertices: np.ndarray, faces: np.ndarray, size: float, feature
 
 
 @dataclass(frozen=True)
+class Corridor:
+    """Finer elements (``size``, mm) within ``reach`` mm of vertical paths (x, y) from z0 to z1, in one volume."""
+
+    paths: tuple[tuple[float, float], ...]
+    z0: float
+    z1: float
+    size: float
+    reach: float
+    volume: int  # index into the volume list
+
+
+@dataclass(frozen=True)
 class VolumeSpec:
     """A region: its outer closed surface (index into the surface list) and the surfaces of its holes."""
 
@@ -136,12 +148,13 @@ def mesh_regions(
     algorithm: str = "frontal",
     optimize: bool = True,
     size_max: float,
-    grading: float = 1.0,
+    corridor: "Corridor | None" = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
     """Tetrahedralise regions bounded by closed triangle surfaces, keeping the surface triangles.
 
     Each surface is shared by the regions on its two sides, so the mesh is
-    conforming across interfaces.  Returns (points (n, 3), tets (k, 4), region
+    conforming across interfaces.  ``corridor`` asks for a finer size within a
+    distance of straight needle paths, inside one region only.  Returns (points (n, 3), tets (k, 4), region
     id per tet (k,) = index into ``volumes``, the triangles of each input surface as meshed).
     """
     with session("regions") as gmsh:
@@ -163,6 +176,29 @@ def mesh_regions(
             fields.append(f)
         fmin = gmsh.model.mesh.field.add("Min")
         gmsh.model.mesh.field.setNumbers(fmin, "FieldsList", fields)
+        if corridor is not None:
+            # Free geometric lines along the needle paths feed a Distance field; they are meshed
+            # as 1D elements but belong to no tet, so _collect drops their nodes.
+            curves = []
+            for x, y in corridor.paths:
+                a = gmsh.model.geo.addPoint(x, y, corridor.z0)
+                b = gmsh.model.geo.addPoint(x, y, corridor.z1)
+                curves.append(gmsh.model.geo.addLine(a, b))
+            gmsh.model.geo.synchronize()
+            fd = gmsh.model.mesh.field.add("Distance")
+            gmsh.model.mesh.field.setNumbers(fd, "CurvesList", curves)
+            gmsh.model.mesh.field.setNumber(fd, "Sampling", max(20, int((corridor.z1 - corridor.z0) / (0.5 * corridor.size))))
+            ft = gmsh.model.mesh.field.add("Threshold")
+            gmsh.model.mesh.field.setNumber(ft, "InField", fd)
+            gmsh.model.mesh.field.setNumber(ft, "SizeMin", corridor.size)
+            gmsh.model.mesh.field.setNumber(ft, "SizeMax", size_max)
+            gmsh.model.mesh.field.setNumber(ft, "DistMin", corridor.reach)
+            gmsh.model.mesh.field.setNumber(ft, "DistMax", corridor.reach + corridor.size)
+            fr = gmsh.model.mesh.field.add("Restrict")
+            gmsh.model.mesh.field.setNumber(fr, "InField", ft)
+            gmsh.model.mesh.field.setNumbers(fr, "VolumesList", [vtags[corridor.volume]])
+            fields.append(fr)
+            gmsh.model.mesh.field.setNumbers(fmin, "FieldsList", fields)
         gmsh.model.mesh.field.setAsBackgroundMesh(fmin)
         gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 1)
         gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)

@@ -53,6 +53,9 @@ class MeshConfig:
     fixed_method: str = "prostate_patch"
     patch_radius: float = 8.0
     box_faces: tuple[str, ...] = ("zmin", "zmax", "ymin")
+    corridor_size: float | None = None  # mm, along template needle paths through the first structure
+    corridor_reach: float = 5.0  # mm around each path
+    template: dict | None = None  # the scene's template section
 
 
 def configure(scene: Scene) -> MeshConfig:
@@ -67,6 +70,8 @@ def configure(scene: Scene) -> MeshConfig:
         box_axial_margin=float(box["axial_margin"]), algorithm=m["algorithm"], optimize=bool(m["optimize"]),
         fixed_method=fx["method"], patch_radius=float(fx["patch_radius"]),
         box_faces=tuple(fx["box_faces"]),
+        corridor_size=m["needle_corridor_size"], corridor_reach=float(scene.get("kinv.reach")),
+        template=scene.get("template"),
     )
 
 
@@ -177,6 +182,31 @@ def fixed_nodes(points: np.ndarray, interfaces: dict[str, np.ndarray], box: np.n
     return out
 
 
+def _corridor(surfaces: SurfaceSet, cfg: MeshConfig, target: str) -> tuple[gmshio.Corridor, dict]:
+    """Finer elements along the template needle paths that pass through the target structure
+    (the first one), within ``corridor_reach`` of them, inside that structure only."""
+    from shapely import contains_xy
+    from shapely.geometry import Polygon
+    from shapely.ops import unary_union
+
+    from brachyprep.pipeline.template import place_template
+
+    grid = place_template(cfg.template, surfaces.contours)
+    s = surfaces.contours.structure(target)
+    outline = unary_union([Polygon(l.points) for p in s.planes for l in p.loops if not l.hole])
+    holes = {n: xy for n, xy in grid.holes().items() if contains_xy(outline, xy[0], xy[1])}
+    if not holes:
+        raise MeshingError(f"mesh.needle_corridor_size: no template hole lies over structure '{target}'",
+                           hint="check template.row1_position / template.probe_axis")
+    surf = surfaces.surface(target)
+    corridor = gmshio.Corridor(
+        paths=tuple((float(x), float(y)) for x, y in holes.values()),
+        z0=float(surf.vertices[:, 2].min()), z1=float(surf.vertices[:, 2].max()),
+        size=float(cfg.corridor_size), reach=cfg.corridor_reach, volume=1,
+    )
+    return corridor, {"holes": sorted(holes), "size_mm": corridor.size, "reach_mm": corridor.reach}
+
+
 @register_stage("mesh", inputs=("tile",), configure=configure, version="1")
 def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
     """Conforming tetrahedral mesh of the box and every scene structure (gmsh advancing front)."""
@@ -213,9 +243,14 @@ def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
     volumes = [gmshio.VolumeSpec("box", 0, tuple(1 + i for i, n in enumerate(names) if n not in inside), cfg.box_size)]
     for i, n in enumerate(names):
         volumes.append(gmshio.VolumeSpec(n, 1 + i, tuple(1 + j for j, m in enumerate(names) if inside.get(m) == n), sizes[n]))
+    corridor, corridor_info = (None, {})
+    if cfg.corridor_size is not None:
+        corridor, corridor_info = _corridor(surfaces, cfg, names[0])
     pts, tets, region, tris = gmshio.mesh_regions(
-        surf_list, volumes, algorithm=cfg.algorithm, optimize=cfg.optimize, size_max=cfg.box_size
+        surf_list, volumes, algorithm=cfg.algorithm, optimize=cfg.optimize, size_max=cfg.box_size, corridor=corridor
     )
+    if corridor_info:
+        report["needle_corridor"] = corridor_info
     interfaces = {n: tris[1 + i] for i, n in enumerate(names)}
     fixed = fixed_nodes(pts, interfaces, box, cfg, names[0])
     materials = dict(cfg.materials)

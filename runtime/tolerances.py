@@ -65,6 +65,8 @@ class Tolerances:
     degenerate_tet: float = 1e-8
     #: Structures closer than this (mm) touch: the mesher would need a shared interface.
     touch_gap: float = 1e-3
+    #: Default probe axis below the image's bottom edge when nothing else places it (mm).
+    probe_below_image: float = 10.0
     #: Minimum number of nodes a culled loop keeps (a triangle).
     min_loop_nodes: int = 3
 

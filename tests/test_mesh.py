@@ -164,3 +164,21 @@ def test_a_structure_crossing_the_box_is_an_error(sample_build):
     warnings: list[str] = []
     box_bounds(surfaces, dataclasses.replace(cfg, box_inplane="structures"), warnings)
     assert warnings == []
+
+
+def test_needle_corridor_refines_only_inside_the_prostate(tmp_path):
+    base = (sample_dir() / "scene.toml").read_text()
+    plain = tmp_path / "plain.toml"
+    plain.write_text(base + '\n[mesh]\nalgorithm = "delaunay"\n')
+    corridor = tmp_path / "corridor.toml"
+    corridor.write_text(base + '\n[mesh]\nalgorithm = "delaunay"\nneedle_corridor_size = 3.5\n')
+    a = build(sample_dir(), scene_file=plain, outdir=tmp_path / "a").artifacts["renumber"]
+    b_res = build(sample_dir(), scene_file=corridor, outdir=tmp_path / "b")
+    b = b_res.artifacts["renumber"]
+    info = b_res.artifacts["mesh"].surface_report["needle_corridor"]
+    assert "D3" in info["holes"] and info["size_mm"] == 3.5
+    pa, pb = np.sum(a.region == 1), np.sum(b.region == 1)
+    assert pb > 1.5 * pa  # the prostate is refined ...
+    ea = np.median(quality.metrics(a.points, a.tets)["max_edge"][a.region == 0])
+    eb = np.median(quality.metrics(b.points, b.tets)["max_edge"][b.region == 0])
+    assert abs(eb - ea) < 0.15 * ea  # ... the surrounding box is not
