@@ -182,3 +182,19 @@ def test_needle_corridor_refines_only_inside_the_prostate(tmp_path):
     ea = np.median(quality.metrics(a.points, a.tets)["max_edge"][a.region == 0])
     eb = np.median(quality.metrics(b.points, b.tets)["max_edge"][b.region == 0])
     assert abs(eb - ea) < 0.15 * ea  # ... the surrounding box is not
+
+
+def test_too_few_fixed_nodes_is_an_error(sample_build):
+    mesh = sample_build.artifacts["mesh"]
+    cfg = MeshConfig(sizes=(), surfaces=(), materials=(), inside=(), patch_radius=0.01)
+    with pytest.raises(MeshingError, match=r"fixed.method = prostate_patch: only 1 fixed node\(s\), not enough .*fix: enlarge fixed.patch_radius"):
+        fixed_nodes(mesh.points, dict(mesh.interfaces), mesh.box, cfg, "prostate")
+
+
+def test_remeshed_surfaces_report_their_deviation(tmp_path):
+    scene = tmp_path / "scene.toml"
+    scene.write_text((sample_dir() / "scene.toml").read_text().replace('surface = "keep"', 'surface = "remesh"'))
+    res = build(sample_dir(), scene_file=scene, outdir=tmp_path / "o", until="mesh")
+    rep = res.artifacts["mesh"].surface_report["prostate"]
+    assert 0 < rep["hausdorff_mm"] < 3.5 and rep["volume_change_pct"] < 0
+    assert any("remeshing changed its volume" in w for w in res.artifacts["mesh"].warnings)
