@@ -90,7 +90,11 @@ def register_stage(
 
 
 def stage_order(stages: dict[str, Stage] | None = None) -> list[str]:
-    """Topological order of the registered stages (stable: registration order breaks ties)."""
+    """Topological order of the registered stages.
+
+    Deterministic whatever order the stage modules were imported in: ties are
+    broken by the position in ``PLANNED_STAGES``, then by registration order.
+    """
     stages = STAGES if stages is None else stages
     order: list[str] = []
     state: dict[str, int] = {}
@@ -110,7 +114,9 @@ def stage_order(stages: dict[str, Stage] | None = None) -> list[str]:
         state[n] = 2
         order.append(n)
 
-    for n in stages:
+    planned = list(PLANNED_STAGES)
+    registered = list(stages)
+    for n in sorted(stages, key=lambda s: (planned.index(s) if s in planned else len(planned), registered.index(s))):
         visit(n, ())
     return order
 

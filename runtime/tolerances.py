@@ -67,6 +67,12 @@ class Tolerances:
     touch_gap: float = 1e-3
     #: Default probe axis below the image's bottom edge when nothing else places it (mm).
     probe_below_image: float = 10.0
+    #: Stiffness ratios between regions above this are warned about (conditioning).
+    stiffness_ratio_warn: float = 1e3
+    #: Poisson's ratios at or above this are warned about (volumetric locking of TET4).
+    nearly_incompressible: float = 0.49
+    #: Relative residual ||K X - E|| / ||E|| above which K^-1 is reported as inaccurate (float64).
+    kinv_residual: float = 1e-10
     #: Minimum number of nodes a culled loop keeps (a triangle).
     min_loop_nodes: int = 3
 

@@ -180,20 +180,28 @@ def test_cycles_and_missing_dependencies_are_config_errors():
 def test_sample_build_caches_and_reruns_only_what_a_change_touches(tmp_path):
     out = tmp_path / "out"
     first = build(sample_dir(), outdir=out)
-    assert first.ran == ["extract", "cull", "tile", "mesh", "renumber", "report"]
+    assert first.ran == ["extract", "cull", "tile", "mesh", "renumber", "kinv", "report"]
     record = json.loads((out / "build.json").read_text())
     assert record["status"] == "ok"
     assert {f["path"] for f in record["inputs"]["files"]} >= {"RS.dcm", "US_000.dcm", "US_011.dcm"}
     assert all(len(f["sha256"]) == 64 for f in record["inputs"]["files"])
     assert record["versions"]["pydicom"] != "not installed"
     second = build(sample_dir(), outdir=out)
-    assert second.cached == ["extract", "cull", "tile", "mesh", "renumber", "report"] and second.ran == []
-    # A material change touches no stage that exists yet (extract/cull/tile/mesh/renumber/report read no materials).
+    assert second.cached == ["extract", "cull", "tile", "mesh", "renumber", "kinv", "report"] and second.ran == []
+    # A material change re-runs only kinv (the only stage that reads Young's moduli; bundle will follow it).
     scene = tmp_path / "material.toml"
     scene.write_text((sample_dir() / "scene.toml").read_text().replace("youngs_modulus = 0.06", "youngs_modulus = 0.09"))
-    assert build(sample_dir(), outdir=out, scene_file=scene).ran == []
+    changed = build(sample_dir(), outdir=out, scene_file=scene)
+    assert changed.ran == ["kinv"] and len(changed.cached) == 6
     # A culling change re-runs cull and what depends on it.
     scene.write_text((sample_dir() / "scene.toml").read_text().replace("threshold = 5.0", "threshold = 4.0"))
     third = build(sample_dir(), outdir=out, scene_file=scene)
-    assert third.ran == ["cull", "tile", "mesh", "renumber", "report"] and third.cached == ["extract"]
+    assert third.ran == ["cull", "tile", "mesh", "renumber", "kinv", "report"] and third.cached == ["extract"]
     assert third.artifacts["cull"].stats["prostate"]["nodes_after"] == 152
+
+
+def test_stage_order_does_not_depend_on_import_order():
+    calls: list[str] = []
+    stages = _toy_dag(calls)
+    reversed_registration = dict(reversed(list(stages.items())))
+    assert dag.stage_order(reversed_registration) == dag.stage_order(stages) == ["extract", "mesh", "kinv", "tag", "bundle"]

@@ -1,0 +1,94 @@
+"""Linear elastic TET4 finite elements, vectorised (thesis App. A).
+
+Units: mm, N, MPa (= N/mm^2); displacements mm, forces N.  Degrees of freedom
+are ordered x, y, z per node (dof 3i + d).  Nothing here loops over elements in
+Python: element matrices are built with einsum and assembled as one COO matrix.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from brachyprep.runtime.errors import FemError
+
+__all__ = ["lame", "elasticity_matrix", "shape_gradients", "element_stiffness", "assemble_stiffness", "apply_dirichlet"]
+
+
+def lame(E: np.ndarray, nu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lame constants (lambda, mu), MPa, from Young's modulus E (MPa) and Poisson's ratio nu (A.12)."""
+    E, nu = np.asarray(E, float), np.asarray(nu, float)
+    if np.any(E <= 0) or np.any(nu <= -1) or np.any(nu >= 0.5):
+        raise FemError(f"material out of range: E must be > 0 MPa and -1 < nu < 0.5 (got E = {E.tolist()}, nu = {nu.tolist()})")
+    return E * nu / ((1 + nu) * (1 - 2 * nu)), E / (2 * (1 + nu))
+
+
+def elasticity_matrix(E: np.ndarray, nu: np.ndarray) -> np.ndarray:
+    """(m, 6, 6) isotropic C (A.11) in Voigt order xx, yy, zz, xy, yz, zx with engineering shear strains."""
+    lam, mu = lame(np.atleast_1d(E), np.atleast_1d(nu))
+    C = np.zeros((len(lam), 6, 6))
+    C[:, :3, :3] = lam[:, None, None]
+    C[:, [0, 1, 2], [0, 1, 2]] += 2 * mu[:, None]
+    C[:, [3, 4, 5], [3, 4, 5]] = mu[:, None]
+    return C
+
+
+def shape_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(k, 4, 3) gradients of the four linear shape functions (1/mm) and (k,) volumes (mm^3)."""
+    p = points[tets]
+    J = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]], axis=2)  # columns are edge vectors
+    det = np.linalg.det(J)
+    if np.any(det <= 0):
+        raise FemError(f"{int(np.sum(det <= 0))} tetrahedra are not right-handed (non-positive volume); renumber first")
+    inv = np.linalg.inv(J)  # rows: gradients of N1, N2, N3
+    g = np.empty((len(tets), 4, 3))
+    g[:, 1:] = inv
+    g[:, 0] = -inv.sum(axis=1)
+    return g, det / 6.0
+
+
+def _B(g: np.ndarray) -> np.ndarray:
+    """(k, 6, 12) strain-displacement matrices (A.24)."""
+    k = len(g)
+    B = np.zeros((k, 6, 12))
+    for a in range(4):
+        bx, by, bz = g[:, a, 0], g[:, a, 1], g[:, a, 2]
+        c = 3 * a
+        B[:, 0, c], B[:, 1, c + 1], B[:, 2, c + 2] = bx, by, bz
+        B[:, 3, c], B[:, 3, c + 1] = by, bx
+        B[:, 4, c + 1], B[:, 4, c + 2] = bz, by
+        B[:, 5, c], B[:, 5, c + 2] = bz, bx
+    return B
+
+
+def element_stiffness(points: np.ndarray, tets: np.ndarray, E: np.ndarray, nu: np.ndarray) -> np.ndarray:
+    """(k, 12, 12) element stiffness Ke = v B^T C B (A.30), N/mm; E, nu per element."""
+    g, vol = shape_gradients(points, tets)
+    B = _B(g)
+    C = elasticity_matrix(E, nu)
+    return vol[:, None, None] * np.einsum("kji,kjl,klm->kim", B, C, B)
+
+
+def assemble_stiffness(points: np.ndarray, tets: np.ndarray, E: np.ndarray, nu: np.ndarray) -> sp.csr_matrix:
+    """Global (3n, 3n) symmetric stiffness, CSR, N/mm (A.32)."""
+    Ke = element_stiffness(points, tets, E, nu)
+    dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(len(tets), 12)
+    rows = np.repeat(dofs, 12, axis=1).ravel()
+    cols = np.tile(dofs, (1, 12)).ravel()
+    n = 3 * len(points)
+    K = sp.coo_matrix((Ke.ravel(), (rows, cols)), shape=(n, n)).tocsr()
+    K.sum_duplicates()
+    return K
+
+
+def apply_dirichlet(K: sp.csr_matrix, fixed_nodes: np.ndarray) -> sp.csr_matrix:
+    """Rows and columns of the fixed nodes' dofs replaced by identity (A.33)."""
+    n = K.shape[0]
+    fixed = (3 * np.asarray(fixed_nodes)[:, None] + np.arange(3)).ravel()
+    keep = np.ones(n)
+    keep[fixed] = 0.0
+    D = sp.diags(keep)
+    Kc = (D @ K @ D).tocsr()
+    Kc = Kc + sp.diags(1.0 - keep)
+    Kc.eliminate_zeros()
+    return Kc.tocsr()

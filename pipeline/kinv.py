@@ -1,0 +1,181 @@
+"""Stage ``kinv``: the constrained stiffness K and the columns of K^-1 the simulation needs
+(thesis App. A, Alg. 5.1, 2.1).
+
+* K: vectorised TET4 assembly (:mod:`brachyprep.pipeline.fem`), materials per
+  region, Dirichlet rows/columns of the fixed nodes replaced by identity (A.33).
+  A part of the mesh not connected to any fixed node is an error naming its region.
+* K^-1 by a sparse LU factorisation (SuperLU, scipy), never a dense inverse and
+  never a dense multi-threaded Cholesky (2-thread OpenBLAS Cholesky has been
+  seen to crash above ~15,800 rows here).  ``kinv.mode = "needle"`` (default)
+  stores only the 3c columns of the candidate contact nodes: nodes within
+  ``kinv.reach`` of the template needle paths that cross the prostate (symmetry
+  gives the rows); ``"full"`` stores all 3n.  float64 by default; float32 on
+  request, with its error against float64 measured.
+* Checks, stored with the result: relative residual ||K X - E|| / ||E||, the
+  symmetry error of the stored block's c x c part, positive definiteness of that
+  part (Cholesky), a 1-norm condition estimate of K; warnings for nearly
+  incompressible materials and large stiffness ratios.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from brachyprep.pipeline import fem
+from brachyprep.pipeline.dag import register_stage
+from brachyprep.pipeline.renumber import TetMesh
+from brachyprep.pipeline.scene import Scene
+from brachyprep.runtime.errors import FemError
+from brachyprep.runtime.tolerances import tol
+
+__all__ = ["KinvConfig", "KinvResult", "kinv", "configure", "candidate_nodes", "solve_columns"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class KinvConfig:
+    materials: tuple[tuple[str, float, float], ...]  # material name, E (MPa), nu
+    mode: str = "needle"
+    dtype: str = "float64"
+    reach: float = 5.0
+    template: dict | None = None
+
+
+def configure(scene: Scene) -> KinvConfig:
+    mats = scene.get("materials")
+    k = scene.get("kinv")
+    return KinvConfig(
+        materials=tuple((n, float(m["youngs_modulus"]), float(m["poissons_ratio"])) for n, m in sorted(mats.items())),
+        mode=k["mode"], dtype=k["dtype"], reach=float(k["reach"]), template=scene.get("template"),
+    )
+
+
+@dataclass(frozen=True)
+class KinvResult:
+    """K (CSR, constrained, N/mm), the stored K^-1 columns and their checks.
+
+    block : (3n, 3c) float64/float32, mm/N: columns 3j..3j+2 are K^-1's columns of node nodes[j].
+    """
+
+    K: sp.csr_matrix
+    fixed: np.ndarray
+    mode: str
+    nodes: np.ndarray
+    block: np.ndarray
+    checks: dict
+    seconds: float
+    warnings: tuple[str, ...] = ()
+
+    def summary(self) -> dict:
+        return {"mode": self.mode, "dtype": str(self.block.dtype), "columns": int(self.block.shape[1]),
+                "nodes": int(len(self.nodes)), "block_mb": self.block.nbytes / 2**20, "seconds": self.seconds, **self.checks}
+
+
+def _components_without_fixed(m: TetMesh) -> list[str]:
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(m.points)
+    t = m.tets
+    pairs = t[:, [[0, 1], [1, 2], [2, 3]]].reshape(-1, 2)
+    g = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    ncomp, label = connected_components(g, directed=False)
+    anchored = set(label[m.fixed].tolist())
+    bad = []
+    for c in range(ncomp):
+        if c not in anchored:
+            regs = np.unique(m.region[np.isin(t[:, 0], np.nonzero(label == c)[0])])
+            bad.extend(m.region_names[r] for r in regs)
+    return sorted(set(bad))
+
+
+def candidate_nodes(m: TetMesh, cfg: KinvConfig, contours=None) -> np.ndarray:
+    """Nodes within ``reach`` (mm, in-plane) of a template path that crosses the first structure,
+    from the box's entry face to ``reach`` beyond that structure's base."""
+    target = m.region_names[1]
+    tri = dict(m.interfaces)[target]
+    tp = m.points[np.unique(tri)]
+    if cfg.template is None or contours is None:
+        raise FemError("kinv.mode = needle needs the template grid and the contours")
+    from shapely import contains_xy
+    from shapely.geometry import Polygon
+    from shapely.ops import unary_union
+
+    from brachyprep.pipeline.template import place_template
+
+    grid = place_template(cfg.template, contours)
+    s = contours.structure(target)
+    outline = unary_union([Polygon(l.points) for p in s.planes for l in p.loops if not l.hole])
+    holes = np.array([xy for xy in grid.holes().values() if contains_xy(outline, xy[0], xy[1])])
+    if len(holes) == 0:
+        raise FemError(f"kinv.mode = needle: no template hole lies over structure '{target}'")
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(holes).query(m.points[:, :2])
+    sel = (d <= cfg.reach) & (m.points[:, 2] <= tp[:, 2].max() + cfg.reach)
+    sel[m.fixed] = False
+    return np.nonzero(sel)[0]
+
+
+def solve_columns(K: sp.csr_matrix, nodes: np.ndarray) -> tuple[np.ndarray, object]:
+    """(3n, 3c) columns of K^-1 for the given nodes, by one sparse LU factorisation; and the factor."""
+    lu = spla.splu(K.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    n = K.shape[0]
+    cols = (3 * np.asarray(nodes)[:, None] + np.arange(3)).ravel()
+    E = np.zeros((n, len(cols)))
+    E[cols, np.arange(len(cols))] = 1.0
+    return lu.solve(E), lu
+
+
+@register_stage("kinv", inputs=("renumber", "extract"), configure=configure, version="1")
+def kinv(m: TetMesh, contours, cfg: KinvConfig) -> KinvResult:
+    """Constrained stiffness K and the needed columns of K^-1, with residual and conditioning checks."""
+    t0 = time.perf_counter()
+    warnings: list[str] = []
+    mats = {name: (E, nu) for name, E, nu in cfg.materials}
+    E = np.array([mats[mats_name][0] for mats_name in m.region_materials])[m.region]
+    nu = np.array([mats[mats_name][1] for mats_name in m.region_materials])[m.region]
+    floating = _components_without_fixed(m)
+    if floating:
+        raise FemError(f"region(s) {', '.join(floating)} float free: no fixed node holds them",
+                       hint="fix nodes on them (fixed.method) or leave them out of the scene")
+    used_E = np.unique(E)
+    if used_E.max() / used_E.min() > tol.stiffness_ratio_warn:
+        warnings.append(f"stiffness ratio {used_E.max() / used_E.min():.3g} between regions: K is ill-conditioned; check the residual")
+    if nu.max() >= tol.nearly_incompressible:
+        warnings.append(f"Poisson's ratio {nu.max():g}: linear tetrahedra lock when nearly incompressible (too stiff); the residual is still checked")
+    K = fem.apply_dirichlet(fem.assemble_stiffness(m.points, m.tets, E, nu), m.fixed)
+    nodes = np.arange(len(m.points)) if cfg.mode == "full" else candidate_nodes(m, cfg, contours)
+    X, lu = solve_columns(K, nodes)
+    cols = (3 * nodes[:, None] + np.arange(3)).ravel()
+    Ecols = np.zeros_like(X)
+    Ecols[cols, np.arange(len(cols))] = 1.0
+    residual = float(np.linalg.norm(K @ X - Ecols) / np.linalg.norm(Ecols))
+    Xcc = X[cols]
+    sym = float(np.linalg.norm(Xcc - Xcc.T) / np.linalg.norm(Xcc))
+    try:
+        np.linalg.cholesky(0.5 * (Xcc + Xcc.T))
+        pd = True
+    except np.linalg.LinAlgError:
+        pd = False
+    inv_op = spla.LinearOperator(K.shape, matvec=lu.solve, rmatvec=lu.solve, dtype=float)
+    cond = float(spla.onenormest(K) * spla.onenormest(inv_op))
+    if not np.all(np.isfinite(X)):
+        raise FemError("K^-1 has non-finite entries: the system is singular", hint="check fixed nodes and materials")
+    if residual > tol.kinv_residual:
+        warnings.append(f"K^-1 relative residual {residual:.2e} exceeds {tol.kinv_residual:.0e}")
+    checks = {"residual": residual, "symmetry_error": sym, "positive_definite": pd, "condition_estimate": cond}
+    block = X
+    if cfg.dtype == "float32":
+        block = X.astype(np.float32)
+        checks["float32_relative_error"] = float(np.linalg.norm(block - X) / np.linalg.norm(X))
+    seconds = time.perf_counter() - t0
+    log.info("kinv: %s mode, %d columns, residual %.2e, cond ~%.2e, %.2f s", cfg.mode, X.shape[1], residual, cond, seconds)
+    return KinvResult(K=K, fixed=m.fixed, mode=cfg.mode, nodes=nodes, block=block, checks=checks, seconds=seconds,
+                      warnings=tuple(warnings))
