@@ -73,6 +73,10 @@ class Tolerances:
     nearly_incompressible: float = 0.49
     #: Relative residual ||K X - E|| / ||E|| above which K^-1 is reported as inaccurate (float64).
     kinv_residual: float = 1e-10
+    #: A tagged voxel's position rebuilt from its element's nodes and weights must match within this (mm).
+    tag_reconstruction: float = 1e-6
+    #: Barycentric weights of tagged voxels must lie in [-this, 1 + this].
+    tag_weight: float = 1e-9
     #: Minimum number of nodes a culled loop keeps (a triangle).
     min_loop_nodes: int = 3
 

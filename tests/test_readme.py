@@ -35,7 +35,7 @@ def test_readme_main_job_runs(tmp_path, monkeypatch, capsys):
     assert main(argv[1:]) == 0
     record = json.loads((tmp_path / "brachyprep-out" / "trus_phantom" / "build.json").read_text())
     assert record["status"] == "ok"
-    assert set(record["stages"]) == {"extract", "cull", "tile", "mesh", "renumber", "report", "kinv"}
+    assert set(record["stages"]) == {"extract", "cull", "tile", "mesh", "renumber", "report", "kinv", "tag"}
 
 
 def test_readme_scene_example_is_valid(tmp_path):

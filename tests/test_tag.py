@@ -1,0 +1,42 @@
+"""Stage tag: voxel-element tagging of the reference slices."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from brachyprep.pipeline.build import build
+from brachyprep.pipeline.tag import TagConfig, pixel_positions, tag
+from brachyprep.samples.generate import sample_dir
+
+
+@pytest.fixture(scope="module")
+def sample(tmp_path_factory):
+    return build(sample_dir(), outdir=tmp_path_factory.mktemp("tag"), until="renumber")
+
+
+def test_tags_reconstruct_every_voxel_with_valid_weights(sample):
+    m, cs = sample.artifacts["renumber"], sample.artifacts["extract"]
+    t = tag(m, cs, TagConfig(stride=4))
+    assert t.element.shape == (12, 120, 160) and t.weights.shape == (12, 120, 160, 4)
+    pos = pixel_positions(cs, 4)
+    inside = t.element >= 0
+    assert inside.mean() > 0.99  # the box is the image's field of view
+    recon = np.einsum("...i,...ij->...j", t.weights[inside], m.points[m.tets[t.element[inside]]])
+    assert np.abs(recon - pos[inside]).max() < 1e-6
+    assert t.weights[inside].min() >= -1e-9 and t.weights[inside].max() <= 1 + 1e-9
+    assert np.allclose(t.weights[inside].sum(axis=-1), 1.0)
+    # the tagged element's region agrees with the contours: the prostate centre is prostate tissue
+    k = 5
+    c = cs.structure("prostate").planes[k].loops[0].points.mean(axis=0)
+    i, j = int(round(c[1] / cs.images.geometry.pixel_spacing[0] / 4)), int(round(c[0] / cs.images.geometry.pixel_spacing[1] / 4))
+    assert m.region_names[m.region[t.element[k, i, j]]] in ("prostate", "urethra")
+    assert t.summary()["outside"] == int((~inside).sum())
+
+
+def test_without_images_there_is_nothing_to_tag(sample):
+    import dataclasses
+
+    cs = dataclasses.replace(sample.artifacts["extract"], images=None)
+    t = tag(sample.artifacts["renumber"], cs, TagConfig())
+    assert t.element.size == 0 and "no voxels to tag" in t.warnings[0]
