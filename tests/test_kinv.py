@@ -164,3 +164,42 @@ def test_float32_option_reports_its_error(sample):
     assert r32.block.dtype == np.float32
     assert 1e-9 < r32.checks["float32_relative_error"] < 1e-6
     assert np.allclose(r32.block, sample.artifacts["kinv"].block, rtol=1e-5, atol=1e-9)
+
+
+def test_needle_mode_on_a_10000_node_mesh_stays_small(tmp_path):
+    """~10,000 nodes, the columns of the nodes within 3 mm of two needle paths: residual and peak memory."""
+    import json
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent('''
+        import json, resource, sys
+        import numpy as np
+        sys.path.insert(0, sys.argv[1])
+        from test_kinv import block_mesh
+        from brachyprep.pipeline import fem
+        from brachyprep.pipeline.kinv import solve_columns
+        from brachyprep.pipeline.renumber import rcm_order
+        pts, tets = block_mesh(nx=22, ny=22, nz=22, h=2.0, jitter=0.3)
+        perm = rcm_order(len(pts), tets); inv = np.argsort(perm); pts = pts[perm]; tets = inv[tets]
+        K = fem.apply_dirichlet(fem.assemble_stiffness(pts, tets, np.full(len(tets), 0.06), np.full(len(tets), 0.45)),
+                                np.nonzero(pts[:, 2] == 0)[0])
+        paths = np.array([[14.0, 20.0], [28.0, 22.0]])
+        d = np.min(np.linalg.norm(pts[:, None, :2] - paths[None], axis=2), axis=1)
+        nodes = np.nonzero((d <= 3.0) & (pts[:, 2] > 0))[0]
+        X, _ = solve_columns(K, nodes)
+        cols = (3 * nodes[:, None] + np.arange(3)).ravel()
+        E = np.zeros_like(X); E[cols, np.arange(len(cols))] = 1
+        print(json.dumps({"nodes": len(pts), "columns": len(cols), "residual": float(np.linalg.norm(K @ X - E) / np.linalg.norm(E)),
+                          "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+    ''')
+    import pathlib
+
+    here = str(pathlib.Path(__file__).resolve().parent)
+    out = subprocess.run([sys.executable, "-c", code, here], capture_output=True, text=True, check=True)
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert r["nodes"] == 22**3 and 300 < r["columns"] < 3000
+    assert r["residual"] < 1e-10
+    assert r["peak_mb"] < 4096  # measured 1.55 GB (10,648 nodes, 1,038 columns): well under the 24 GB machine
+    print(r)
