@@ -12,7 +12,19 @@ import scipy.sparse as sp
 
 from brachyprep.runtime.errors import FemError
 
-__all__ = ["lame", "elasticity_matrix", "shape_gradients", "element_stiffness", "assemble_stiffness", "apply_dirichlet"]
+__all__ = ["node_dofs", "unit_columns", "lame", "elasticity_matrix", "shape_gradients", "element_stiffness", "assemble_stiffness", "apply_dirichlet"]
+
+
+def node_dofs(nodes: np.ndarray) -> np.ndarray:
+    """(3c,) dof indices of the nodes, x, y, z per node (3i + d)."""
+    return (3 * np.asarray(nodes, dtype=np.int64)[:, None] + np.arange(3)).ravel()
+
+
+def unit_columns(n_dofs: int, dofs: np.ndarray) -> np.ndarray:
+    """(n_dofs, len(dofs)) the columns of the identity at ``dofs``."""
+    E = np.zeros((n_dofs, len(dofs)))
+    E[dofs, np.arange(len(dofs))] = 1.0
+    return E
 
 
 def lame(E: np.ndarray, nu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -84,7 +96,7 @@ def assemble_stiffness(points: np.ndarray, tets: np.ndarray, E: np.ndarray, nu: 
 def apply_dirichlet(K: sp.csr_matrix, fixed_nodes: np.ndarray) -> sp.csr_matrix:
     """Rows and columns of the fixed nodes' dofs replaced by identity (A.33)."""
     n = K.shape[0]
-    fixed = (3 * np.asarray(fixed_nodes)[:, None] + np.arange(3)).ravel()
+    fixed = node_dofs(fixed_nodes)
     keep = np.ones(n)
     keep[fixed] = 0.0
     D = sp.diags(keep)

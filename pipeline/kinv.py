@@ -103,16 +103,9 @@ def candidate_nodes(m: TetMesh, cfg: KinvConfig, contours=None) -> np.ndarray:
     tp = m.points[np.unique(tri)]
     if cfg.template is None or contours is None:
         raise FemError("kinv.mode = needle needs the template grid and the contours")
-    from shapely import contains_xy
-    from shapely.geometry import Polygon
-    from shapely.ops import unary_union
+    from brachyprep.pipeline.template import holes_over
 
-    from brachyprep.pipeline.template import place_template
-
-    grid = place_template(cfg.template, contours)
-    s = contours.structure(target)
-    outline = unary_union([Polygon(l.points) for p in s.planes for l in p.loops if not l.hole])
-    holes = np.array([xy for xy in grid.holes().values() if contains_xy(outline, xy[0], xy[1])])
+    holes = np.array(list(holes_over(cfg.template, contours, target).values()))
     if len(holes) == 0:
         raise FemError(f"kinv.mode = needle: no template hole lies over structure '{target}'")
     from scipy.spatial import cKDTree
@@ -126,11 +119,7 @@ def candidate_nodes(m: TetMesh, cfg: KinvConfig, contours=None) -> np.ndarray:
 def solve_columns(K: sp.csr_matrix, nodes: np.ndarray) -> tuple[np.ndarray, object]:
     """(3n, 3c) columns of K^-1 for the given nodes, by one sparse LU factorisation; and the factor."""
     lu = spla.splu(K.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-    n = K.shape[0]
-    cols = (3 * np.asarray(nodes)[:, None] + np.arange(3)).ravel()
-    E = np.zeros((n, len(cols)))
-    E[cols, np.arange(len(cols))] = 1.0
-    return lu.solve(E), lu
+    return lu.solve(fem.unit_columns(K.shape[0], fem.node_dofs(nodes))), lu
 
 
 @register_stage("kinv", inputs=("renumber", "extract"), configure=configure, version="1")
@@ -153,9 +142,8 @@ def kinv(m: TetMesh, contours, cfg: KinvConfig) -> KinvResult:
     K = fem.apply_dirichlet(fem.assemble_stiffness(m.points, m.tets, E, nu), m.fixed)
     nodes = np.arange(len(m.points)) if cfg.mode == "full" else candidate_nodes(m, cfg, contours)
     X, lu = solve_columns(K, nodes)
-    cols = (3 * nodes[:, None] + np.arange(3)).ravel()
-    Ecols = np.zeros_like(X)
-    Ecols[cols, np.arange(len(cols))] = 1.0
+    cols = fem.node_dofs(nodes)
+    Ecols = fem.unit_columns(K.shape[0], cols)
     residual = float(np.linalg.norm(K @ X - Ecols) / np.linalg.norm(Ecols))
     Xcc = X[cols]
     sym = float(np.linalg.norm(Xcc - Xcc.T) / np.linalg.norm(Xcc))

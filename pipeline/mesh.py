@@ -185,16 +185,9 @@ def fixed_nodes(points: np.ndarray, interfaces: dict[str, np.ndarray], box: np.n
 def _corridor(surfaces: SurfaceSet, cfg: MeshConfig, target: str) -> tuple[gmshio.Corridor, dict]:
     """Finer elements along the template needle paths that pass through the target structure
     (the first one), within ``corridor_reach`` of them, inside that structure only."""
-    from shapely import contains_xy
-    from shapely.geometry import Polygon
-    from shapely.ops import unary_union
+    from brachyprep.pipeline.template import holes_over
 
-    from brachyprep.pipeline.template import place_template
-
-    grid = place_template(cfg.template, surfaces.contours)
-    s = surfaces.contours.structure(target)
-    outline = unary_union([Polygon(l.points) for p in s.planes for l in p.loops if not l.hole])
-    holes = {n: xy for n, xy in grid.holes().items() if contains_xy(outline, xy[0], xy[1])}
+    holes = holes_over(cfg.template, surfaces.contours, target)
     if not holes:
         raise MeshingError(f"mesh.needle_corridor_size: no template hole lies over structure '{target}'",
                            hint="check template.row1_position / template.probe_axis")

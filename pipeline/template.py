@@ -15,7 +15,7 @@ from brachyprep.pipeline.contours import ContourSet
 from brachyprep.runtime.template import TemplateGrid
 from brachyprep.runtime.tolerances import tol
 
-__all__ = ["place_template", "probe_axis"]
+__all__ = ["place_template", "probe_axis", "holes_over"]
 
 
 def probe_axis(tcfg: dict, contours: ContourSet) -> np.ndarray:
@@ -43,3 +43,15 @@ def place_template(tcfg: dict, contours: ContourSet) -> TemplateGrid:
         row1 = (float(axis[0]), float(axis[1] - tcfg["row1_height_above_probe"]))
     return TemplateGrid(columns=tuple(tcfg["columns"]), rows=tuple(tcfg["rows"]), spacing=float(tcfg["hole_spacing"]),
                         center_column=tcfg["center_column"], row1_xy=row1)
+
+
+def holes_over(tcfg: dict, contours: ContourSet, structure: str) -> dict[str, np.ndarray]:
+    """The holes (name -> scene x, y mm) whose needle path crosses ``structure``'s outline."""
+    from shapely import contains_xy
+    from shapely.geometry import Polygon
+    from shapely.ops import unary_union
+
+    grid = place_template(tcfg, contours)
+    s = contours.structure(structure)
+    outline = unary_union([Polygon(l.points) for p in s.planes for l in p.loops if not l.hole])
+    return {n: xy for n, xy in grid.holes().items() if contains_xy(outline, xy[0], xy[1])}
