@@ -1,4 +1,4 @@
-"""K^-1: sparse LU columns (needle mode: 300 columns; full) vs numpy.linalg.inv, ~600 / ~2000 / ~5000 nodes.
+"""K^-1: sparse LU columns (needle mode: 300 columns), dense Cholesky+potri (full mode), sparse LU all columns, vs numpy.linalg.inv.
 
     python benchmarks/bench_kinv.py [--sizes 600,2000,5000] [--skip-inv-above N]
 
@@ -25,7 +25,7 @@ CHILD = textwrap.dedent('''
     import json, resource, sys, time, itertools
     import numpy as np
     from brachyprep.pipeline import fem
-    from brachyprep.pipeline.kinv import solve_columns
+    from brachyprep.pipeline.kinv import dense_inverse, solve_columns
     from brachyprep.pipeline.renumber import right_handed, rcm_order
     n_target, method = int(sys.argv[1]), sys.argv[2]
     k = round(n_target ** (1 / 3))
@@ -50,13 +50,15 @@ CHILD = textwrap.dedent('''
     if method == "inv":
         X = np.linalg.inv(K.toarray()); cols = np.arange(3 * n)
     elif method == "full":
+        X = dense_inverse(K); cols = np.arange(3 * n)
+    elif method == "sparse-all":
         X, _ = solve_columns(K, np.arange(n)); cols = np.arange(3 * n)
     else:
         nodes = np.linspace(0, n - 1, 100).astype(int)
         X, _ = solve_columns(K, nodes); cols = (3 * nodes[:, None] + np.arange(3)).ravel()
     t = time.perf_counter() - t0
-    E = np.zeros((3 * n, len(cols))); E[cols, np.arange(len(cols))] = 1
-    res = float(np.linalg.norm(K @ X[:, :] - E) / np.linalg.norm(E)) if method != "inv" else float(np.linalg.norm(K @ X - np.eye(3 * n)) / np.sqrt(3 * n))
+    R = K @ X; R[cols, np.arange(len(cols))] -= 1.0
+    res = float(np.linalg.norm(R) / np.sqrt(len(cols)))
     print(json.dumps({"nodes": n, "seconds": t, "residual": res, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                       "columns": int(len(cols))}))
 ''')
@@ -71,14 +73,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="600,2000,5000")
     ap.add_argument("--skip-inv-above", type=int, default=10**9)
+    ap.add_argument("--skip-sparse-all-above", type=int, default=3000)
     args = ap.parse_args(argv)
     print(machine_info())
     rows = []
     for n in (int(s) for s in args.sizes.split(",")):
         results = {m: run(n, m) for m in ("needle", "full")}
+        results["sparse-all"] = run(n, "sparse-all") if n <= args.skip_sparse_all_above else None
         results["inv"] = run(n, "inv") if n <= args.skip_inv_above else None
         base = results["inv"]["seconds"] if results["inv"] else None
-        for m, label in (("needle", "sparse LU, 300 columns (needle mode)"), ("full", "sparse LU, all 3n columns (full mode)"), ("inv", "numpy.linalg.inv (baseline)")):
+        for m, label in (("needle", "sparse LU, 300 columns (needle mode)"), ("full", "dense Cholesky + potri (full mode)"),
+                         ("sparse-all", "sparse LU, all 3n columns (old full mode)"), ("inv", "numpy.linalg.inv (baseline)")):
             r = results[m]
             if r is None:
                 rows.append([n, label, "skipped", "", "", "", ""])

@@ -4,13 +4,17 @@
 * K: vectorised TET4 assembly (:mod:`brachyprep.pipeline.fem`), materials per
   region, Dirichlet rows/columns of the fixed nodes replaced by identity (A.33).
   A part of the mesh not connected to any fixed node is an error naming its region.
-* K^-1 by a sparse LU factorisation (SuperLU, scipy), never a dense inverse and
-  never a dense multi-threaded Cholesky (2-thread OpenBLAS Cholesky has been
-  seen to crash above ~15,800 rows here).  ``kinv.mode = "needle"`` (default)
-  stores only the 3c columns of the candidate contact nodes: nodes within
-  ``kinv.reach`` of the template needle paths that cross the prostate (symmetry
-  gives the rows); ``"full"`` stores all 3n.  float64 by default; float32 on
-  request, with its error against float64 measured.
+* ``kinv.mode = "needle"`` (default) stores only the 3c columns of the
+  candidate contact nodes: nodes within ``kinv.reach`` of the template needle
+  paths that cross the prostate (symmetry gives the rows).  They come from one
+  sparse LU factorisation (SuperLU, scipy) solved against the unit columns in
+  chunks of ``tol.kinv_solve_chunk`` (so memory is the factor plus the block).
+* ``"full"`` stores all 3n columns: dense Cholesky + inverse from the factor
+  (LAPACK potrf + potri, scipy), about 3x faster than ``numpy.linalg.inv`` and
+  in place.  2-thread OpenBLAS Cholesky has been seen to crash above ~15,800
+  rows on our machines, so above ``tol.dense_threaded_rows`` rows the BLAS is
+  limited to one thread (threadpoolctl) for the factorisation.
+* float64 by default; float32 on request, with its error against float64 measured.
 * Checks, stored with the result: relative residual ||K X - E|| / ||E||, the
   symmetry error of the stored block's c x c part, positive definiteness of that
   part (Cholesky), a 1-norm condition estimate of K; warnings for nearly
@@ -116,13 +120,68 @@ def candidate_nodes(m: TetMesh, cfg: KinvConfig, contours=None) -> np.ndarray:
     return np.nonzero(sel)[0]
 
 
-def solve_columns(K: sp.csr_matrix, nodes: np.ndarray) -> tuple[np.ndarray, object]:
-    """(3n, 3c) columns of K^-1 for the given nodes, by one sparse LU factorisation; and the factor."""
-    lu = spla.splu(K.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-    return lu.solve(fem.unit_columns(K.shape[0], fem.node_dofs(nodes))), lu
+def factorize(K: sp.csr_matrix):
+    """Sparse LU of the symmetric K (SuperLU with a symmetric ordering and diagonal pivots)."""
+    return spla.splu(K.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
 
 
-@register_stage("kinv", inputs=("renumber", "extract"), configure=configure, version="1")
+def solve_columns(K: sp.csr_matrix, nodes: np.ndarray, chunk: int = tol.kinv_solve_chunk) -> tuple[np.ndarray, object]:
+    """(3n, 3c) columns of K^-1 for the given nodes, by one sparse LU factorisation; and the factor.
+
+    The unit right-hand sides are built ``chunk`` columns at a time, so peak memory is
+    the factor plus the result plus one (3n, chunk) slab.
+    """
+    lu = factorize(K)
+    dofs = fem.node_dofs(nodes)
+    X = np.empty((K.shape[0], len(dofs)))
+    for a in range(0, len(dofs), chunk):
+        X[:, a:a + chunk] = lu.solve(fem.unit_columns(K.shape[0], dofs[a:a + chunk]))
+    return X, lu
+
+
+def dense_inverse(K: sp.csr_matrix, max_threaded_rows: int = tol.dense_threaded_rows) -> np.ndarray:
+    """(3n, 3n) K^-1 by dense Cholesky (potrf) and inverse from the factor (potri), in place.
+
+    K must be symmetric positive definite (it is, once constrained); otherwise FemError.
+    Above ``max_threaded_rows`` rows the BLAS runs on one thread (see module doc).
+    """
+    from scipy.linalg import lapack
+    from threadpoolctl import threadpool_limits
+
+    n = K.shape[0]
+    A = np.asfortranarray(K.toarray())
+    limit = 1 if n > max_threaded_rows else None
+    if limit:
+        log.info("kinv: %d rows > %d: dense Cholesky on one BLAS thread", n, max_threaded_rows)
+    with threadpool_limits(limits=limit, user_api="blas"):
+        c, info = lapack.dpotrf(A, lower=True, overwrite_a=True, clean=False)
+        if info != 0:
+            raise FemError(f"K is not positive definite (Cholesky failed at row {info})",
+                           hint="check the materials (E > 0, nu < 0.5) and the fixed nodes")
+        X, info = lapack.dpotri(c, lower=True, overwrite_c=True)
+    if info != 0:
+        raise FemError(f"K^-1 from the Cholesky factor failed (LAPACK info {info})")
+    # potri fills the lower triangle; mirror it in blocks (no n^2 index arrays)
+    b = tol.kinv_solve_chunk
+    for a in range(0, n, b):
+        e = min(a + b, n)
+        blk = X[a:e, a:e]
+        blk[:] = np.tril(blk) + np.tril(blk, -1).T
+        X[a:e, e:] = X[e:, a:e].T
+    return X
+
+
+def _residual(K: sp.csr_matrix, X: np.ndarray, dofs: np.ndarray, chunk: int = tol.kinv_solve_chunk) -> float:
+    """||K X - E|| / ||E|| over the stored columns (E the unit columns at dofs), chunked."""
+    sq = 0.0
+    for a in range(0, len(dofs), chunk):
+        R = K @ X[:, a:a + chunk]
+        R[dofs[a:a + chunk], np.arange(R.shape[1])] -= 1.0
+        sq += float(np.sum(R * R))
+    return float(np.sqrt(sq) / np.sqrt(len(dofs)))
+
+
+@register_stage("kinv", inputs=("renumber", "extract"), configure=configure, version="2")
 def kinv(m: TetMesh, contours, cfg: KinvConfig) -> KinvResult:
     """Constrained stiffness K and the needed columns of K^-1, with residual and conditioning checks."""
     t0 = time.perf_counter()
@@ -140,25 +199,32 @@ def kinv(m: TetMesh, contours, cfg: KinvConfig) -> KinvResult:
     if nu.max() >= tol.nearly_incompressible:
         warnings.append(f"Poisson's ratio {nu.max():g}: linear tetrahedra lock when nearly incompressible (too stiff); the residual is still checked")
     K = fem.apply_dirichlet(fem.assemble_stiffness(m.points, m.tets, E, nu), m.fixed)
-    nodes = np.arange(len(m.points)) if cfg.mode == "full" else candidate_nodes(m, cfg, contours)
-    X, lu = solve_columns(K, nodes)
-    cols = fem.node_dofs(nodes)
-    Ecols = fem.unit_columns(K.shape[0], cols)
-    residual = float(np.linalg.norm(K @ X - Ecols) / np.linalg.norm(Ecols))
-    Xcc = X[cols]
-    sym = float(np.linalg.norm(Xcc - Xcc.T) / np.linalg.norm(Xcc))
-    try:
-        np.linalg.cholesky(0.5 * (Xcc + Xcc.T))
-        pd = True
-    except np.linalg.LinAlgError:
-        pd = False
-    inv_op = spla.LinearOperator(K.shape, matvec=lu.solve, rmatvec=lu.solve, dtype=float)
-    cond = float(spla.onenormest(K) * spla.onenormest(inv_op))
+    if cfg.mode == "full":
+        nodes = np.arange(len(m.points))
+        X = dense_inverse(K)
+        # exact 1-norm condition number: the whole inverse is at hand
+        cond = float(spla.norm(K, 1) * np.abs(X).sum(axis=0).max())
+        # potrf succeeding proves K (hence K^-1) positive definite; potri + mirroring makes X symmetric
+        sym, pd, method = 0.0, True, "dense Cholesky + potri"
+    else:
+        nodes = candidate_nodes(m, cfg, contours)
+        X, lu = solve_columns(K, nodes)
+        inv_op = spla.LinearOperator(K.shape, matvec=lu.solve, rmatvec=lu.solve, dtype=float)
+        cond = float(spla.onenormest(K) * spla.onenormest(inv_op))
+        method = "sparse LU (SuperLU)"
+        Xcc = X[fem.node_dofs(nodes)]
+        sym = float(np.linalg.norm(Xcc - Xcc.T) / np.linalg.norm(Xcc))
+        try:
+            np.linalg.cholesky(0.5 * (Xcc + Xcc.T))
+            pd = True
+        except np.linalg.LinAlgError:
+            pd = False
+    residual = _residual(K, X, fem.node_dofs(nodes))
     if not np.all(np.isfinite(X)):
         raise FemError("K^-1 has non-finite entries: the system is singular", hint="check fixed nodes and materials")
     if residual > tol.kinv_residual:
         warnings.append(f"K^-1 relative residual {residual:.2e} exceeds {tol.kinv_residual:.0e}")
-    checks = {"residual": residual, "symmetry_error": sym, "positive_definite": pd, "condition_estimate": cond}
+    checks = {"method": method, "residual": residual, "symmetry_error": sym, "positive_definite": pd, "condition_estimate": cond}
     block = X
     if cfg.dtype == "float32":
         block = X.astype(np.float32)

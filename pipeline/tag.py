@@ -4,9 +4,21 @@ For every ``tag.stride``-th pixel (in both directions) of every acquired slice,
 the containing tetrahedron (-1 outside the mesh) and its barycentric
 coordinates in that right-handed element, so the runtime can move voxels with
 the mesh (x* = x + sum_i N_i u_i) and start point location from a good guess.
-Point location uses VTK's static cell locator (through pyvista), not a loop
-over elements; a pixel on a face shared by two tets gets the one the locator
-returns, and its weights are recomputed exactly in that tet.
+
+Two point locators, both vectorised (no Python loop over elements or pixels):
+
+* ``method = "raster"`` (default): the pixels are on planes, so each tet that
+  crosses a slice plane is rasterised over its pixel bounding box and every
+  candidate pixel's barycentric weights are evaluated in one numpy expression;
+  a pixel takes the tet in which its smallest weight is largest.  That makes
+  ownership on shared faces exact and deterministic (the larger min-weight
+  wins, ties go to the lower tet index) and needs no locator tolerance.  It is
+  written by hand because VTK's locator answers arbitrary 3D points one at a
+  time (~2.3 us per point here) while this exploits the planar grid.
+* ``method = "vtk"``: VTK's static cell locator through pyvista, then weights
+  recomputed in the returned tet, and locator-tolerance misses (a point just
+  across a face, weights < -tol) re-homed among the tets around the same nodes.
+  Kept as the independent cross-check (tests and ``benchmarks/bench_tag.py``).
 """
 
 from __future__ import annotations
@@ -24,7 +36,7 @@ from brachyprep.pipeline.renumber import TetMesh
 from brachyprep.pipeline.scene import Scene
 from brachyprep.runtime.tolerances import tol
 
-__all__ = ["TagConfig", "VoxelTags", "tag", "configure", "pixel_positions", "barycentric", "locate"]
+__all__ = ["TagConfig", "VoxelTags", "tag", "configure", "pixel_positions", "barycentric", "locate", "locate_planes"]
 
 log = logging.getLogger(__name__)
 
@@ -32,10 +44,11 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class TagConfig:
     stride: int = 1
+    method: str = "raster"
 
 
 def configure(scene: Scene) -> TagConfig:
-    return TagConfig(stride=int(scene.get("tag.stride")))
+    return TagConfig(stride=int(scene.get("tag.stride")), method=str(scene.get("tag.method")))
 
 
 @dataclass(frozen=True)
@@ -72,14 +85,98 @@ def pixel_positions(contours: ContourSet, stride: int) -> np.ndarray:
     return out
 
 
-def barycentric(points: np.ndarray, tets: np.ndarray, elem: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """(m, 4) barycentric coordinates of x (m, 3) in tets[elem] (m,)."""
-    grads, _ = shape_gradients(points, tets[elem])
+def barycentric(points: np.ndarray, tets: np.ndarray, elem: np.ndarray, x: np.ndarray,
+                grads: np.ndarray | None = None) -> np.ndarray:
+    """(m, 4) barycentric coordinates of x (m, 3, mm) in tets[elem] (m,).
+
+    grads : optional (k, 4, 3) shape-function gradients of *all* tets (1/mm), so
+    that repeated elements are not re-inverted.
+    """
+    elem = np.asarray(elem, dtype=np.int64)
+    if grads is None:
+        uniq, inv = np.unique(elem, return_inverse=True)
+        g = shape_gradients(points, tets[uniq])[0][inv]
+    else:
+        g = grads[elem]
     p0 = points[tets[elem, 0]]
     w = np.empty((len(x), 4))
-    w[:, 1:] = np.einsum("mij,mj->mi", grads[:, 1:], x - p0)
+    w[:, 1:] = np.einsum("mij,mj->mi", g[:, 1:], x - p0)
     w[:, 0] = 1.0 - w[:, 1:].sum(axis=1)
     return w
+
+
+def locate_planes(points: np.ndarray, tets: np.ndarray, z: np.ndarray, origin: np.ndarray,
+                  spacing: tuple[float, float], shape: tuple[int, int],
+                  chunk: int = tol.tag_chunk) -> tuple[np.ndarray, np.ndarray]:
+    """Containing tet and weights of every pixel of planar grids, by rasterising the tets per plane.
+
+    points : (n, 3) float64, mm, scene frame; tets : (k, 4) right-handed.
+    z : (s,) plane heights, mm; origin : (s, 2) scene x-y of pixel (0, 0), mm;
+    spacing : (row step dy, column step dx), mm; shape : (rows, columns).
+    Returns element (s, rows, columns) int64 (-1 outside) and weights (s, rows, columns, 4).
+    """
+    grads, _ = shape_gradients(points, tets)
+    p = points[tets]
+    zlo, zhi = p[:, :, 2].min(axis=1), p[:, :, 2].max(axis=1)
+    edges = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
+    dy, dx = spacing
+    R, C = shape
+    elem = np.full((len(z), R * C), -1, dtype=np.int64)
+    best = np.full((len(z), R * C), -np.inf)
+    w = np.zeros((len(z), R * C, 4))
+    for s, zs in enumerate(z):
+        ox, oy = origin[s]
+        cross = np.nonzero((zlo <= zs) & (zhi >= zs))[0]
+        # x-y bounding box of each tet's cross-section with the plane (edge intersections)
+        pa, pb = p[cross][:, edges[:, 0]], p[cross][:, edges[:, 1]]
+        dz = pb[..., 2] - pa[..., 2]
+        f = np.where(dz != 0, (zs - pa[..., 2]) / np.where(dz != 0, dz, 1.0), 0.0)
+        hit = (f >= 0) & (f <= 1) & ((dz != 0) | (pa[..., 2] == zs))
+        q = pa[..., :2] + f[..., None] * (pb[..., :2] - pa[..., :2])
+        lo = np.where(hit[..., None], q, np.inf).min(axis=1)
+        hi = np.where(hit[..., None], q, -np.inf).max(axis=1)
+        j0 = np.clip(np.ceil((lo[:, 0] - ox) / dx - tol.tag_bbox_pad), 0, C).astype(np.int64)
+        j1 = np.clip(np.floor((hi[:, 0] - ox) / dx + tol.tag_bbox_pad), -1, C - 1).astype(np.int64)
+        i0 = np.clip(np.ceil((lo[:, 1] - oy) / dy - tol.tag_bbox_pad), 0, R).astype(np.int64)
+        i1 = np.clip(np.floor((hi[:, 1] - oy) / dy + tol.tag_bbox_pad), -1, R - 1).astype(np.int64)
+        nc, nr = np.maximum(j1 - j0 + 1, 0), np.maximum(i1 - i0 + 1, 0)
+        count = nc * nr
+        keep = count > 0
+        cross, j0, i0, nc, count = cross[keep], j0[keep], i0[keep], nc[keep], count[keep]
+        # On this plane each tet's weights are affine in the pixel indices: w = a + b i + c j.
+        g = grads[cross]  # (t, 4, 3)
+        a = np.einsum("tkd,td->tk", g, np.stack([ox - p[cross, 0, 0], oy - p[cross, 0, 1], zs - p[cross, 0, 2]], axis=1))
+        a[:, 0] += 1.0
+        bi, cj = g[:, :, 1] * dy, g[:, :, 0] * dx
+        cum = np.cumsum(count)
+        start = 0
+        while start < len(cross):  # chunks of tets with about `chunk` candidate pixels together
+            stop = max(start + 1, int(np.searchsorted(cum, cum[start] - count[start] + chunk, side="right")))
+            sl = slice(start, stop)
+            start = stop
+            cnt = count[sl]
+            t = np.repeat(np.arange(sl.start, sl.stop), cnt)  # index into `cross`
+            local = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+            ncr = nc[t]
+            ii = i0[t] + local // ncr
+            jj = j0[t] + local % ncr
+            W = a[t] + bi[t] * ii[:, None] + cj[t] * jj[:, None]
+            wmin = W.min(axis=1)
+            ok = np.nonzero(wmin >= -tol.tag_weight)[0]
+            pix, wmin = ii[ok] * C + jj[ok], wmin[ok]
+            # per pixel the largest min-weight; equal keys keep tet order (stable sort): lowest tet wins
+            order = np.argsort(pix + (0.5 - wmin), kind="stable")
+            pix, wmin, ok = pix[order], wmin[order], ok[order]
+            first = np.ones(len(pix), bool)
+            first[1:] = pix[1:] != pix[:-1]
+            pix, wmin, ok = pix[first], wmin[first], ok[first]
+            tt = cross[t[ok]]
+            better = (wmin > best[s, pix]) | ((wmin == best[s, pix]) & (tt < elem[s, pix]))
+            pix = pix[better]
+            best[s, pix] = wmin[better]
+            elem[s, pix] = tt[better]
+            w[s, pix] = W[ok[better]]
+    return elem.reshape(len(z), R, C), w.reshape(len(z), R, C, 4)
 
 
 def locate(points: np.ndarray, tets: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -90,15 +187,8 @@ def locate(points: np.ndarray, tets: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.asarray(grid.find_containing_cell(np.asarray(x, float)), dtype=np.int64)
 
 
-@register_stage("tag", inputs=("renumber", "extract"), configure=configure, version="1")
-def tag(m: TetMesh, contours: ContourSet, cfg: TagConfig) -> VoxelTags:
-    """Containing element and barycentric weights of every tagged pixel of the reference slices."""
-    t0 = time.perf_counter()
-    if contours.images is None:
-        return VoxelTags(element=np.zeros((0, 0, 0), np.int32), weights=np.zeros((0, 0, 0, 4)), stride=cfg.stride,
-                         seconds=0.0, checks={}, warnings=("no image series: there are no voxels to tag",))
-    pos = pixel_positions(contours, cfg.stride)
-    flat = pos.reshape(-1, 3)
+def _locate_vtk(m: TetMesh, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """VTK locator, weights recomputed in the returned tet, tolerance misses re-homed (see module doc)."""
     elem = locate(m.points, m.tets, flat)
     inside = elem >= 0
     w = np.zeros((len(flat), 4))
@@ -112,6 +202,27 @@ def tag(m: TetMesh, contours: ContourSet, cfg: TagConfig) -> VoxelTags:
         best = int(np.argmax(wc.min(axis=1)))
         if wc[best].min() >= -tol.tag_weight:
             elem[i], w[i] = cand[best], wc[best]
+    return elem, w, inside
+
+
+@register_stage("tag", inputs=("renumber", "extract"), configure=configure, version="2")
+def tag(m: TetMesh, contours: ContourSet, cfg: TagConfig) -> VoxelTags:
+    """Containing element and barycentric weights of every tagged pixel of the reference slices."""
+    t0 = time.perf_counter()
+    if contours.images is None:
+        return VoxelTags(element=np.zeros((0, 0, 0), np.int32), weights=np.zeros((0, 0, 0, 4)), stride=cfg.stride,
+                         seconds=0.0, checks={}, warnings=("no image series: there are no voxels to tag",))
+    pos = pixel_positions(contours, cfg.stride)
+    flat = pos.reshape(-1, 3)
+    if cfg.method == "raster":
+        g = contours.images.geometry
+        step = (g.pixel_spacing[0] * cfg.stride, g.pixel_spacing[1] * cfg.stride)
+        elem, w = locate_planes(m.points, m.tets, np.asarray(g.slice_z, float), np.asarray(g.slice_offset, float),
+                                step, pos.shape[1:3])
+        elem, w = elem.reshape(-1), w.reshape(-1, 4)
+        inside = elem >= 0
+    else:
+        elem, w, inside = _locate_vtk(m, flat)
     # Reconstruct the positions from the element's nodes and weights (the runtime relies on it).
     recon = np.einsum("mi,mij->mj", w[inside], m.points[m.tets[elem[inside]]])
     err = float(np.abs(recon - flat[inside]).max()) if inside.any() else 0.0
@@ -121,8 +232,8 @@ def tag(m: TetMesh, contours: ContourSet, cfg: TagConfig) -> VoxelTags:
     if err > tol.tag_reconstruction or wmin < -tol.tag_weight or wmax > 1 + tol.tag_weight:
         warnings.append(f"voxel tags: reconstruction error {err:.2e} mm, weights in [{wmin:.2e}, {wmax:.6f}]")
     seconds = time.perf_counter() - t0
-    log.info("tag: %d of %d voxels inside the mesh, %.2f s", int(inside.sum()), len(flat), seconds)
+    log.info("tag (%s): %d of %d voxels inside the mesh, %.2f s", cfg.method, int(inside.sum()), len(flat), seconds)
     shape = pos.shape[:3]
     return VoxelTags(element=elem.reshape(shape).astype(np.int32), weights=w.reshape(*shape, 4), stride=cfg.stride,
-                     seconds=seconds, checks={"reconstruction_error_mm": err, "weight_min": wmin, "weight_max": wmax},
+                     seconds=seconds, checks={"method": cfg.method, "reconstruction_error_mm": err, "weight_min": wmin, "weight_max": wmax},
                      warnings=tuple(warnings))

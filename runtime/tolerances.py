@@ -73,10 +73,25 @@ class Tolerances:
     nearly_incompressible: float = 0.49
     #: Relative residual ||K X - E|| / ||E|| above which K^-1 is reported as inaccurate (float64).
     kinv_residual: float = 1e-10
+    #: Unit right-hand sides solved (and residual columns checked) at a time by K^-1 (memory slab).
+    kinv_solve_chunk: int = 512
+    #: Dense factorisations above this many rows run the BLAS on one thread (2-thread OpenBLAS
+    #: Cholesky has been seen to crash above ~15,800 rows on our 2-core machines).
+    dense_threaded_rows: int = 15000
     #: A tagged voxel's position rebuilt from its element's nodes and weights must match within this (mm).
     tag_reconstruction: float = 1e-6
     #: Barycentric weights of tagged voxels must lie in [-this, 1 + this].
     tag_weight: float = 1e-9
+    #: Candidate (tet, pixel) pairs evaluated at once by the plane rasteriser (memory ~ 200 B each).
+    tag_chunk: int = 2_000_000
+    #: Pixels this fraction of a pixel outside a tet's cross-section bounding box are still tested.
+    tag_bbox_pad: float = 1e-6
+    #: Bundle datasets of at least this many bytes are chunked (fletcher32, optional gzip).
+    bundle_chunk_min_bytes: int = 65536
+    #: Target size of one bundle chunk (bytes); also h5py's default chunk cache size.
+    bundle_chunk_bytes: int = 1 << 20
+    #: gzip level of compressed bundle datasets (4: most of level 9's ratio at a fraction of its time).
+    bundle_gzip_level: int = 4
     #: Minimum number of nodes a culled loop keeps (a triangle).
     min_loop_nodes: int = 3
 

@@ -9,7 +9,7 @@ import pytest
 
 from brachyprep.pipeline import fem
 from brachyprep.pipeline.build import build
-from brachyprep.pipeline.kinv import _components_without_fixed, solve_columns
+from brachyprep.pipeline.kinv import _components_without_fixed, dense_inverse, solve_columns
 from brachyprep.pipeline.renumber import TetMesh, node_elements, right_handed
 from brachyprep.samples.generate import sample_dir
 
@@ -136,6 +136,35 @@ def test_an_element_with_a_5_degree_dihedral_angle():
     assert np.all(np.isfinite(X)) and np.linalg.norm(K @ X - E) / np.linalg.norm(E) < 1e-10
 
 
+def test_dense_full_inverse_matches_sparse_columns_and_is_symmetric():
+    pts, tets = block_mesh(jitter=0.3)
+    K = fem.apply_dirichlet(fem.assemble_stiffness(pts, tets, np.full(len(tets), 0.06), np.full(len(tets), 0.45)),
+                            np.nonzero(pts[:, 2] == 0)[0])
+    X = dense_inverse(K)
+    assert np.array_equal(X, X.T)
+    assert np.linalg.norm(K @ X - np.eye(K.shape[0])) / np.sqrt(K.shape[0]) < 1e-10
+    nodes = np.array([3, 40, 100])
+    Xs, _ = solve_columns(K, nodes, chunk=4)  # chunked right-hand sides give the same columns
+    assert np.abs(X[:, fem.node_dofs(nodes)] - Xs).max() < 1e-10 * np.abs(Xs).max()
+
+
+def test_dense_inverse_single_thread_guard_and_non_positive_definite(caplog):
+    import logging
+
+    from brachyprep.runtime.errors import FemError
+
+    pts, tets = block_mesh(nx=3, ny=3, nz=4)
+    K = fem.apply_dirichlet(fem.assemble_stiffness(pts, tets, np.full(len(tets), 0.06), np.full(len(tets), 0.3)),
+                            np.nonzero(pts[:, 2] == 0)[0])
+    X1 = dense_inverse(K)
+    with caplog.at_level(logging.INFO, logger="brachyprep.pipeline.kinv"):
+        X2 = dense_inverse(K, max_threaded_rows=10)  # force the one-thread route
+    assert "one BLAS thread" in caplog.text
+    assert np.abs(X2 - X1).max() < 1e-12 * np.abs(X1).max()
+    with pytest.raises(FemError, match="not positive definite"):
+        dense_inverse(fem.assemble_stiffness(pts, tets, np.full(len(tets), 0.06), np.full(len(tets), 0.3)))  # unconstrained
+
+
 @pytest.fixture(scope="module")
 def sample(tmp_path_factory):
     return build(sample_dir(), outdir=tmp_path_factory.mktemp("kinv"))
@@ -164,6 +193,21 @@ def test_float32_option_reports_its_error(sample):
     assert r32.block.dtype == np.float32
     assert 1e-9 < r32.checks["float32_relative_error"] < 1e-6
     assert np.allclose(r32.block, sample.artifacts["kinv"].block, rtol=1e-5, atol=1e-9)
+
+
+def test_full_mode_on_the_sample_agrees_with_needle_mode(sample):
+    from brachyprep.pipeline.kinv import configure, kinv
+    from brachyprep.pipeline.scene import load_scene
+
+    cfg = configure(load_scene(sample_dir() / "scene.toml"))
+    full = kinv(sample.artifacts["renumber"], sample.artifacts["extract"], dataclasses.replace(cfg, mode="full"))
+    needle = sample.artifacts["kinv"]
+    n = len(sample.artifacts["renumber"].points)
+    assert full.block.shape == (3 * n, 3 * n) and full.checks["method"].startswith("dense Cholesky")
+    assert full.checks["residual"] < 1e-10
+    assert np.abs(full.block[:, fem.node_dofs(needle.nodes)] - needle.block).max() < 1e-9 * np.abs(needle.block).max()
+    # the exact 1-norm condition number bounds the needle mode's estimate from above (estimates are lower bounds)
+    assert needle.checks["condition_estimate"] <= full.checks["condition_estimate"] * (1 + 1e-9)
 
 
 def test_needle_mode_on_a_10000_node_mesh_stays_small(tmp_path):

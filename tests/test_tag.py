@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from brachyprep.pipeline.build import build
-from brachyprep.pipeline.tag import TagConfig, pixel_positions, tag
+from brachyprep.pipeline.tag import TagConfig, barycentric, pixel_positions, tag
 from brachyprep.samples.generate import sample_dir
 
 
@@ -32,6 +32,25 @@ def test_tags_reconstruct_every_voxel_with_valid_weights(sample):
     i, j = int(round(c[1] / cs.images.geometry.pixel_spacing[0] / 4)), int(round(c[0] / cs.images.geometry.pixel_spacing[1] / 4))
     assert m.region_names[m.region[t.element[k, i, j]]] in ("prostate", "urethra")
     assert t.summary()["outside"] == int((~inside).sum())
+
+
+def test_raster_and_vtk_locators_agree_and_face_pixels_get_one_element(sample):
+    m, cs = sample.artifacts["renumber"], sample.artifacts["extract"]
+    r = tag(m, cs, TagConfig(stride=4, method="raster"))
+    v = tag(m, cs, TagConfig(stride=4, method="vtk"))
+    assert r.checks["method"] == "raster" and v.checks["method"] == "vtk"
+    both = (r.element >= 0) & (v.element >= 0)
+    assert both.sum() == (v.element >= 0).sum()  # raster finds every pixel VTK finds
+    diff = both & (r.element != v.element)
+    # the sample's tiled nodes lie on the slice planes, so many pixels sit on faces shared by two tets;
+    # where the locators differ, the pixel is on the common boundary of both tets (weights ~0)
+    assert 0 < diff.sum() < 0.05 * both.sum()
+    pos = pixel_positions(cs, 4)[diff]
+    wr = barycentric(m.points, m.tets, r.element[diff], pos)
+    wv = barycentric(m.points, m.tets, v.element[diff], pos)
+    assert wr.min() >= -1e-9 and wv.min() >= -1e-9 and np.abs(wr.min(axis=1)).max() < 1e-9
+    # ownership is deterministic: the same element on a re-run
+    assert np.array_equal(tag(m, cs, TagConfig(stride=4)).element, r.element)
 
 
 def test_without_images_there_is_nothing_to_tag(sample):
