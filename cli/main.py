@@ -23,7 +23,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "build": ("brachyprep.cli.build", "build the simulation bundle for a patient directory"),
     "stages": ("brachyprep.cli.stages", "print the build DAG"),
     "inspect": ("brachyprep.cli.inspect", "summarise the contours of a patient directory"),
-    "report": ("brachyprep.cli.report", "regenerate the mesh quality report of a build output folder"),
+    "report": ("brachyprep.cli.report", "regenerate the mesh quality report of a bundle or a build output folder"),
+    "validate": ("brachyprep.cli.validate", "check a bundle: layout, checksums, versions and mesh invariants"),
 }
 
 

@@ -1,4 +1,4 @@
-"""``brachyprep report OUTDIR``: regenerate quality.json and quality.html from a build's mesh."""
+"""``brachyprep report BUNDLE_OR_OUTDIR``: regenerate quality.json and quality.html from a bundle or a build's mesh."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from brachyprep.pipeline.report import regenerate
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("outdir", type=Path, help="a build output folder (holds mesh.npz)")
+    p.add_argument("outdir", type=Path, metavar="BUNDLE_OR_OUTDIR", help="a bundle file, or a build output folder (holds mesh.npz)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -20,5 +20,5 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(data, indent=1))
     elif not args.quiet:
         print(f"{o['nodes']} nodes, {o['tets']} tets, dihedral {o['dihedral_min_deg']:.2f}..{o['dihedral_max_deg']:.2f} deg, "
-              f"max aspect ratio {o['aspect_ratio_max']:.2f}; wrote {args.outdir / 'quality.html'}")
+              f"max aspect ratio {o['aspect_ratio_max']:.2f}; wrote {(args.outdir if args.outdir.is_dir() else args.outdir.parent) / 'quality.html'}")
     return 0

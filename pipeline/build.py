@@ -20,7 +20,7 @@ __all__ = ["build", "load_stages", "resolve_scene", "default_outdir", "STAGE_MOD
 log = logging.getLogger(__name__)
 
 #: Modules whose import registers the implemented stages, in DAG order.
-STAGE_MODULES = ("brachyprep.pipeline.extract", "brachyprep.pipeline.cull", "brachyprep.pipeline.tile", "brachyprep.pipeline.mesh", "brachyprep.pipeline.renumber", "brachyprep.pipeline.report", "brachyprep.pipeline.kinv", "brachyprep.pipeline.tag")
+STAGE_MODULES = ("brachyprep.pipeline.extract", "brachyprep.pipeline.cull", "brachyprep.pipeline.tile", "brachyprep.pipeline.mesh", "brachyprep.pipeline.renumber", "brachyprep.pipeline.report", "brachyprep.pipeline.kinv", "brachyprep.pipeline.tag", "brachyprep.pipeline.bundle")
 
 #: Default output root (relative to the current directory): OUT = ./brachyprep-out/<patient dir name>.
 DEFAULT_OUT_ROOT = Path("brachyprep-out")

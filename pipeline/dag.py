@@ -31,8 +31,8 @@ PLANNED_STAGES: dict[str, tuple[str, ...]] = {
     "renumber": ("mesh",),
     "kinv": ("renumber",),
     "tag": ("renumber", "extract"),
-    "bundle": ("renumber", "kinv", "tag"),
     "report": ("renumber",),
+    "bundle": ("extract", "tile", "renumber", "kinv", "tag", "report"),
 }
 
 
@@ -46,6 +46,11 @@ class Stage:
     summary: str
     #: Optional pure function artifact -> {file name: bytes} the runner writes to the output folder.
     outputs: Callable[[Any], dict[str, bytes]] | None = None
+    #: A sink writes a file into the output folder itself (the one exception to "no I/O"):
+    #: it is called with ``ctx=BuildContext`` and its cached artifact is reused only while
+    #: ``intact(artifact, outdir)`` says the file it wrote is still there, unchanged.
+    sink: bool = False
+    intact: Callable[[Any, Any], bool] | None = None
     code_hash: str = field(default="", compare=False)
 
 
@@ -69,6 +74,8 @@ def register_stage(
     configure: Callable[[Any], Any],
     version: str,
     outputs: Callable[[Any], dict[str, bytes]] | None = None,
+    sink: bool = False,
+    intact: Callable[[Any, Any], bool] | None = None,
 ) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """Decorator registering a stage function (its docstring's first line is the summary)."""
 
@@ -82,6 +89,8 @@ def register_stage(
             version=version,
             summary=summary,
             outputs=outputs,
+            sink=sink,
+            intact=intact,
             code_hash=_module_hash(func),
         )
         return func

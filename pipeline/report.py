@@ -178,29 +178,47 @@ def build_report(points: np.ndarray, tets: np.ndarray, region: np.ndarray, regio
     return data, page.encode("utf-8")
 
 
-def regenerate(outdir) -> dict:
-    """Rewrite ``quality.json`` and ``quality.html`` in a build's output folder from its ``mesh.npz``."""
+def regenerate(target) -> dict:
+    """Rewrite ``quality.json`` and ``quality.html`` from a bundle file or a build output folder.
+
+    A bundle (``bundle.vtkhdf``) is read through :mod:`brachyprep.runtime.bundle`
+    (checksums verified) and the report is written next to it; a folder needs the
+    ``mesh.npz`` that ``brachyprep build`` writes (or a bundle inside it).
+    """
     from pathlib import Path
 
     from brachyprep.pipeline.fsutil import atomic_write_bytes
+    from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, open_bundle
     from brachyprep.runtime.errors import BundleFormatError
 
-    outdir = Path(outdir)
-    src = outdir / "mesh.npz"
-    if not src.is_file():
-        raise BundleFormatError(f"{outdir} holds no mesh.npz", hint="pass a build output folder (brachyprep build writes it)")
-    try:
-        m = load_mesh_npz(src.read_bytes())
-    except (OSError, ValueError, KeyError) as exc:
-        raise BundleFormatError(f"{src} is not a brachyprep mesh file: {exc}") from None
-    warnings = []
-    record = outdir / "build.json"
-    if record.is_file():
+    target = Path(target)
+    warnings: list[str] = []
+    if target.is_dir() and not (target / "mesh.npz").is_file() and (target / BUNDLE_FILE_NAME).is_file():
+        target = target / BUNDLE_FILE_NAME
+    if target.is_file():
+        outdir = target.parent
+        with open_bundle(target) as b:
+            names = b.region_names
+            m = {"points": b.points, "tets": b.tets, "region": b.region, "region_names": names,
+                 "interfaces": {n: b.read(f"/mesh/interfaces/{n}") for n in names[1:] if f"/mesh/interfaces/{n}" in b}}
+            warnings = list(b.json("/quality/report_json").get("warnings", []))
+    else:
+        outdir = target
+        src = outdir / "mesh.npz"
+        if not src.is_file():
+            raise BundleFormatError(f"{outdir} holds no mesh.npz or {BUNDLE_FILE_NAME}",
+                                    hint="pass a bundle file or a build output folder (brachyprep build writes both)")
         try:
-            stages = json.loads(record.read_text()).get("stages", {})
-            warnings = [w for name in ("mesh", "renumber") for w in stages.get(name, {}).get("warnings", [])]
-        except (OSError, ValueError):
-            pass
+            m = load_mesh_npz(src.read_bytes())
+        except (OSError, ValueError, KeyError) as exc:
+            raise BundleFormatError(f"{src} is not a brachyprep mesh file: {exc}") from None
+        record = outdir / "build.json"
+        if record.is_file():
+            try:
+                stages = json.loads(record.read_text()).get("stages", {})
+                warnings = [w for name in ("mesh", "renumber") for w in stages.get(name, {}).get("warnings", [])]
+            except (OSError, ValueError):
+                pass
     pts = m["points"]
     box = np.stack([pts.min(axis=0), pts.max(axis=0)])
     data, page = build_report(pts, m["tets"], m["region"], m["region_names"], m["interfaces"], box, warnings)

@@ -123,6 +123,22 @@ def stage_key(stage: dag.Stage, cfg: Any, input_digests: list[str]) -> str:
     return hashlib.sha256(canonical_json(payload).encode()).hexdigest()
 
 
+@dataclass(frozen=True)
+class BuildContext:
+    """What a sink stage gets besides its inputs: where to write and how the build went so far.
+
+    stages : records (status, seconds, key, digest, ...) of the stage's ancestors.
+    manifest : the input files' [{path, size, sha256}].
+    """
+
+    outdir: Path
+    key: str
+    scene: Scene
+    manifest: list
+    stages: dict
+    versions: dict
+
+
 def run_build(
     source: Source,
     scene: Scene,
@@ -186,12 +202,20 @@ def run_build(
         cfg = stage.configure(scene)
         rec.key = stage_key(stage, cfg, [digests[d] for d in stage.inputs])
         hit = None if force else store.load(name, rec.key)
+        if hit is not None and stage.sink and not (stage.intact and stage.intact(hit.value, outdir)):
+            hit = None  # the file a sink wrote is gone or changed: write it again
         if hit is not None:
             value, rec.digest, rec.status = hit.value, hit.digest, "cached"
         else:
             args = [get_source() if d == dag.SOURCE else artifacts[d] for d in stage.inputs]
+            kwargs = {}
+            if stage.sink:
+                with lock:
+                    done = {n: dataclasses.asdict(r) for n, r in records.items() if n in dag.ancestors(name, stages)}
+                kwargs["ctx"] = BuildContext(outdir=outdir, key=rec.key, scene=scene, manifest=manifest,
+                                             stages=done, versions=package_versions())
             try:
-                value = stage.func(*args, cfg)
+                value = stage.func(*args, cfg, **kwargs)
             except BrachyprepError:
                 rec.status = "failed"
                 raise

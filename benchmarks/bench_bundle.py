@@ -1,0 +1,60 @@
+"""Bundle write: size and time with and without compression, and validation / open time, on the sample.
+
+    python benchmarks/bench_bundle.py [--repeats 3]
+
+The sample is built once (all stages); the bundle is then written ``repeats``
+times per compression setting from the same artifacts (median time).  gzip
+(level ``tol.bundle_gzip_level``, with shuffle) is the baseline's alternative:
+``none`` still chunks and fletcher32-checks the large datasets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import machine_info, median_time, table  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args(argv)
+    from brachyprep.pipeline.build import build
+    from brachyprep.pipeline.bundle import write_bundle
+    from brachyprep.pipeline.scene import load_scene
+    from brachyprep.runtime.bundle import open_bundle, validate
+    from brachyprep.samples.generate import sample_dir
+
+    tmp = Path(tempfile.mkdtemp())
+    r = build(sample_dir(), outdir=tmp / "build")
+    a = r.artifacts
+    scene = load_scene(sample_dir() / "scene.toml")
+    print(machine_info())
+    rows = []
+    for comp in ("none", "gzip"):
+        path = tmp / f"{comp}.vtkhdf"
+
+        def write():
+            return write_bundle(path, mesh=a["renumber"], contours=a["extract"], surfaces=a["tile"], kinv=a["kinv"],
+                                tags=a["tag"], quality=a["report"], scene=scene.data, scene_sha256=scene.digest,
+                                provenance={}, compression=comp)
+
+        t, (_, sizes) = median_time(write, args.repeats)
+        tv, res = median_time(lambda: validate(path), args.repeats)
+        t0 = time.perf_counter()
+        with open_bundle(path) as b:
+            b.points, b.tets, b.read("/fem/kinv/nodes")
+        t_open = time.perf_counter() - t0
+        rows.append([comp, path.stat().st_size / 2**20, sizes.get("tags", 0.0), sizes.get("fem", 0.0), t, tv, t_open, res.ok])
+    print(table(["compression", "file MB", "tags MB", "fem MB", "write s (median)", "validate s", "open + mesh s", "valid"], rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

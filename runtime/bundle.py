@@ -1,0 +1,442 @@
+"""The brachyprep bundle: layout, checksums, validator and lazy reader (numpy + h5py only).
+
+The layout lives in ``schemas/bundle.schema.json`` (the single source of truth):
+groups, datasets with dtypes and symbolic shapes (``["3n", "3c"]``), attributes,
+units and frames.  The writer (:mod:`brachyprep.pipeline.bundle`) checks every
+dataset it writes against it; :func:`validate` checks a file against it and
+against the invariants the runtime relies on; :class:`Bundle` reads a file
+lazily (K^-1 is never read whole unless asked for).
+
+Integrity: every dataset has an attribute ``sha256`` (see :func:`sha256_of`);
+chunked datasets also carry HDF5's fletcher32 filter, so HDF5 verifies each
+chunk it reads, lazy reads included.  :class:`Bundle` verifies the SHA-256 of
+every dataset it reads whole.
+
+Versioning: ``format_version`` is semver.  A reader refuses a different major
+version, accepts any minor (a new minor only adds) and ignores what it does not
+know.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from brachyprep.runtime.errors import BundleFormatError
+
+__all__ = ["FORMAT", "FORMAT_VERSION", "BUNDLE_FILE_NAME", "layout", "sha256_of", "match_entry", "Dims",
+           "validate", "Validation", "Bundle", "open_bundle"]
+
+log = logging.getLogger(__name__)
+
+
+def layout() -> dict:
+    """The parsed ``schemas/bundle.schema.json``."""
+    from brachyprep.schemas import load_schema
+
+    return load_schema("bundle")
+
+
+FORMAT = "brachyprep-bundle"
+FORMAT_VERSION = layout()["format_version"]
+BUNDLE_FILE_NAME = layout()["file_name"]
+_NUMERIC = {"float64", "float32", "int64", "int32", "uint8", "uint16", "int16", "bool"}
+
+
+def _is_string_dtype(dt: np.dtype) -> bool:
+    import h5py
+
+    return dt.kind in "OSU" or h5py.check_string_dtype(dt) is not None
+
+
+def sha256_of(values: Any) -> str:
+    """SHA-256 of a dataset's values: little-endian C-order bytes; strings UTF-8, each + NUL."""
+    a = np.asarray(values)
+    h = hashlib.sha256()
+    if a.dtype.kind in "OSU":
+        for s in a.reshape(-1):
+            h.update((s.decode() if isinstance(s, bytes) else str(s)).encode() + b"\0")
+    else:
+        h.update(str(a.dtype.newbyteorder("<") if a.dtype.byteorder == ">" else a.dtype.str).encode())
+        h.update(np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes())
+    return h.hexdigest()
+
+
+def match_entry(path: str) -> tuple[dict | None, dict[str, str]]:
+    """The layout entry describing an HDF5 path (patterns like ``/surfaces/{name}/faces``), and the bindings."""
+    for e in layout()["entries"]:
+        if e["path"] == path:
+            return e, {}
+    for e in layout()["entries"]:
+        if "{" in e["path"]:
+            rx = "^" + re.sub(r"\\\{(\w+)\\\}", r"(?P<\1>[^/]+)", re.escape(e["path"])) + "$"
+            m = re.match(rx, path)
+            if m:
+                return e, m.groupdict()
+    return None, {}
+
+
+def _implied_groups() -> set[str]:
+    """Groups implied by the layout's dataset paths (intermediate groups of patterns included, as patterns)."""
+    out = set()
+    for e in layout()["entries"]:
+        parts = e["path"].strip("/").split("/")
+        for i in range(1, len(parts) + (e["kind"] == "group")):
+            out.add("/" + "/".join(parts[:i]))
+    return out
+
+
+def _group_described(path: str) -> bool:
+    for g in _implied_groups():
+        rx = "^" + re.sub(r"\\\{(\w+)\\\}", r"[^/]+", re.escape(g)) + "$"
+        if re.match(rx, path):
+            return True
+    return False
+
+
+_DIM = re.compile(r"^(\d*)([A-Za-z]+)?(?:\+(\d+))?$")
+
+
+@dataclass
+class Dims:
+    """Bindings of the layout's dimension symbols (n, k, c, ...) to sizes, checked for consistency."""
+
+    values: dict[str, int] = field(default_factory=dict)
+
+    def check(self, shape_spec: list, shape: tuple[int, ...], local: dict[str, int] | None = None) -> str | None:
+        """None if ``shape`` fits ``shape_spec`` (binding unbound symbols), else a message."""
+        if len(shape_spec) != len(shape):
+            return f"rank {len(shape)}, expected {len(shape_spec)} {shape_spec}"
+        for spec, size in zip(shape_spec, shape):
+            if isinstance(spec, int):
+                if size != spec:
+                    return f"shape {tuple(shape)}, expected {shape_spec}"
+                continue
+            m = _DIM.match(str(spec))
+            if not m:
+                return f"bad shape expression {spec!r} in the layout"
+            a = int(m.group(1) or 1)
+            sym = m.group(2)
+            b = int(m.group(3) or 0)
+            if sym is None:
+                if size != a + b:
+                    return f"shape {tuple(shape)}, expected {shape_spec}"
+                continue
+            table = local if (local is not None and sym in layout().get("local_dimensions", [])) else self.values
+            if sym in table:
+                if size != a * table[sym] + b:
+                    return f"shape {tuple(shape)}, expected {shape_spec} with {sym} = {table[sym]}"
+            else:
+                if (size - b) % a or size < b:
+                    return f"shape {tuple(shape)} does not fit {shape_spec}"
+                table[sym] = (size - b) // a
+        return None
+
+
+def dtype_ok(spec: str, dt: np.dtype) -> bool:
+    allowed = spec.split("|")
+    if "string" in allowed or "ascii" in allowed:
+        return _is_string_dtype(dt)
+    return np.dtype(dt).name in allowed
+
+
+def _major(version: str) -> int | None:
+    m = re.match(r"^(\d+)\.(\d+)\.(\d+)", str(version))
+    return int(m.group(1)) if m else None
+
+
+def _attr_str(v: Any) -> str:
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.ndarray) and v.shape == ():
+        return _attr_str(v[()])
+    return str(v)
+
+
+@dataclass
+class Validation:
+    """What :func:`validate` found: ``violations`` (empty = valid), ``unknown`` paths, and a summary."""
+
+    path: str
+    violations: list[str] = field(default_factory=list)
+    unknown: list[str] = field(default_factory=list)
+    summary: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return not self.violations
+
+
+def validate(path: str | Path, *, checksums: bool = True, invariants: bool = True) -> Validation:
+    """Check a bundle against the layout, its checksums and the runtime's invariants.
+
+    Violations found: unreadable file, wrong format or unknown major version,
+    missing required group/dataset/attribute, wrong dtype or shape (dimension
+    symbols must agree), checksum mismatch (or a chunk HDF5 cannot read), NaN
+    or inf in float data, non-right-handed or degenerate tets, indices out of
+    range.  Paths the layout does not describe are listed in ``unknown`` (not
+    violations: a newer minor version may add them).
+    """
+    import h5py
+
+    path = Path(path)
+    res = Validation(str(path))
+    v = res.violations
+    try:
+        f = h5py.File(path, "r")
+    except (OSError, ValueError) as exc:
+        v.append(f"{path}: not a readable HDF5 file ({exc})")
+        return res
+    with f:
+        fmt = _attr_str(f.attrs.get("format", ""))
+        ver = _attr_str(f.attrs.get("format_version", ""))
+        if fmt != FORMAT:
+            v.append(f"root attribute format = {fmt!r}, expected {FORMAT!r}")
+        major = _major(ver)
+        if major is None:
+            v.append(f"root attribute format_version = {ver!r} is not a semver string")
+        elif major != _major(FORMAT_VERSION):
+            v.append(f"format_version {ver} has major version {major}; this reader understands {_major(FORMAT_VERSION)}.x only")
+            return res  # a different major may mean anything: do not interpret further
+        for name, spec in layout()["root_attributes"].items():
+            if spec.get("required", True) and name not in f.attrs:
+                v.append(f"root attribute {name} is missing")
+        dims = Dims()
+        seen: set[str] = set()
+        datasets: dict[str, Any] = {}
+
+        def visit(name: str, obj) -> None:
+            p = "/" + name
+            if isinstance(obj, h5py.Group):
+                entry, _ = match_entry(p)
+                if entry is None and not _group_described(p):
+                    res.unknown.append(p)
+                return
+            entry, _ = match_entry(p)
+            if entry is None or entry["kind"] != "dataset":
+                res.unknown.append(p)
+                return
+            seen.add(entry["path"])
+            datasets[p] = (obj, entry)
+
+        f.visititems(visit)
+        # required entries
+        for e in layout()["entries"]:
+            if "{" in e["path"]:
+                continue
+            parent_optional = any(
+                (not g.get("required", True)) and e["path"].startswith(g["path"] + "/")
+                for g in layout()["entries"] if g["kind"] == "group")
+            present = e["path"] in f
+            if not present:
+                if e.get("required", True) and not parent_optional:
+                    v.append(f"{e['path']}: required {e['kind']} is missing")
+                elif parent_optional and e.get("required", True) is False:
+                    parent = next(g["path"] for g in layout()["entries"] if g["kind"] == "group" and e["path"].startswith(g["path"] + "/"))
+                    if parent in f:
+                        v.append(f"{e['path']}: missing although {parent} is present")
+                continue
+            obj = f[e["path"]]
+            for aname, aspec in e.get("attributes", {}).items():
+                if aname not in obj.attrs:
+                    if aspec.get("required", True):
+                        v.append(f"{e['path']}: attribute {aname} is missing")
+                    continue
+                val = obj.attrs[aname]
+                if aspec["dtype"] == "ascii":
+                    if not isinstance(val, (bytes, np.bytes_)):
+                        v.append(f"{e['path']}: attribute {aname} must be a fixed-length ASCII string (VTK rejects others)")
+                if "value" in aspec and (np.asarray(val).tolist() if not isinstance(val, (bytes, str, np.bytes_)) else _attr_str(val)) != aspec["value"]:
+                    v.append(f"{e['path']}: attribute {aname} = {_attr_str(val)!r}, expected {aspec['value']!r}")
+        # datasets: dtype, shape, checksum, finiteness
+        for p, (obj, e) in sorted(datasets.items(), key=lambda kv: layout()["entries"].index(kv[1][1])):
+            if not dtype_ok(e["dtype"], obj.dtype):
+                v.append(f"{p}: dtype {obj.dtype}, expected {e['dtype']}")
+                continue
+            msg = dims.check(e["shape"], obj.shape, local={} if "{" in e["path"] else None)
+            if msg:
+                v.append(f"{p}: {msg}")
+            if checksums:
+                want = _attr_str(obj.attrs.get("sha256", ""))
+                try:
+                    data = obj[()]
+                except OSError as exc:
+                    v.append(f"{p}: cannot be read (corrupt chunk: {exc})")
+                    continue
+                if not want:
+                    v.append(f"{p}: no sha256 attribute")
+                elif sha256_of(data) != want:
+                    v.append(f"{p}: checksum mismatch (sha256 differs from the stored one)")
+                if obj.dtype.kind == "f" and not np.all(np.isfinite(data)):
+                    v.append(f"{p}: {int(np.sum(~np.isfinite(data)))} NaN/inf values")
+        res.summary = {"format_version": ver, **{k: int(val) for k, val in dims.values.items()},
+                       "kinv_mode": _attr_str(f["/fem/kinv"].attrs.get("mode", "")) if "/fem/kinv" in f else None,
+                       "size_mb": path.stat().st_size / 2**20}
+        if invariants and not any("missing" in m or "dtype" in m for m in v):
+            _invariants(f, dims, v)
+    return res
+
+
+def _invariants(f, dims: Dims, v: list[str]) -> None:
+    """Index ranges, cell layout and right-handedness (what the runtime relies on)."""
+    n, k = dims.values.get("n", 0), dims.values.get("k", 0)
+    g = f["/VTKHDF"]
+
+    def rng(p: str, arr: np.ndarray, lo: int, hi: int) -> None:
+        if arr.size and (arr.min() < lo or arr.max() >= hi):
+            v.append(f"{p}: index out of range [{lo}, {hi}) (min {arr.min()}, max {arr.max()})")
+
+    try:
+        conn, off, types = g["Connectivity"][()], g["Offsets"][()], g["Types"][()]
+        pts = g["Points"][()]
+    except OSError as exc:
+        v.append(f"/VTKHDF: cannot be read ({exc})")
+        return
+    for name, want in (("NumberOfPoints", n), ("NumberOfCells", k), ("NumberOfConnectivityIds", 4 * k)):
+        got = g[name][()].tolist() if name in g else None
+        if got != [want]:
+            v.append(f"/VTKHDF/{name} = {got}, expected [{want}]")
+    if not np.array_equal(off, 4 * np.arange(k + 1)):
+        v.append("/VTKHDF/Offsets: not 0, 4, 8, ... (every cell must be a tet)")
+    if np.any(types != 10):
+        v.append(f"/VTKHDF/Types: {int(np.sum(types != 10))} cells are not VTK_TETRA (10)")
+    rng("/VTKHDF/Connectivity", conn, 0, n)
+    if conn.size and conn.min() >= 0 and conn.max() < n and np.all(np.isfinite(pts)):
+        t = conn.reshape(-1, 4)
+        p = pts[t]
+        vol = np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0])) / 6.0
+        if np.any(vol <= 0):
+            v.append(f"/VTKHDF/Connectivity: {int(np.sum(vol <= 0))} tets are not right-handed (signed volume <= 0)")
+    r = dims.values.get("r", 0)
+    for p, lo, hi in (("/VTKHDF/CellData/region", 0, r), ("/fem/fixed_nodes", 0, n), ("/fem/kinv/nodes", 0, n),
+                      ("/mesh/node_elements/indices", 0, k), ("/tags/element", -1, k), ("/fem/K/indices", 0, 3 * n)):
+        if p in f:
+            rng(p, f[p][()], lo, hi)
+    if "/mesh/interfaces" in f:
+        for name, ds in f["/mesh/interfaces"].items():
+            rng(f"/mesh/interfaces/{name}", ds[()], 0, n)
+    if "/fem/K/indptr" in f:
+        ip = f["/fem/K/indptr"][()]
+        if ip.size and (ip[0] != 0 or ip[-1] != dims.values.get("nnz", -1) or np.any(np.diff(ip) < 0)):
+            v.append("/fem/K/indptr: not a CSR row pointer over /fem/K/data")
+    if "/fem/K" in f:
+        shp = np.asarray(f["/fem/K"].attrs.get("shape", [])).tolist()
+        if shp != [3 * n, 3 * n]:
+            v.append(f"/fem/K: attribute shape = {shp}, expected [{3 * n}, {3 * n}]")
+    if "/fem/kinv" in f:
+        mode = _attr_str(f["/fem/kinv"].attrs.get("mode", ""))
+        if mode not in ("full", "needle"):
+            v.append(f"/fem/kinv: mode = {mode!r}, expected 'full' or 'needle'")
+        elif mode == "full" and dims.values.get("c") != n:
+            v.append(f"/fem/kinv: mode 'full' but {dims.values.get('c')} of {n} nodes stored")
+
+
+def _refuse(path: Path, f) -> None:
+    fmt = _attr_str(f.attrs.get("format", ""))
+    ver = _attr_str(f.attrs.get("format_version", ""))
+    if fmt != FORMAT:
+        raise BundleFormatError(f"{path} is not a brachyprep bundle (format = {fmt!r})", hint="pass a bundle.vtkhdf written by brachyprep build")
+    if _major(ver) != _major(FORMAT_VERSION):
+        raise BundleFormatError(f"{path}: bundle format {ver} is not readable by this brachyprep (reads {_major(FORMAT_VERSION)}.x)",
+                                hint="rebuild the bundle or use a matching brachyprep version")
+
+
+class Bundle:
+    """A bundle opened for reading.  Datasets are read on first use and their SHA-256 verified then.
+
+    ``read(path)`` returns a whole dataset (verified); ``dataset(path)`` the lazy h5py
+    dataset (chunks verified by fletcher32 as they are read): the simulator reads the
+    rows of ``/fem/kinv/block`` it needs through it.  Use as a context manager or call
+    :meth:`close`.
+    """
+
+    def __init__(self, path: str | Path, *, verify: bool = True):
+        import h5py
+
+        self.path = Path(path)
+        self.verify = verify
+        try:
+            self._f = h5py.File(self.path, "r")
+        except (OSError, ValueError) as exc:
+            raise BundleFormatError(f"{self.path}: cannot open the bundle ({exc})", hint="check the path; rebuild it with brachyprep build") from None
+        try:
+            _refuse(self.path, self._f)
+        except BundleFormatError:
+            self._f.close()
+            raise
+        self._cache: dict[str, np.ndarray] = {}
+        self.format_version = _attr_str(self._f.attrs["format_version"])
+
+    def __enter__(self) -> "Bundle":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._f.close()
+
+    def __contains__(self, path: str) -> bool:
+        return path in self._f
+
+    def attrs(self, path: str = "/") -> dict:
+        return {k: (_attr_str(a) if isinstance(a, (bytes, str, np.bytes_)) else a) for k, a in self._f[path].attrs.items()}
+
+    def dataset(self, path: str):
+        if path not in self._f:
+            raise BundleFormatError(f"{self.path}: dataset {path} is missing", hint="rebuild the bundle")
+        return self._f[path]
+
+    def read(self, path: str) -> np.ndarray:
+        if path not in self._cache:
+            ds = self.dataset(path)
+            try:
+                data = ds[()]
+            except OSError as exc:
+                raise BundleFormatError(f"{self.path}: {path} is corrupt ({exc})", hint="rebuild the bundle") from None
+            if self.verify and sha256_of(data) != _attr_str(ds.attrs.get("sha256", "")):
+                raise BundleFormatError(f"{self.path}: {path} fails its checksum", hint="the file is damaged; rebuild it")
+            if isinstance(data, bytes):
+                data = data.decode()
+            elif isinstance(data, np.ndarray) and data.dtype.kind == "O":
+                data = np.array([d.decode() if isinstance(d, bytes) else d for d in data.reshape(-1)], dtype=object).reshape(data.shape)
+            self._cache[path] = data
+        return self._cache[path]
+
+    def json(self, path: str) -> dict:
+        return json.loads(self.read(path))
+
+    # convenience views (all in the scene frame, mm)
+    @property
+    def points(self) -> np.ndarray:
+        return self.read("/VTKHDF/Points")
+
+    @property
+    def tets(self) -> np.ndarray:
+        return self.read("/VTKHDF/Connectivity").reshape(-1, 4)
+
+    @property
+    def region(self) -> np.ndarray:
+        return self.read("/VTKHDF/CellData/region")
+
+    @property
+    def region_names(self) -> list[str]:
+        return [str(s) for s in self.read("/regions/names")]
+
+    def K(self):
+        import scipy.sparse as sp
+
+        shape = tuple(int(s) for s in self._f["/fem/K"].attrs["shape"])
+        return sp.csr_matrix((self.read("/fem/K/data"), self.read("/fem/K/indices"), self.read("/fem/K/indptr")), shape=shape)
+
+
+def open_bundle(path: str | Path, *, verify: bool = True) -> Bundle:
+    """Open a bundle for reading (see :class:`Bundle`); BundleFormatError if it is not one this reader accepts."""
+    return Bundle(path, verify=verify)

@@ -1,0 +1,316 @@
+"""Stage bundle + brachyprep validate: layout, round trip, VTK readers, corruption, PHI, atomicity."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from brachyprep.cli.main import main
+from brachyprep.pipeline.build import build
+from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, layout, open_bundle, sha256_of, validate
+from brachyprep.runtime.errors import BundleFormatError
+from brachyprep.samples.generate import sample_dir
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bundle")
+    return build(sample_dir(), outdir=out)
+
+
+@pytest.fixture()
+def copy(built, tmp_path):
+    dst = tmp_path / BUNDLE_FILE_NAME
+    shutil.copy(built.outdir / BUNDLE_FILE_NAME, dst)
+    return dst
+
+
+def test_round_trip_matches_the_stage_artifacts(built):
+    a = built.artifacts
+    m, k, t, cs = a["renumber"], a["kinv"], a["tag"], a["extract"]
+    with open_bundle(built.outdir / BUNDLE_FILE_NAME) as b:
+        assert b.attrs()["format"] == "brachyprep-bundle" and b.format_version == "1.0.0"
+        assert np.array_equal(b.points, m.points) and np.array_equal(b.tets, m.tets)
+        assert np.array_equal(b.region, m.region) and b.region_names == list(m.region_names)
+        assert np.array_equal(np.nonzero(b.read("/VTKHDF/PointData/fixed"))[0], np.sort(m.fixed))
+        assert abs(b.K() - k.K).max() == 0
+        assert np.array_equal(b.dataset("/fem/kinv/block")[:], k.block) and np.array_equal(b.read("/fem/kinv/nodes"), k.nodes)
+        ka = b.attrs("/fem/kinv")
+        assert ka["mode"] == "needle" and ka["dtype"] == "float64" and ka["residual"] == pytest.approx(k.checks["residual"])
+        assert np.array_equal(b.read("/tags/element"), t.element) and np.array_equal(b.read("/tags/weights"), t.weights)
+        assert np.array_equal(b.read("/images/pixels"), cs.images.pixels)
+        assert np.array_equal(b.read("/frames/patient_from_scene"), cs.patient_from_scene)
+        # materials per region from the scene (prostate: E 0.06 MPa, nu 0.49)
+        i = b.region_names.index("prostate")
+        assert b.read("/regions/youngs_modulus")[i] == 0.06 and b.read("/regions/poissons_ratio")[i] == 0.49
+        assert "D4" in list(b.read("/template/hole_names")) and len(b.read("/template/holes_over_target")) > 10
+        assert b.json("/quality/report_json")["overall"]["tets"] == len(m.tets)
+        prov = b.json("/provenance/record_json")
+        assert prov["scene"]["sha256"] == b.attrs()["scene_sha256"] and set(prov["stages"]) >= {"extract", "kinv", "tag"}
+        assert all(set(e) == {"sha256", "size"} for e in prov["inputs"])  # no paths
+        # the culled contours rebuild the cull stage's loops
+        st = a["tile"].contours.structure("prostate")
+        loops = b.read("/contours/prostate/loops")
+        assert len(loops) == sum(len(p.loops) for p in st.planes)
+        assert np.array_equal(b.read("/contours/prostate/points")[: loops[0, 2]], st.planes[0].loops[0].points)
+
+
+def test_the_writer_writes_only_what_the_layout_describes_and_everything_validates(built):
+    res = validate(built.outdir / BUNDLE_FILE_NAME)
+    assert res.ok, res.violations
+    assert res.unknown == []
+    s = res.summary
+    m = built.artifacts["renumber"]
+    assert (s["n"], s["k"], s["c"], s["s"], s["R"], s["C"]) == (len(m.points), len(m.tets), len(built.artifacts["kinv"].nodes), 12, 480, 640)
+    # every required entry of the layout is present, and every dataset carries a checksum
+    with h5py.File(built.outdir / BUNDLE_FILE_NAME, "r") as f:
+        for e in layout()["entries"]:
+            if "{" not in e["path"] and e.get("required", True):
+                assert e["path"] in f, e["path"]
+        f.visititems(lambda name, o: isinstance(o, h5py.Dataset) and (len(o.attrs.get("sha256", "")) == 64 or pytest.fail(name)))
+        assert f["/fem/kinv/block"].fletcher32 and f["/tags/weights"].compression == "gzip"
+
+
+def test_the_writer_refuses_a_dataset_the_layout_does_not_describe(tmp_path):
+    from brachyprep.pipeline.bundle import _Writer
+    from brachyprep.runtime.errors import InternalError
+
+    with h5py.File(tmp_path / "x.h5", "w") as f:
+        w = _Writer(f, "none")
+        w.put("/VTKHDF/Points", np.zeros((5, 3)))
+        with pytest.raises(InternalError, match="not described"):
+            w.put("/fem/extra", np.zeros(3))
+        with pytest.raises(InternalError, match="dtype"):
+            w.put("/VTKHDF/Types", np.zeros(4, np.int32))
+        with pytest.raises(InternalError, match="n = 5"):
+            w.put("/VTKHDF/PointData/fixed", np.zeros(6, np.uint8))
+
+
+def test_pyvista_and_vtk_hdf_reader_open_the_bundle(built):
+    import pyvista as pv
+    import vtk
+
+    path = str(built.outdir / BUNDLE_FILE_NAME)
+    m = built.artifacts["renumber"]
+    g = pv.read(path)
+    assert g.n_cells == len(m.tets) and g.n_points == len(m.points)
+    assert set(np.unique(g.celltypes).tolist()) == {10}
+    assert np.array_equal(np.asarray(g.cell_data["region"]), m.region)
+    r = vtk.vtkHDFReader()
+    r.SetFileName(path)
+    r.Update()
+    o = r.GetOutput()
+    assert o.GetNumberOfCells() == len(m.tets) and o.GetCellType(0) == 10
+    assert o.GetCellData().GetArray("region").GetRange() == (0.0, float(len(m.region_names) - 1))
+
+
+def _rewrite(path: Path, ds_path: str, fn) -> None:
+    """Change a dataset's values and refresh its checksum (so only the semantic check can catch it)."""
+    with h5py.File(path, "r+") as f:
+        ds = f[ds_path]
+        data = fn(ds[()])
+        attrs = dict(ds.attrs)
+        del f[ds_path]
+        new = f.create_dataset(ds_path, data=data)
+        for k, v in attrs.items():
+            new.attrs[k] = v
+        new.attrs["sha256"] = sha256_of(data)
+
+
+def _flip_byte(path: Path, ds_path: str, at: int = 100) -> None:
+    with h5py.File(path, "r") as f:
+        ds = f[ds_path]
+        off = ds.id.get_offset() if ds.chunks is None else ds.id.get_chunk_info(0).byte_offset
+    with open(path, "r+b") as fh:
+        fh.seek(off + at)
+        b = fh.read(1)
+        fh.seek(off + at)
+        fh.write(bytes([b[0] ^ 0xFF]))
+
+
+@pytest.mark.parametrize("case, expect", [
+    ("flip-contiguous", "/VTKHDF/Points: checksum mismatch"),
+    ("flip-chunked", "/fem/kinv/block: cannot be read"),
+    ("drop", "/fem/K/data: required dataset is missing"),
+    ("major", "major version 2"),
+    ("nan", "/fem/kinv/block: 1 NaN/inf values"),
+    ("left-handed", "not right-handed"),
+    ("index", "/fem/fixed_nodes: index out of range"),
+    ("dtype", "/VTKHDF/Types: dtype int32"),
+    ("type-attr", "fixed-length ASCII"),
+])
+def test_the_validator_catches_each_corruption(copy, case, expect):
+    if case == "flip-contiguous":
+        _flip_byte(copy, "/VTKHDF/Points")
+    elif case == "flip-chunked":
+        _flip_byte(copy, "/fem/kinv/block", at=5000)
+    elif case == "drop":
+        with h5py.File(copy, "r+") as f:
+            del f["/fem/K/data"]
+    elif case == "major":
+        with h5py.File(copy, "r+") as f:
+            f.attrs["format_version"] = "2.0.0"
+    elif case == "nan":
+        _rewrite(copy, "/fem/kinv/block", lambda a: np.where(np.arange(a.size).reshape(a.shape) == 7, np.nan, a))
+    elif case == "left-handed":
+        _rewrite(copy, "/VTKHDF/Connectivity", lambda a: np.concatenate([a[[1, 0, 2, 3]], a[4:]]))
+    elif case == "index":
+        _rewrite(copy, "/fem/fixed_nodes", lambda a: np.concatenate([[10**6], a[1:]]))
+    elif case == "dtype":
+        _rewrite(copy, "/VTKHDF/Types", lambda a: a.astype(np.int32))
+    elif case == "type-attr":
+        with h5py.File(copy, "r+") as f:
+            f["/VTKHDF"].attrs["Type"] = "UnstructuredGrid"  # variable-length: VTK 9.3 rejects it
+    res = validate(copy)
+    assert not res.ok
+    assert any(expect in v for v in res.violations), res.violations
+
+
+def test_validate_cli_exit_codes_and_listing(copy, capsys):
+    assert main(["validate", str(copy)]) == 0
+    assert "valid brachyprep bundle 1.0.0" in capsys.readouterr().out
+    _flip_byte(copy, "/VTKHDF/Points")
+    with h5py.File(copy, "r+") as f:
+        del f["/regions/names"]
+    assert main(["validate", str(copy)]) == 2
+    err = capsys.readouterr().err
+    assert "2 violation(s)" in err and "/regions/names: required dataset is missing" in err and "/VTKHDF/Points: checksum" in err
+    assert main(["validate", str(copy.parent / "missing.vtkhdf")]) == 2
+
+
+def test_the_runtime_refuses_a_new_major_and_a_corrupt_dataset(copy):
+    with open_bundle(copy) as b:
+        assert len(b.points) > 0
+    _flip_byte(copy, "/VTKHDF/Points")
+    with open_bundle(copy) as b, pytest.raises(BundleFormatError, match="fails its checksum"):
+        b.points
+    with h5py.File(copy, "r+") as f:
+        f.attrs["format_version"] = "2.1.0"
+    with pytest.raises(BundleFormatError, match="not readable by this brachyprep"):
+        open_bundle(copy)
+    with h5py.File(copy, "r+") as f:
+        f.attrs["format_version"] = "1.7.0"  # a newer minor only adds: still readable
+        f.create_dataset("/future/extra", data=np.arange(3))
+    with open_bundle(copy) as b:
+        assert b.format_version == "1.7.0"
+    assert validate(copy).unknown == ["/future", "/future/extra"]
+
+
+def test_no_patient_identity_in_the_bundle(tmp_path):
+    import pydicom
+
+    src = tmp_path / "DOEHOFFMANN_JANEQ_MRN4711XYZ"  # patient dirs are often named after the patient
+    shutil.copytree(sample_dir(), src)
+    uids = set()
+    for p in src.glob("*.dcm"):
+        ds = pydicom.dcmread(p)
+        ds.PatientName = "DOEHOFFMANN^JANEQ"
+        ds.PatientID = "MRN4711XYZ"
+        ds.PatientBirthDate = "19591231"
+        ds.InstitutionName = "ST ELSEWHERE HOSPITAL"
+        uids.add(str(ds.StudyInstanceUID))
+        ds.save_as(p)
+    r = build(src, outdir=tmp_path / "out")
+    path = r.outdir / BUNDLE_FILE_NAME
+    raw = path.read_bytes()
+    texts = [raw]
+    with h5py.File(path, "r") as f:  # compressed datasets and attributes, decoded
+        def grab(name, o):
+            for v in o.attrs.values():
+                texts.append(str(v).encode())
+            if isinstance(o, h5py.Dataset) and o.dtype.kind in "OS":
+                texts.append(str(o[()]).encode())
+        f.visititems(grab)
+        texts.extend(str(v).encode() for v in f.attrs.values())
+        study = f.attrs["study_hash"]
+    blob = b"\n".join(texts)
+    # long strings only: 3-byte ones occur by chance in 100 MB of compressed data
+    for secret in [b"DOEHOFFMANN", b"JANEQ", b"MRN4711XYZ", b"19591231", b"ST ELSEWHERE", *(u.encode() for u in uids)]:
+        assert secret not in blob, secret
+    from brachyprep.pipeline.bundle import study_hash
+
+    assert len(study) == 64 and study == study_hash(uids)[0]
+
+
+def test_an_interrupted_write_leaves_the_previous_bundle_and_no_partial_file(built, tmp_path):
+    from brachyprep.pipeline import bundle as bundle_mod
+
+    a = built.artifacts
+    target = tmp_path / BUNDLE_FILE_NAME
+    shutil.copy(built.outdir / BUNDLE_FILE_NAME, target)
+    before = target.read_bytes()
+
+    def boom(path):
+        if path == "/fem/kinv/block":
+            raise KeyboardInterrupt  # e.g. Ctrl-C halfway through
+
+    with pytest.raises(KeyboardInterrupt):
+        bundle_mod.write_bundle(target, mesh=a["renumber"], contours=a["extract"], surfaces=a["tile"], kinv=a["kinv"],
+                                tags=a["tag"], quality=a["report"], scene=_scene(),
+                                scene_sha256="x", provenance={}, progress=boom)
+    assert target.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == [BUNDLE_FILE_NAME]
+
+
+def _scene():
+    from brachyprep.pipeline.scene import load_scene
+
+    return load_scene(sample_dir() / "scene.toml").data
+
+
+def test_a_killed_build_keeps_the_old_bundle_and_the_next_build_cleans_up(built, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(built.outdir, out)
+    before = (out / BUNDLE_FILE_NAME).read_bytes()
+    code = textwrap.dedent('''
+        import sys, time
+        from pathlib import Path
+        from brachyprep.pipeline import bundle as b
+        from brachyprep.pipeline.build import build
+        real = b.write_bundle
+        def slow(*a, **k):
+            def progress(p):
+                if p == "/fem/kinv/block":
+                    print("WRITING", flush=True)
+                    time.sleep(600)
+            return real(*a, **{**k, "progress": progress})
+        b.write_bundle = slow
+        build(Path(sys.argv[1]), outdir=Path(sys.argv[2]), force=True)
+    ''')
+    proc = subprocess.Popen([sys.executable, "-c", code, str(sample_dir()), str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "WRITING"
+        tmps = list(out.glob(f".{BUNDLE_FILE_NAME}.*.tmp"))
+        assert len(tmps) == 1
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert (out / BUNDLE_FILE_NAME).read_bytes() == before and validate(out / BUNDLE_FILE_NAME).ok
+    r = build(sample_dir(), outdir=out)  # the killed run re-saved upstream stages, so the bundle is rewritten
+    assert list(out.glob(f".{BUNDLE_FILE_NAME}.*.tmp")) == [] and validate(out / BUNDLE_FILE_NAME).ok
+    r = build(sample_dir(), outdir=out)
+    assert r.records["bundle"].status == "cached"  # the file on disk is the current one
+    (out / BUNDLE_FILE_NAME).unlink()
+    r = build(sample_dir(), outdir=out)
+    assert r.records["bundle"].status == "ran" and r.records["kinv"].status == "cached"
+    assert validate(out / BUNDLE_FILE_NAME).ok
+
+
+def test_report_regenerates_from_the_bundle(copy, capsys):
+    assert main(["report", str(copy)]) == 0
+    data = json.loads((copy.parent / "quality.json").read_text())
+    assert data["overall"]["tets"] == validate(copy).summary["k"]
+    assert (copy.parent / "quality.html").stat().st_size > 10_000
