@@ -82,21 +82,50 @@ class KinvResult:
                 "nodes": int(len(self.nodes)), "block_mb": self.block.nbytes / 2**20, "seconds": self.seconds, **self.checks}
 
 
+def _rigidly_fixed(points: np.ndarray, nodes: np.ndarray) -> bool:
+    """Do fully fixed ``nodes`` hold a body against all 6 rigid motions (3 non-collinear points)?"""
+    if len(nodes) < 3:
+        return False
+    p = points[nodes] - points[nodes].mean(axis=0)
+    s = np.linalg.svd(p, compute_uv=False)
+    return bool(s[1] > tol.collinear_fixed * max(s[0], np.finfo(float).tiny))
+
+
 def _components_without_fixed(m: TetMesh) -> list[str]:
+    """Regions of parts of the mesh that the fixed nodes do not hold rigidly.
+
+    Parts are the face-connected components of the tets (a part hanging on another by a
+    node or an edge is a mechanism, not one body).  A part is held if the nodes it shares
+    with the fixed nodes or with already-held parts include 3 non-collinear points
+    (fewer leave rigid motions free: K is singular); held parts hold their neighbours.
+    """
     from scipy.sparse.csgraph import connected_components
 
-    n = len(m.points)
     t = m.tets
-    pairs = t[:, [[0, 1], [1, 2], [2, 3]]].reshape(-1, 2)
-    g = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    k = len(t)
+    faces = np.sort(t[:, [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]].reshape(-1, 3), axis=1)
+    owner = np.repeat(np.arange(k), 4)
+    _, inv, cnt = np.unique(faces, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    order = np.argsort(inv, kind="stable")
+    shared = cnt[inv[order]] == 2
+    a, b = owner[order][shared][0::2], owner[order][shared][1::2]
+    g = sp.coo_matrix((np.ones(len(a)), (a, b)), shape=(k, k))
     ncomp, label = connected_components(g, directed=False)
-    anchored = set(label[m.fixed].tolist())
-    bad = []
-    for c in range(ncomp):
-        if c not in anchored:
-            regs = np.unique(m.region[np.isin(t[:, 0], np.nonzero(label == c)[0])])
-            bad.extend(m.region_names[r] for r in regs)
-    return sorted(set(bad))
+    comp_nodes = [np.unique(t[label == c]) for c in range(ncomp)]
+    held_nodes = np.zeros(len(m.points), bool)
+    held_nodes[m.fixed] = True
+    held = np.zeros(ncomp, bool)
+    changed = True
+    while changed:
+        changed = False
+        for c in np.nonzero(~held)[0]:
+            if _rigidly_fixed(m.points, comp_nodes[c][held_nodes[comp_nodes[c]]]):
+                held[c] = True
+                held_nodes[comp_nodes[c]] = True
+                changed = True
+    bad = sorted({m.region_names[r] for c in np.nonzero(~held)[0] for r in np.unique(m.region[label == c])})
+    return bad
 
 
 def candidate_nodes(m: TetMesh, cfg: KinvConfig, contours=None) -> np.ndarray:
@@ -191,8 +220,9 @@ def kinv(m: TetMesh, contours, cfg: KinvConfig) -> KinvResult:
     nu = np.array([mats[mats_name][1] for mats_name in m.region_materials])[m.region]
     floating = _components_without_fixed(m)
     if floating:
-        raise FemError(f"region(s) {', '.join(floating)} float free: no fixed node holds them",
-                       hint="fix nodes on them (fixed.method) or leave them out of the scene")
+        raise FemError(f"region(s) {', '.join(floating)} are not held: fewer than 6 independent constraints "
+                       "(no fixed nodes, or a part hanging on the rest by a node or an edge)",
+                       hint="fix nodes on them (fixed.method), mesh them as one body with their neighbour, or leave them out of the scene")
     used_E = np.unique(E)
     if used_E.max() / used_E.min() > tol.stiffness_ratio_warn:
         warnings.append(f"stiffness ratio {used_E.max() / used_E.min():.3g} between regions: K is ill-conditioned; check the residual")

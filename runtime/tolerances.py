@@ -71,6 +71,9 @@ class Tolerances:
     stiffness_ratio_warn: float = 1e3
     #: Poisson's ratios at or above this are warned about (volumetric locking of TET4).
     nearly_incompressible: float = 0.49
+    #: Fixed points whose second singular value is below this times the first are collinear
+    #: (they leave a rotation free).
+    collinear_fixed: float = 1e-6
     #: Relative residual ||K X - E|| / ||E|| above which K^-1 is reported as inaccurate (float64).
     kinv_residual: float = 1e-10
     #: Unit right-hand sides solved (and residual columns checked) at a time by K^-1 (memory slab).

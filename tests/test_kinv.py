@@ -95,6 +95,30 @@ def test_a_floating_region_is_named():
     assert _components_without_fixed(m) == ["prostate"]
 
 
+def test_too_few_constraints_are_an_error_naming_the_region():
+    from brachyprep.pipeline.kinv import KinvConfig, kinv
+    from brachyprep.runtime.errors import FemError
+
+    pts, tets = block_mesh(nx=3, ny=3, nz=3)
+    bottom = np.nonzero(pts[:, 2] == 0)[0]
+    # one block held at its base: fine; fixed at 1 node or along a line (2 collinear nodes): rotations stay free
+    assert _components_without_fixed(_mesh(pts, tets, np.zeros(len(tets), np.int32), fixed=bottom)) == []
+    line = np.nonzero((pts[:, 2] == 0) & (pts[:, 1] == 0))[0]
+    assert len(line) == 3
+    for fixed in (bottom[:1], line):
+        assert _components_without_fixed(_mesh(pts, tets, np.zeros(len(tets), np.int32), fixed=fixed)) == ["box"]
+    # a second block hanging on the first by one corner node is a mechanism
+    corner = int(np.argmax(pts.sum(axis=1)))
+    pts2 = np.vstack([pts, pts + pts[corner]])
+    tets2 = np.vstack([tets, tets + len(pts)])
+    tets2[tets2 == len(pts)] = corner  # glue the second block's origin node onto the first block's far corner
+    region = np.r_[np.zeros(len(tets), np.int32), np.ones(len(tets), np.int32)]
+    m = _mesh(pts2, tets2, region, fixed=bottom)
+    assert _components_without_fixed(m) == ["prostate"]
+    with pytest.raises(FemError, match="prostate are not held: fewer than 6 independent constraints"):
+        kinv(m, None, KinvConfig(materials=(("box", 0.06, 0.45), ("prostate", 0.06, 0.45)), mode="full"))
+
+
 @pytest.mark.parametrize("nu", [0.45, 0.49, 0.499])
 def test_nearly_incompressible_materials_stay_accurate(nu):
     pts, tets = block_mesh(jitter=0.3)
