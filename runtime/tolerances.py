@@ -74,6 +74,9 @@ class Tolerances:
     #: Fixed points whose second singular value is below this times the first are collinear
     #: (they leave a rotation free).
     collinear_fixed: float = 1e-6
+    #: A boundary-condition switch whose pivot |KW_ii| is below this times max |diag KW| rebuilds
+    #: KW from the compliance instead of a rank-one update (which would amplify rounding).
+    sweep_pivot: float = 1e-8
     #: Relative residual ||K X - E|| / ||E|| above which K^-1 is reported as inaccurate (float64).
     kinv_residual: float = 1e-10
     #: Unit right-hand sides solved (and residual columns checked) at a time by K^-1 (memory slab).

@@ -1,0 +1,80 @@
+"""The condensed working system and its low-rank boundary-condition switch (thesis 2.2-2.3, App. B)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from brachyprep.pipeline.build import build
+from brachyprep.pipeline.fem import node_dofs
+from brachyprep.runtime.working import WorkingSystem, sweep, working_matrix
+from brachyprep.samples.generate import sample_dir
+
+
+@pytest.fixture(scope="module")
+def compliance(tmp_path_factory):
+    """C = (K^-1)_11 of 12 sample nodes along the needle path of template hole D4 (real K^-1, mm/N)."""
+    r = build(sample_dir(), outdir=tmp_path_factory.mktemp("working"), until="kinv")
+    k, m = r.artifacts["kinv"], r.artifacts["renumber"]
+    from brachyprep.pipeline.template import place_template
+    from brachyprep.pipeline.scene import load_scene
+
+    grid = place_template(load_scene(sample_dir() / "scene.toml").get("template"), r.artifacts["extract"])
+    xy = grid.hole_xy("D4")
+    d = np.linalg.norm(m.points[k.nodes, :2] - xy, axis=1)
+    pick = np.argsort(d)[:12]  # positions in the block
+    C = k.block[node_dofs(k.nodes[pick])][:, node_dofs(pick)]
+    return 0.5 * (C + C.T)
+
+
+def _rel(a, b):
+    return np.linalg.norm(a - b) / np.linalg.norm(b)
+
+
+def test_all_stuck_is_the_condensed_stiffness_and_zero_load_gives_zero(compliance):
+    C = compliance
+    w = WorkingSystem(C)
+    assert _rel(w.KW, np.linalg.inv(C)) < 1e-12
+    np.linalg.cholesky(0.5 * (w.KW + w.KW.T))  # symmetric positive definite
+    assert np.array_equal(w.solve(np.zeros(len(C))), np.zeros(len(C)))
+
+
+def test_one_switch_equals_a_fresh_solve_and_switching_back_restores(compliance):
+    w = WorkingSystem(compliance)
+    before = w.KW.copy()
+    w.switch(4)
+    assert _rel(w.KW, w.fresh()) < 1e-12
+    M = before.copy()
+    sweep(M, 4)
+    sweep(M, 4)
+    assert _rel(M, before) < 1e-12
+
+
+def test_the_mixed_solution_satisfies_u_equals_C_f(compliance):
+    """With arbitrary states, x = KW y gives the missing halves of (u, f) with u = C f."""
+    C = compliance
+    rng = np.random.default_rng(3)
+    F = rng.random(len(C)) < 0.4
+    w = WorkingSystem(C)
+    for i in np.nonzero(F)[0]:
+        w.switch(int(i))
+    assert np.array_equal(w.force_known, F)
+    y = rng.normal(size=len(C))  # u (mm) where stuck, f (N) where slipping
+    x = w.solve(y)
+    u = np.where(F, x, y)
+    f = np.where(F, y, x)
+    assert np.linalg.norm(C @ f - u) / np.linalg.norm(u) < 1e-10
+
+
+def test_ten_thousand_switches_stay_equal_to_a_fresh_solve(compliance):
+    C = compliance
+    rng = np.random.default_rng(7)
+    w = WorkingSystem(C)
+    for i in rng.integers(0, len(C), 10_000):
+        w.switch(int(i))
+    assert w.switches == 10_000
+    assert _rel(w.KW, working_matrix(C, w.force_known)) < 1e-9
+    # the thesis's worst case: every dof back to stuck at once (needle stops) returns C^-1
+    for i in np.nonzero(w.force_known)[0]:
+        w.switch(int(i))
+    assert _rel(w.KW, np.linalg.inv(C)) < 1e-9
