@@ -430,6 +430,34 @@ class Bundle:
     def region_names(self) -> list[str]:
         return [str(s) for s in self.read("/regions/names")]
 
+    def kinv_nodes(self) -> np.ndarray:
+        """(c,) the nodes whose K^-1 columns are stored, in block order."""
+        return self.read("/fem/kinv/nodes")
+
+    def compliance(self, rows, cols) -> np.ndarray:
+        """K^-1[dofs(rows), dofs(cols)] (mm/N), reading only those rows of the stored block.
+
+        rows : any nodes (by symmetry a stored column's entries are also its row's).
+        cols : nodes whose columns are stored (``kinv_nodes``); BundleFormatError otherwise.
+        This is (K^-1)_01 / (K^-1)_11 of thesis 2.2: u_rows = compliance(rows, W) @ f_W.
+        """
+        rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+        cols = np.asarray(cols, dtype=np.int64).reshape(-1)
+        stored = self.kinv_nodes()
+        where = {int(v): j for j, v in enumerate(stored)}
+        missing = [int(c) for c in cols if int(c) not in where]
+        if missing:
+            raise BundleFormatError(f"{self.path}: K^-1 columns of nodes {missing[:5]} are not stored (mode "
+                                    f"{self.attrs('/fem/kinv').get('mode')})", hint="rebuild with kinv.mode = 'full' or a larger kinv.reach")
+        rdofs = (3 * rows[:, None] + np.arange(3)).reshape(-1)
+        cdofs = (3 * np.array([where[int(c)] for c in cols])[:, None] + np.arange(3)).reshape(-1)
+        uniq, inv = np.unique(rdofs, return_inverse=True)
+        try:
+            block = self.dataset("/fem/kinv/block")[uniq, :]  # h5py wants increasing indices
+        except OSError as exc:
+            raise BundleFormatError(f"{self.path}: /fem/kinv/block is corrupt ({exc})", hint="rebuild the bundle") from None
+        return np.asarray(block[inv][:, cdofs], dtype=np.float64)
+
     def K(self):
         import scipy.sparse as sp
 

@@ -308,6 +308,23 @@ def test_a_killed_build_keeps_the_old_bundle_and_the_next_build_cleans_up(built,
     assert validate(out / BUNDLE_FILE_NAME).ok
 
 
+def test_compliance_reads_rows_lazily_and_k_inverse_is_reciprocal(built):
+    k = built.artifacts["kinv"]
+    a, b = k.nodes[[3, 50, 120]], k.nodes[[7, 90]]
+    with open_bundle(built.outdir / BUNDLE_FILE_NAME) as bd:
+        Cab, Cba = bd.compliance(a, b), bd.compliance(b, a)
+        assert Cab.shape == (9, 6)
+        # reciprocity (Maxwell-Betti): K^-1 is symmetric, to the solver's residual
+        assert np.abs(Cab - Cba.T).max() < 1e-9 * np.abs(Cab).max()
+        # zero load, zero displacement; a load moves its own node along it (positive compliance)
+        assert np.array_equal(bd.compliance(np.arange(10), b) @ np.zeros(6), np.zeros(30))
+        Cbb = bd.compliance(b, b)
+        assert np.all(np.diag(Cbb) > 0)
+        assert "/fem/kinv/block" not in bd._cache  # the block itself was never read whole
+        with pytest.raises(BundleFormatError, match="not stored"):
+            bd.compliance(a, [int(np.setdiff1d(np.arange(len(built.artifacts["renumber"].points)), k.nodes)[0])])
+
+
 def test_report_regenerates_from_the_bundle(copy, capsys):
     assert main(["report", str(copy)]) == 0
     data = json.loads((copy.parent / "quality.json").read_text())
