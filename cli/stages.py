@@ -30,7 +30,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
+    width = max(len(", ".join(r["inputs"])) for r in rows)
     for r in rows:
         mark = "" if r["implemented"] else "  (planned)"
-        print(f"{r['stage']:<9} <- {', '.join(r['inputs']):<22} {r['summary']}{mark}")
+        print(f"{r['stage']:<9} <- {', '.join(r['inputs']):<{width}}  {r['summary']}{mark}")
     return 0
