@@ -26,7 +26,7 @@ import numpy as np
 from brachyprep.runtime.errors import FemError
 from brachyprep.runtime.tolerances import tol
 
-__all__ = ["sweep", "working_matrix", "WorkingSystem"]
+__all__ = ["sweep", "working_matrix", "local_compliance", "WorkingSystem"]
 
 
 def sweep(M: np.ndarray, i: int) -> None:
@@ -63,6 +63,19 @@ def working_matrix(C: np.ndarray, force_known: np.ndarray) -> np.ndarray:
     return M
 
 
+def local_compliance(C: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """C in the nodes' local frames (thesis 2.4): B^T C B with B = blockdiag(frames).
+
+    C : (3w, 3w) compliance in the scene frame, mm/N.
+    frames : (w, 3, 3); the columns of frames[j] are node j's local axes in the scene frame
+        (u_scene = R u_local), e.g. column 1 (y) along the needle shaft as in the thesis.
+    """
+    R = np.asarray(frames, float)
+    w = len(R)
+    Cb = np.asarray(C, float).reshape(w, 3, w, 3)
+    return np.einsum("iab,iajc,jcd->ibjd", R, Cb, R).reshape(3 * w, 3 * w)
+
+
 class WorkingSystem:
     """KW of the working nodes with per-dof stick/slip states, switched by rank-one updates.
 
@@ -96,6 +109,11 @@ class WorkingSystem:
         if not np.all(np.isfinite(self.KW)):
             raise FemError("the working system is singular for the current stick/slip states",
                            hint="a contact node has every dof force-known while the others are free; check the contact set")
+
+    @classmethod
+    def in_frames(cls, C_scene: np.ndarray, frames: np.ndarray, force_known: np.ndarray | None = None) -> "WorkingSystem":
+        """A working system whose dofs are each node's local axes (see :func:`local_compliance`)."""
+        return cls(local_compliance(C_scene, frames), force_known)
 
     def solve(self, y: np.ndarray) -> np.ndarray:
         """x = KW y: forces (N) of displacement-known dofs, displacements (mm) of force-known dofs."""

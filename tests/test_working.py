@@ -78,3 +78,36 @@ def test_ten_thousand_switches_stay_equal_to_a_fresh_solve(compliance):
     for i in np.nonzero(w.force_known)[0]:
         w.switch(int(i))
     assert _rel(w.KW, np.linalg.inv(C)) < 1e-9
+
+
+def test_rotating_the_whole_scene_rotates_the_results():
+    """A rotated mesh (re-assembled, re-solved) with rotated local frames gives the same local
+    answers and rotated scene-frame ones: FEM, K^-1 columns and local frames agree."""
+    from scipy.spatial.transform import Rotation
+
+    from brachyprep.pipeline import fem
+    from brachyprep.pipeline.kinv import solve_columns
+    from test_kinv import block_mesh
+
+    pts, tets = block_mesh(nx=4, ny=4, nz=6, jitter=0.3)
+    fixed = np.nonzero(pts[:, 2] == 0)[0]
+    nodes = np.array([20, 41, 60, 77])
+    Q = Rotation.from_euler("xyz", [30, -50, 110], degrees=True).as_matrix()
+    frames = Rotation.from_euler("z", [[0], [15], [30], [45]], degrees=True).as_matrix()  # local axes per node
+    rng = np.random.default_rng(5)
+    F = rng.random(12) < 0.5
+    y = rng.normal(size=12)
+    out = []
+    for P, R in ((pts, frames), (pts @ Q.T, Q @ frames)):
+        K = fem.apply_dirichlet(fem.assemble_stiffness(P, tets, np.full(len(tets), 0.06), np.full(len(tets), 0.45)), fixed)
+        X, _ = solve_columns(K, nodes)
+        C = X[node_dofs(nodes)]
+        w = WorkingSystem.in_frames(0.5 * (C + C.T), R)
+        for i in np.nonzero(F)[0]:
+            w.switch(int(i))
+        x = w.solve(y)
+        u_local = np.where(F, x, y).reshape(-1, 3)
+        out.append((x, np.einsum("jab,jb->ja", R, u_local)))  # displacements back in the scene frame
+    (x0, u0), (x1, u1) = out
+    assert np.abs(x1 - x0).max() < 1e-9 * np.abs(x0).max()  # same local answers
+    assert np.abs(u1 - u0 @ Q.T).max() < 1e-9 * np.abs(u0).max()  # scene-frame results rotate with the scene
