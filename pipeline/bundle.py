@@ -126,8 +126,8 @@ class _Writer:
             raise InternalError(f"bundle writer: dataset {path} is not described by schemas/bundle.schema.json")
         is_str = entry["dtype"] in ("string", "ascii")
         if is_str:
-            arr = np.array(data, dtype=object) if not isinstance(data, str) else np.array(data, dtype=object)
-            check = np.asarray(data, dtype=str) if not isinstance(data, str) else np.asarray(data)
+            arr = np.array(data, dtype=object)
+            check = np.asarray(data, dtype=str)
         else:
             arr = np.ascontiguousarray(data)
             check = arr

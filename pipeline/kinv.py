@@ -3,21 +3,23 @@
 
 * K: vectorised TET4 assembly (:mod:`brachyprep.pipeline.fem`), materials per
   region, Dirichlet rows/columns of the fixed nodes replaced by identity (A.33).
-  A part of the mesh not connected to any fixed node is an error naming its region.
+  A part of the mesh the fixed nodes do not hold rigidly (fewer than 6 independent
+  constraints: no fixed node, collinear ones, or hanging on a node or an edge) is an
+  error naming its region.
 * ``kinv.mode = "needle"`` (default) stores only the 3c columns of the
   candidate contact nodes: nodes within ``kinv.reach`` of the template needle
   paths that cross the prostate (symmetry gives the rows).  They come from one
   sparse LU factorisation (SuperLU, scipy) solved against the unit columns in
   chunks of ``tol.kinv_solve_chunk`` (so memory is the factor plus the block).
 * ``"full"`` stores all 3n columns: dense Cholesky + inverse from the factor
-  (LAPACK potrf + potri, scipy), about 3x faster than ``numpy.linalg.inv`` and
-  in place.  2-thread OpenBLAS Cholesky has been seen to crash above ~15,800
+  (LAPACK potrf + potri, scipy), about 2x faster than ``numpy.linalg.inv`` here
+  (benchmarks/results_kinv.md) and in place.  2-thread OpenBLAS Cholesky has been seen to crash above ~15,800
   rows on our machines, so above ``tol.dense_threaded_rows`` rows the BLAS is
   limited to one thread (threadpoolctl) for the factorisation.
 * float64 by default; float32 on request, with its error against float64 measured.
 * Checks, stored with the result: relative residual ||K X - E|| / ||E||, the
   symmetry error of the stored block's c x c part, positive definiteness of that
-  part (Cholesky), a 1-norm condition estimate of K; warnings for nearly
+  part (Cholesky), the 1-norm condition number of K (estimated in needle mode); warnings for nearly
   incompressible materials and large stiffness ratios.
 """
 

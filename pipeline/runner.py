@@ -210,8 +210,9 @@ def run_build(
             args = [get_source() if d == dag.SOURCE else artifacts[d] for d in stage.inputs]
             kwargs = {}
             if stage.sink:
+                before = dag.ancestors(name, stages)
                 with lock:
-                    done = {n: dataclasses.asdict(r) for n, r in records.items() if n in dag.ancestors(name, stages)}
+                    done = {n: dataclasses.asdict(r) for n, r in records.items() if n in before}
                 kwargs["ctx"] = BuildContext(outdir=outdir, key=rec.key, scene=scene, manifest=manifest,
                                              stages=done, versions=package_versions())
             try:

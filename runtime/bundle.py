@@ -83,6 +83,12 @@ def match_entry(path: str) -> tuple[dict | None, dict[str, str]]:
     return None, {}
 
 
+def _parent_group(path: str) -> dict | None:
+    """The layout's nearest group entry enclosing ``path`` (None at the top)."""
+    groups = [g for g in layout()["entries"] if g["kind"] == "group" and path.startswith(g["path"] + "/")]
+    return max(groups, key=lambda g: len(g["path"]), default=None)
+
+
 def _implied_groups() -> set[str]:
     """Groups implied by the layout's dataset paths (intermediate groups of patterns included, as patterns)."""
     out = set()
@@ -231,17 +237,14 @@ def validate(path: str | Path, *, checksums: bool = True, invariants: bool = Tru
         for e in layout()["entries"]:
             if "{" in e["path"]:
                 continue
-            parent_optional = any(
-                (not g.get("required", True)) and e["path"].startswith(g["path"] + "/")
-                for g in layout()["entries"] if g["kind"] == "group")
-            present = e["path"] in f
-            if not present:
-                if e.get("required", True) and not parent_optional:
+            parent = _parent_group(e["path"])
+            if e["path"] not in f:
+                if not e.get("required", True):
+                    pass
+                elif parent is None or parent.get("required", True):
                     v.append(f"{e['path']}: required {e['kind']} is missing")
-                elif parent_optional and e.get("required", True) is False:
-                    parent = next(g["path"] for g in layout()["entries"] if g["kind"] == "group" and e["path"].startswith(g["path"] + "/"))
-                    if parent in f:
-                        v.append(f"{e['path']}: missing although {parent} is present")
+                elif parent["path"] in f:
+                    v.append(f"{e['path']}: missing although {parent['path']} is present")
                 continue
             obj = f[e["path"]]
             for aname, aspec in e.get("attributes", {}).items():

@@ -142,6 +142,7 @@ def _flip_byte(path: Path, ds_path: str, at: int = 100) -> None:
     ("flip-contiguous", "/VTKHDF/Points: checksum mismatch"),
     ("flip-chunked", "/fem/kinv/block: cannot be read"),
     ("drop", "/fem/K/data: required dataset is missing"),
+    ("drop-in-optional-group", "/images/slice_z: missing although /images is present"),
     ("major", "major version 2"),
     ("nan", "/fem/kinv/block: 1 NaN/inf values"),
     ("left-handed", "not right-handed"),
@@ -157,6 +158,9 @@ def test_the_validator_catches_each_corruption(copy, case, expect):
     elif case == "drop":
         with h5py.File(copy, "r+") as f:
             del f["/fem/K/data"]
+    elif case == "drop-in-optional-group":
+        with h5py.File(copy, "r+") as f:
+            del f["/images/slice_z"]
     elif case == "major":
         with h5py.File(copy, "r+") as f:
             f.attrs["format_version"] = "2.0.0"
