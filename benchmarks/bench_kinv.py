@@ -24,7 +24,7 @@ from _common import machine_info, table  # noqa: E402
 CHILD = textwrap.dedent('''
     import json, resource, sys, time, itertools
     import numpy as np
-    from brachyprep.pipeline import fem
+    from brachyprep.runtime import fem
     from brachyprep.pipeline.kinv import dense_inverse, solve_columns
     from brachyprep.pipeline.renumber import right_handed, rcm_order
     n_target, method = int(sys.argv[1]), sys.argv[2]

@@ -1,7 +1,7 @@
 """Stage ``kinv``: the constrained stiffness K and the columns of K^-1 the simulation needs
 (thesis App. A, Alg. 5.1, 2.1).
 
-* K: vectorised TET4 assembly (:mod:`brachyprep.pipeline.fem`), materials per
+* K: vectorised TET4 assembly (:mod:`brachyprep.runtime.fem`), materials per
   region, Dirichlet rows/columns of the fixed nodes replaced by identity (A.33).
   A part of the mesh the fixed nodes do not hold rigidly (fewer than 6 independent
   constraints: no fixed node, collinear ones, or hanging on a node or an edge) is an
@@ -33,7 +33,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from brachyprep.pipeline import fem
+from brachyprep.runtime import fem
 from brachyprep.pipeline.dag import register_stage
 from brachyprep.pipeline.renumber import TetMesh
 from brachyprep.pipeline.scene import Scene

@@ -31,7 +31,7 @@ import numpy as np
 
 from brachyprep.pipeline.contours import ContourSet
 from brachyprep.pipeline.dag import register_stage
-from brachyprep.pipeline.fem import shape_gradients
+from brachyprep.runtime.fem import shape_gradients
 from brachyprep.pipeline.renumber import TetMesh
 from brachyprep.pipeline.scene import Scene
 from brachyprep.runtime.tolerances import tol

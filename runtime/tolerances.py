@@ -98,6 +98,20 @@ class Tolerances:
     bundle_chunk_bytes: int = 1 << 20
     #: gzip level of compressed bundle datasets (4: most of level 9's ratio at a fraction of its time).
     bundle_gzip_level: int = 4
+    #: Needle mesh layers are about this many shaft diameters long (TET4 bending accuracy vs cost).
+    needle_layer_diameters: float = 1.0
+    #: A contact node's local frame entry changing by more than this rebuilds KW from B^T C B (thesis 2.4).
+    frame_update: float = 1e-9
+    #: A point whose smallest barycentric weight is above -this lies in the tet (tip location).
+    sim_locate: float = 1e-9
+    #: Tip motion along the shaft below this (mm per step) keeps the previous motion direction.
+    sim_still: float = 1e-9
+    #: Stick/slip passes per step (each pass re-solves after the nodes that broke loose switched).
+    sim_state_passes: int = 16
+    #: A slipping node this far (mm) past the tip has slid off the needle and is released.
+    sim_release: float = 1e-6
+    #: Displacements of more nodes than this are computed from the whole K^-1 block (read once).
+    sim_row_read_nodes: int = 64
     #: Minimum number of nodes a culled loop keeps (a triangle).
     min_loop_nodes: int = 3
 

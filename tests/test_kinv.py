@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from brachyprep.pipeline import fem
+from brachyprep.runtime import fem
 from brachyprep.pipeline.build import build
 from brachyprep.pipeline.kinv import _components_without_fixed, dense_inverse, solve_columns
 from brachyprep.pipeline.renumber import TetMesh, node_elements, right_handed
@@ -246,7 +246,7 @@ def test_needle_mode_on_a_10000_node_mesh_stays_small(tmp_path):
         import numpy as np
         sys.path.insert(0, sys.argv[1])
         from test_kinv import block_mesh
-        from brachyprep.pipeline import fem
+        from brachyprep.runtime import fem
         from brachyprep.pipeline.kinv import solve_columns
         from brachyprep.pipeline.renumber import rcm_order
         pts, tets = block_mesh(nx=22, ny=22, nz=22, h=2.0, jitter=0.3)

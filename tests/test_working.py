@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from brachyprep.pipeline.build import build
-from brachyprep.pipeline.fem import node_dofs
+from brachyprep.runtime.fem import node_dofs
 from brachyprep.runtime.working import WorkingSystem, sweep, working_matrix
 from brachyprep.samples.generate import sample_dir
 
@@ -85,7 +85,7 @@ def test_rotating_the_whole_scene_rotates_the_results():
     answers and rotated scene-frame ones: FEM, K^-1 columns and local frames agree."""
     from scipy.spatial.transform import Rotation
 
-    from brachyprep.pipeline import fem
+    from brachyprep.runtime import fem
     from brachyprep.pipeline.kinv import solve_columns
     from test_kinv import block_mesh
 
