@@ -177,7 +177,7 @@ def write_bundle(path: Path, *, mesh: TetMesh, contours: ContourSet, surfaces: S
     """Write the bundle atomically to ``path``; returns (datasets written, MB per top-level group)."""
     import h5py
 
-    from brachyprep.pipeline.template import holes_over, place_template
+    from brachyprep.pipeline.template import holes_over, place_template, probe_axis
 
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -261,7 +261,8 @@ def write_bundle(path: Path, *, mesh: TetMesh, contours: ContourSet, surfaces: S
             grid = place_template(tcfg, contours)
             holes = grid.holes()
             w.group("/template", spacing=float(grid.spacing), center_column=grid.center_column,
-                    row1_xy=np.asarray(grid.row1_xy, np.float64))
+                    row1_xy=np.asarray(grid.row1_xy, np.float64),
+                    probe_xy=np.asarray(probe_axis(tcfg, contours), np.float64))
             w.put("/template/columns", list(grid.columns))
             w.put("/template/rows", list(grid.rows))
             w.put("/template/hole_names", list(holes))

@@ -113,11 +113,17 @@ class StepResult:
         return float(-self.force[2])
 
 
-def _frame(t: np.ndarray, lateral: np.ndarray) -> np.ndarray:
-    """(3, 3) right-handed local frame, columns (e1, t, e1 x t), e1 the lateral reference made orthogonal to t."""
-    e1 = lateral - np.dot(lateral, t) * t
-    e1 /= np.linalg.norm(e1)
-    return np.stack([e1, t, np.cross(e1, t)], axis=1)
+def _frames(t: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+    """(w, 3, 3) right-handed local frames, columns (e1, t, e1 x t); e1 = ``lateral`` made orthogonal to each unit t (w, 3)."""
+    e1 = lateral[None, :] - (t @ lateral)[:, None] * t
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    return np.stack([e1, t, _cross(e1, t)], axis=2)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (m, 3) arrays (np.cross costs ~20 us per call at this size)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
 
 
 class Simulator:
@@ -179,14 +185,26 @@ class Simulator:
         J = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]], axis=2)
         self._tube_inv = np.linalg.inv(J)
         self._tube_p0 = p[:, 0]
-        edges = p[:, [1, 2, 3, 2, 3, 3]] - p[:, [0, 0, 0, 1, 1, 2]]
-        self._tube_size = np.linalg.norm(edges, axis=2).mean(axis=1)
+        self._tube_pos = np.full(len(self.tets), -1, np.int64)
+        self._tube_pos[self._tube] = np.arange(len(self._tube))
+        self._node_el = (self.bundle.read("/mesh/node_elements/indptr"), self.bundle.read("/mesh/node_elements/indices"))
+        self._rings: dict[int, np.ndarray] = {}
+
+    def _ring(self, e: int) -> np.ndarray:
+        """Tube positions of tet e and the tube tets sharing a node with it (cached)."""
+        if e not in self._rings:
+            ptr, idx = self._node_el
+            around = np.unique(np.concatenate([idx[ptr[v]:ptr[v + 1]] for v in self.tets[e]]))
+            pos = self._tube_pos[around]
+            self._rings[e] = np.concatenate([[self._tube_pos[e]], pos[(pos >= 0) & (around != e)]])
+        return self._rings[e]
 
     def reset(self) -> None:
         """Back to the needle outside the tissue, nothing in contact."""
         self.contacts: list[Contact] = []
         self.u_hat = np.zeros((self.needle.sections + 1, 3))  # needle deflection, needle frame
         self.ws: WorkingSystem | None = None
+        self._C_w: np.ndarray | None = None  # condensed compliance of the current contact set
         self._frames: np.ndarray | None = None
         self._f_local = np.zeros(0)
         self.tip_element = -1
@@ -249,8 +267,20 @@ class Simulator:
         return np.vstack([self._node_rows(int(n))[:, cols] @ f for n in nodes]).reshape(-1, 3)
 
     # ------------------------------------------------------------------ geometry
-    def locate(self, x: np.ndarray) -> tuple[int, np.ndarray]:
-        """The tet (of those near the template paths) containing nominal point x, and its weights; (-1, None) if none."""
+    def locate(self, x: np.ndarray, near: int = -1) -> tuple[int, np.ndarray]:
+        """The tet (of those near the template paths) containing nominal point x, and its weights; (-1, None) if none.
+
+        near : a tet to try first with the tets sharing a node with it (neighbour coherence: the tip
+        moves little per step), before all tets of the tube.
+        """
+        if near >= 0 and self._tube_pos[near] >= 0:
+            ring = self._ring(near)
+            lam = np.einsum("kij,kj->ki", self._tube_inv[ring], x - self._tube_p0[ring])
+            w = np.concatenate([1 - lam.sum(axis=1, keepdims=True), lam], axis=1)
+            worst = w.min(axis=1)
+            i = int(np.argmax(worst))
+            if worst[i] >= -tol.sim_locate:
+                return int(self._tube[ring[i]]), w[i]
         lam = np.einsum("kij,kj->ki", self._tube_inv, x - self._tube_p0)
         w = np.concatenate([1 - lam.sum(axis=1, keepdims=True), lam], axis=1)
         worst = w.min(axis=1)
@@ -276,7 +306,9 @@ class Simulator:
         fk = np.zeros(3 * len(self.contacts), bool)
         for j, c in enumerate(self.contacts):
             fk[3 * j + 1] = not c.stuck
-        self.ws = WorkingSystem.in_frames(self.compliance_w(), frames, fk)
+        if self._C_w is None:
+            self._C_w = self.compliance_w()
+        self.ws = WorkingSystem.in_frames(self._C_w, frames, fk)
         self._frames = frames
 
     def _thresholds(self) -> None:
@@ -293,7 +325,7 @@ class Simulator:
     def _maybe_add(self, tip: np.ndarray, events: list) -> None:
         near = self._nearest_tip_contact()
         u_ref = np.zeros(3) if near is None else self._contact_displacement(near)
-        e, _ = self.locate(tip - u_ref)
+        e, _ = self.locate(tip - u_ref, near=self.tip_element)
         if e < 0:
             if self.tip_element >= 0:
                 events.append("tip left the tissue")
@@ -323,7 +355,7 @@ class Simulator:
         self.contacts.append(c)
         self.tip_region = reg
         events.append(f"added {node} {self.region_names[reg]}" + (" (puncture)" if punct else ""))
-        self.ws = None  # the contact set changed: rebuild KW
+        self.ws, self._C_w = None, None  # the contact set changed: rebuild KW
 
     def _nearest_tip_contact(self) -> int | None:
         if not self.contacts:
@@ -374,7 +406,7 @@ class Simulator:
         kf = self.needle.distribute(np.array([c.s for c in self.contacts]), (-fs) @ R) if self.contacts else np.zeros((self.needle.sections + 1, 3))
         kf_scene = kf @ R.T
         force = kf_scene.sum(axis=0)
-        torque = np.cross(knots - base, kf_scene).sum(axis=0)
+        torque = _cross(knots - base, kf_scene).sum(axis=0)
         disp = self.displacements(nodes) if nodes is not None else None
         return StepResult(depth=depth, tip=knots[-1].copy(), force=force, torque=torque, knots=knots,
                           nodes=np.array([c.node for c in self.contacts], np.int64),
@@ -391,7 +423,7 @@ class Simulator:
             return 0
         s = np.array([c.s for c in self.contacts])
         P, T = self.needle.interpolate(self._knots(base, R), s)
-        frames = np.stack([_frame(T[j], R[:, 0]) for j in range(w)])
+        frames = _frames(T, R[:, 0])
         if self.ws is None or self._frames is None or len(self._frames) != w or \
                 np.max(np.abs(frames - self._frames)) > tol.frame_update:
             self._rebuild(frames)
@@ -461,12 +493,12 @@ class Simulator:
         h = nd.length / nd.sections
         i = np.minimum((np.clip(s, 0, nd.length) // h).astype(int), nd.sections - 1)
         t = (np.clip(s, 0, nd.length) - i * h) / h
-        G = np.zeros((3 * w, 3 * nd.sections))
-        eye = np.eye(3)
-        for j in range(w):
-            for k, wt in ((i[j], 1 - t[j]), (i[j] + 1, t[j])):
-                if k >= 1:
-                    G[3 * j:3 * j + 3, 3 * (k - 1):3 * k] += wt * eye
+        G = np.zeros((w, 3, nd.sections + 1, 3))  # knot 0 (the clamped base) is dropped below
+        jj = np.arange(w)
+        for d in range(3):
+            G[jj, d, i, d] += 1 - t
+            G[jj, d, i + 1, d] += t
+        G = G[:, :, 1:, :].reshape(3 * w, 3 * nd.sections)
         fk = np.zeros(3 * w, bool)
         fk[1::3] = slip_force != 0.0
         fk[1::3] |= np.array([not c.stuck for c in self.contacts])
@@ -480,9 +512,9 @@ class Simulator:
         f0_loc[D] = KW[np.ix_(D, fk)] @ yF[fk]
         f0_loc[fk] = yF[fk]
         BR = np.einsum("ab,wac->wbc", R, frames)  # local -> needle frame, per node (R^T B_j)
-        Bn = np.zeros((3 * w, 3 * w))
-        for j in range(w):
-            Bn[3 * j:3 * j + 3, 3 * j:3 * j + 3] = BR[j]
+        Bn = np.zeros((w, 3, w, 3))
+        Bn[jj, :, jj, :] = BR
+        Bn = Bn.reshape(3 * w, 3 * w)
         Q = Bn @ S_loc @ Bn.T
         P0 = base + np.outer(s, R[:, 2])  # straight needle
         q0 = Q @ ((P0 - rest) @ R).ravel() + Bn @ f0_loc
@@ -527,7 +559,7 @@ class Simulator:
             self._f_local = self._f_local.reshape(-1, 3)[keep].ravel()
             self._last_pos = self._last_pos[keep]
             self._frames = self._frames[keep] if self._frames is not None else None
-            self.ws = None
+            self.ws, self._C_w = None, None
 
     # ------------------------------------------------------------------ convenience
     def insert(self, hole: str, depth: float, speed: float = 1.0, *, start: float = 0.0, nodes=None):

@@ -100,8 +100,9 @@ class Tolerances:
     bundle_gzip_level: int = 4
     #: Needle mesh layers are about this many shaft diameters long (TET4 bending accuracy vs cost).
     needle_layer_diameters: float = 1.0
-    #: A contact node's local frame entry changing by more than this rebuilds KW from B^T C B (thesis 2.4).
-    frame_update: float = 1e-9
+    #: A contact node's local frame entry (a direction cosine) changing by more than this rebuilds KW
+    #: from B^T C B (thesis 2.4); below it the old frame is kept (relative error of that order).
+    frame_update: float = 1e-6
     #: A point whose smallest barycentric weight is above -this lies in the tet (tip location).
     sim_locate: float = 1e-9
     #: Tip motion along the shaft below this (mm per step) keeps the previous motion direction.
@@ -112,6 +113,28 @@ class Tolerances:
     sim_release: float = 1e-6
     #: Displacements of more nodes than this are computed from the whole K^-1 block (read once).
     sim_row_read_nodes: int = 64
+    #: TRUS synthesis: a pixel whose smallest weight in a deformed tet is above -this lies in it
+    #: (float32 weights; the deformed-to-nominal map is continuous, so a pixel this far outside its
+    #: tet is mapped with an error of this times the element size times the map's gradient jump).
+    trus_inside: float = 1e-4
+    #: TRUS synthesis: face-to-face steps a pixel may walk from its tagged element (then it is kept nominal).
+    trus_walk_steps: int = 32
+    #: Needle spot: long axis = this x shaft radius x (1 + depth / trus_spot_depth) (orbital elongation).
+    trus_spot_elongation: float = 2.0
+    #: Needle spot: depth from the probe (mm) at which the elongation has doubled.
+    trus_spot_depth: float = 40.0
+    #: Needle spot: short axis (along the beam) = this x shaft radius.
+    trus_spot_thickness: float = 1.2
+    #: A shaft tilted further than this cosine from the probe axis is drawn at this tilt.
+    trus_min_cos: float = 0.2
+    #: Comet tail: length behind the shaft (mm), width (x the spot's long axis), stripe period (x diameter),
+    #: peak brightness (fraction of white).
+    trus_tail_length: float = 8.0
+    trus_tail_width: float = 0.5
+    trus_tail_period: float = 1.4
+    trus_tail_brightness: float = 0.6
+    #: TRUS synthesis: at most this many image bands in parallel threads.
+    trus_threads: int = 4
     #: Minimum number of nodes a culled loop keeps (a triangle).
     min_loop_nodes: int = 3
 

@@ -1,0 +1,386 @@
+"""TRUS synthesis of the deformed tissue (thesis 4.4-4.7).
+
+The acquired transverse slices show the tissue at rest (the nominal mesh).  To show it deformed, each
+pixel X* of the imaging plane (scene frame, z = the probe's stepper position) is mapped back to the
+nominal position X whose material the deformation carried onto X* (Alg. 4.3, the *inverted*
+approach of 4.5): find the deformed element containing X*, take its barycentric weights N_i and
+X = sum N_i P_i (P_i the nominal corners; the same as X* - sum N_i u_i).  The intensity at X is then
+interpolated from the acquired slices (nearest, linear or cubic), which are a regular grid.
+
+Finding the deformed element uses the thesis's suggested accelerations, vectorised over all pixels:
+the voxel tags give each pixel's nominal element, which is the right deformed element for almost
+every pixel (the deformation is small next to the elements); the few that fall outside it walk
+across the face of their most negative weight to the neighbour (element connectivity), a few steps.
+
+The *direct* approach (4.4, :func:`direct_image`) moves every tagged voxel of the acquired slices
+forward with the deformation and splats the ones landing near the plane; it is kept as the
+comparison the thesis made (speed and error, ``benchmarks/bench_trus.py``).
+
+Needle overlay (4.7): where the needle crosses the plane a bright ellipse (the "bean") of the
+shaft, its long axis perpendicular to the line from the probe axis, plus an optional comet tail
+of fading stripes along that line, away from the probe.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+from scipy import ndimage
+
+from brachyprep.runtime.bundle import Bundle
+from brachyprep.runtime.errors import BundleFormatError, ConfigError
+from brachyprep.runtime.tolerances import tol
+
+__all__ = ["TrusSynthesizer", "face_neighbours"]
+
+_ORDERS = {"nearest": 0, "linear": 1, "cubic": 3}
+
+
+def face_neighbours(tets: np.ndarray) -> np.ndarray:
+    """(k, 4) the tet across the face opposite each corner (-1 on the boundary)."""
+    k = len(tets)
+    faces = np.stack([tets[:, [1, 2, 3]], tets[:, [0, 2, 3]], tets[:, [0, 1, 3]], tets[:, [0, 1, 2]]], axis=1)
+    key = np.sort(faces.reshape(-1, 3), axis=1)
+    order = np.lexsort(key.T[::-1])
+    ks = key[order]
+    same = np.all(ks[1:] == ks[:-1], axis=1)
+    nb = np.full(4 * k, -1, np.int64)
+    a, b = order[:-1][same], order[1:][same]
+    nb[a], nb[b] = b // 4, a // 4
+    return nb.reshape(k, 4)
+
+
+class TrusSynthesizer:
+    """B-mode images of the deformed tissue from a bundle's acquired slices and voxel tags.
+
+    threads : image bands synthesised at once (default: the cores, at most ``tol.trus_threads``).
+
+    The image grid is the acquired one: pixel (row i, column j) at scene (offset_x + j dc,
+    offset_y + i dr) on the plane z (mm).
+    """
+
+    def __init__(self, bundle: Bundle, *, threads: int | None = None):
+        if "/images/pixels" not in bundle or "/tags/element" not in bundle:
+            raise BundleFormatError(f"{bundle.path}: the bundle has no image series or voxel tags",
+                                    hint="build it from a patient directory with an image series (tag stage)")
+        self.bundle = bundle
+        self.points = bundle.points
+        self.tets = bundle.tets
+        self.volume = np.asarray(bundle.read("/images/pixels"))
+        self.slice_z = np.asarray(bundle.read("/images/slice_z"), float)
+        self.offset = np.asarray(bundle.read("/images/slice_offset"), float)
+        self.spacing = np.asarray(bundle.read("/images/pixel_spacing"), float)  # (row, column) mm
+        self.stride = int(bundle.attrs("/tags")["stride"])
+        self.tag_element = bundle.dataset("/tags/element")  # read per slice on demand
+        ta = bundle.attrs("/template")
+        self.probe_xy = np.asarray(ta["probe_xy"], float) if "probe_xy" in ta else None
+        self.neighbours = face_neighbours(self.tets)
+        self._vol_float: np.ndarray | None = None
+        self._coeffs: np.ndarray | None = None
+        self._tags: dict[int, np.ndarray] = {}
+        s, R, C = self.volume.shape
+        self.shape = (R, C)
+        self._rows = np.arange(R, dtype=float)
+        self._cols = np.arange(C, dtype=float)
+        self.threads = max(1, int(threads if threads is not None else min(os.cpu_count() or 1, tol.trus_threads)))
+        self._executor = None
+
+    def _pool(self):
+        if self._executor is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._executor = ThreadPoolExecutor(self.threads, thread_name_prefix="trus")
+        return self._executor
+
+    def close(self) -> None:
+        """Stop the worker threads (if any)."""
+        if self._executor is not None:
+            self._executor.shutdown()
+            self._executor = None
+
+    # ------------------------------------------------------------------ geometry
+    def slice_index(self, z: float) -> int:
+        """The acquired slice nearest to plane z (mm)."""
+        return int(np.argmin(np.abs(self.slice_z - z)))
+
+    def pixel_xy(self, s: int) -> tuple[np.ndarray, np.ndarray]:
+        """(R, C) scene x and y (mm) of the pixels of slice s's grid."""
+        x = self.offset[s, 0] + self._cols * self.spacing[1]
+        y = self.offset[s, 1] + self._rows * self.spacing[0]
+        return np.broadcast_to(x[None, :], self.shape), np.broadcast_to(y[:, None], self.shape)
+
+    def _start_elements(self, s: int) -> np.ndarray:
+        """(R, C) each pixel's nominal element on slice s (tags upsampled by the stride)."""
+        if s not in self._tags:
+            el = np.asarray(self.tag_element[s], np.int64)
+            if self.stride > 1:
+                el = np.repeat(np.repeat(el, self.stride, 0), self.stride, 1)[:self.shape[0], :self.shape[1]]
+            self._tags[s] = el
+        return self._tags[s]
+
+    def nominal_positions(self, z: float, displacements: np.ndarray | None, rows: slice = slice(None)) -> tuple[np.ndarray, dict]:
+        """(r, C, 3) float32 nominal positions X (mm) of the plane-z pixels (image rows ``rows``) under
+        node displacements (n, 3) mm.
+
+        Also returns stats: pixels that walked from their tagged element, walk steps, pixels left
+        outside the deformed mesh (they keep their own position).
+        """
+        return self._map_rows(self._tables(z, displacements), rows)
+
+    def _tables(self, z: float, displacements: np.ndarray | None) -> dict:
+        """Per element, the affine maps of the deformed tet restricted to plane z, in float32 about the
+        image centre (pixel gathers are memory-bound; 1e-5 mm resolution):
+        weights w = Tx x + Ty y + Tc and nominal X = Ax x + Ay y + Ac.  Element k (one past the last)
+        is a virtual identity for pixels outside the mesh, so every pixel runs the same code."""
+        s = self.slice_index(z)
+        X, Y = self.pixel_xy(s)
+        origin = np.array([X.mean(), Y.mean(), float(z)])
+        tb = {"s": s, "z": float(z), "origin": origin, "identity": displacements is None or not np.any(displacements)}
+        if tb["identity"]:
+            return tb
+        u = np.asarray(displacements, float)
+        k = len(self.tets)
+        pd = (self.points + u - origin)[self.tets]
+        Jinv = np.linalg.inv(np.stack([pd[:, 1] - pd[:, 0], pd[:, 2] - pd[:, 0], pd[:, 3] - pd[:, 0]], axis=2))
+        pn = (self.points - origin)[self.tets]
+        Jn = np.stack([pn[:, 1] - pn[:, 0], pn[:, 2] - pn[:, 0], pn[:, 3] - pn[:, 0]], axis=2)
+        l = -np.einsum("kij,kj->ki", Jinv, pd[:, 0])
+        A = np.einsum("kij,kjl->kil", Jn, Jinv[:, :, :2])
+        Ax, Ay, Ac = (np.zeros((k + 1, 3), np.float32) for _ in range(3))
+        Ax[:k], Ay[:k] = A[:, :, 0], A[:, :, 1]
+        Ac[:k] = pn[:, 0] + np.einsum("kij,kj->ki", Jn, l) + origin
+        Ax[k, 0] = Ay[k, 1] = 1.0
+        Ac[k] = origin
+        Tx, Ty, Tc = (np.zeros((k + 1, 4), np.float32) for _ in range(3))
+        Tx[:k, 1:], Ty[:k, 1:], Tc[:k, 1:] = Jinv[:, :, 0], Jinv[:, :, 1], l
+        Tx[:k, 0], Ty[:k, 0] = -Tx[:k, 1:].sum(axis=1), -Ty[:k, 1:].sum(axis=1)
+        Tc[:k, 0] = 1.0 - Tc[:k, 1:].sum(axis=1)
+        Tc[k, 0] = 1.0
+        tb.update(k=k, Ax=Ax, Ay=Ay, Ac=Ac, Tx=Tx, Ty=Ty, Tc=Tc)
+        return tb
+
+    def _map_rows(self, tb: dict, rows: slice, stride: int = 1) -> tuple[np.ndarray, dict]:
+        """Nominal positions of the pixels of ``rows``.  With stride > 1 the map is computed on every
+        stride-th pixel (and the band's last row and column) and interpolated bilinearly between:
+        the map is affine inside each element (>= ~20 pixels across), so the error is confined to
+        pixels next to element faces and is small (``benchmarks/bench_trus.py`` reports it)."""
+        if stride > 1:
+            return self._map_rows_strided(tb, rows, stride)
+        s = tb["s"]
+        X, Y = self.pixel_xy(s)
+        X, Y = X[rows], Y[rows]
+        return self._map_pixels(tb, X, Y, self._start_elements(s)[rows])
+
+    def _map_rows_strided(self, tb: dict, rows: slice, m: int) -> tuple[np.ndarray, dict]:
+        s = tb["s"]
+        r = np.arange(self.shape[0])[rows]
+        c = np.arange(self.shape[1])
+        rs = np.unique(np.append(r[::m], r[-1]))
+        cs = np.unique(np.append(c[::m], c[-1]))
+        X, Y = self.pixel_xy(s)
+        sub, stats = self._map_pixels(tb, X[np.ix_(rs, cs)], Y[np.ix_(rs, cs)], self._start_elements(s)[np.ix_(rs, cs)])
+        # separable linear interpolation: columns, then rows
+        ci = np.minimum(np.searchsorted(cs, c, side="right") - 1, len(cs) - 2)
+        ct = ((c - cs[ci]) / (cs[ci + 1] - cs[ci])).astype(np.float32)[None, :, None]
+        tmp = sub[:, ci] * (1 - ct) + sub[:, ci + 1] * ct
+        ri = np.minimum(np.searchsorted(rs, r, side="right") - 1, len(rs) - 2)
+        rt = ((r - rs[ri]) / (rs[ri + 1] - rs[ri])).astype(np.float32)[:, None, None]
+        out = tmp[ri] * (1 - rt) + tmp[ri + 1] * rt
+        stats["pixels_mapped"] = stats.pop("pixels")
+        stats["pixels"] = out.shape[0] * out.shape[1]
+        return out, stats
+
+    def _map_pixels(self, tb: dict, X: np.ndarray, Y: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, dict]:
+        shape = X.shape
+        stats = {"pixels": X.size, "walked": 0, "walk_steps": 0, "outside": 0}
+        if tb["identity"]:
+            return np.stack([X, Y, np.full(shape, tb["z"])], axis=-1).astype(np.float32), stats
+        k, Tx, Ty, Tc = tb["k"], tb["Tx"], tb["Ty"], tb["Tc"]
+        origin = tb["origin"]
+        e = np.array(start, np.int64).reshape(-1)
+        e[e < 0] = k
+        x = (X.reshape(-1) - origin[0]).astype(np.float32)
+        y = (Y.reshape(-1) - origin[1]).astype(np.float32)
+        active = slice(None)
+        bad = np.zeros(0, bool)
+        for step in range(tol.trus_walk_steps + 1):
+            ea = e[active]
+            xa, ya = x[active, None], y[active, None]
+            wa = Tx[ea] * xa
+            wa += Ty[ea] * ya
+            wa += Tc[ea]
+            worst = wa.argmin(axis=1)
+            bad = np.take_along_axis(wa, worst[:, None], axis=1)[:, 0] < -tol.trus_inside
+            if not bad.any() or step == tol.trus_walk_steps:
+                break
+            nxt = self.neighbours[ea[bad], worst[bad]]
+            stats["walk_steps"] += int(bad.sum())
+            if step == 0:
+                stats["walked"] = int(bad.sum())
+                idx = np.flatnonzero(bad)
+            else:
+                idx = active[bad]
+            nxt[nxt < 0] = k  # walked out of the deformed mesh: the pixel keeps its own position
+            e[idx] = nxt
+            active = idx[nxt < k]
+        if bad.any():
+            e[np.flatnonzero(bad) if isinstance(active, slice) else active[bad]] = k
+        stats["outside"] = int(np.sum(e == k))
+        out = tb["Ax"][e] * x[:, None]
+        out += tb["Ay"][e] * y[:, None]
+        out += tb["Ac"][e]
+        return out.reshape(*shape, 3), stats
+
+    def _start(self, s: int) -> tuple[np.ndarray, np.ndarray]:
+        """Slice s's pixel elements (flat) and the indices of the pixels inside the nominal mesh (cached)."""
+        key = -1 - s
+        if key not in self._tags:
+            el = self._start_elements(s).reshape(-1)
+            self._tags[key] = np.flatnonzero(el >= 0)
+        return self._start_elements(s).reshape(-1), self._tags[key]
+        return out.reshape(*self.shape, 3), stats
+
+    # ------------------------------------------------------------------ intensities
+    def _float_volume(self) -> np.ndarray:
+        if self._vol_float is None:
+            self._vol_float = self.volume.astype(np.float32)
+        return self._vol_float
+
+    def sample(self, X: np.ndarray, order: str = "linear") -> np.ndarray:
+        """Intensities of the acquired volume at nominal positions X (..., 3) mm (float32)."""
+        if order not in _ORDERS:
+            raise ConfigError(f"interpolation must be one of {', '.join(_ORDERS)} (got {order!r})")
+        shp = X.shape[:-1]
+        X = X.reshape(-1, 3)
+        zi = np.interp(X[:, 2], self.slice_z, np.arange(len(self.slice_z), dtype=float))
+        s0 = np.clip(np.rint(zi).astype(int), 0, len(self.slice_z) - 1)
+        ri = (X[:, 1] - self.offset[s0, 1]) / self.spacing[0]
+        ci = (X[:, 0] - self.offset[s0, 0]) / self.spacing[1]
+        coords = np.stack([zi, ri, ci])
+        k = _ORDERS[order]
+        if k == 3:
+            if self._coeffs is None:
+                self._coeffs = ndimage.spline_filter(self._float_volume(), order=3, output=np.float32)
+            v = ndimage.map_coordinates(self._coeffs, coords, order=3, mode="nearest", prefilter=False)
+        else:
+            v = ndimage.map_coordinates(self._float_volume(), coords, order=k, mode="nearest")
+        return v.reshape(shp)
+
+    def image(self, z: float, displacements: np.ndarray | None = None, *, order: str = "linear",
+              needle: np.ndarray | None = None, needle_diameter: float = 1.27, comet_tail: bool = True,
+              map_stride: int = 1) -> np.ndarray:
+        """(R, C) uint8 B-mode image of plane z (mm) with the tissue deformed by ``displacements`` (n, 3) mm.
+
+        order : "nearest", "linear" or "cubic" interpolation of the acquired slices.
+        needle : (m, 3) knot positions (scene frame, base first) to overlay where they cross the plane.
+        map_stride : compute the deformed-to-nominal map on every map_stride-th pixel and interpolate
+            it between (1 = every pixel, exact).
+        """
+        tb = self._tables(z, displacements)
+        img = np.empty(self.shape, np.float32)
+        bands = np.array_split(np.arange(self.shape[0]), self.threads)
+
+        def band(r: np.ndarray) -> None:
+            rows = slice(int(r[0]), int(r[-1]) + 1)
+            X, _ = self._map_rows(tb, rows, map_stride)
+            img[rows] = self.sample(X, order)
+
+        if self.threads > 1:  # numpy and ndimage release the GIL: bands run on separate cores
+            list(self._pool().map(band, bands))
+        else:
+            band(bands[0])
+        if needle is not None:
+            self.overlay_needle(img, z, np.asarray(needle, float), needle_diameter, comet_tail)
+        return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+    # ------------------------------------------------------------------ needle overlay
+    def needle_crossing(self, z: float, knots: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Where the knot polyline crosses plane z: (point (3,), unit tangent (3,)), or None."""
+        dz = knots[:, 2] - z
+        cross = np.flatnonzero((dz[:-1] <= 0) & (dz[1:] > 0))
+        if len(cross) == 0:
+            return None
+        i = int(cross[0])
+        t = -dz[i] / (dz[i + 1] - dz[i])
+        seg = knots[i + 1] - knots[i]
+        return knots[i] + t * seg, seg / np.linalg.norm(seg)
+
+    def overlay_needle(self, img: np.ndarray, z: float, knots: np.ndarray, diameter: float, comet_tail: bool) -> None:
+        """Draw the shaft's bright ellipse (and comet tail) into img (float, modified in place)."""
+        hit = self.needle_crossing(z, knots)
+        if hit is None:
+            return
+        c, t = hit
+        s = self.slice_index(z)
+        X, Y = self.pixel_xy(s)
+        probe = self.probe_xy if self.probe_xy is not None else np.array([c[0], self.offset[s, 1] + self.shape[0] * self.spacing[0]
+                                                                            + tol.probe_below_image])
+        radial = c[:2] - probe
+        dist = float(np.linalg.norm(radial))
+        radial = radial / dist if dist > 0 else np.array([0.0, -1.0])
+        along = np.array([-radial[1], radial[0]])  # perpendicular to the line from the probe
+        r = 0.5 * diameter
+        cos_tilt = max(abs(float(t[2])), tol.trus_min_cos)
+        # the bean: long axis across the beam (orbital elongation grows with depth), the short one
+        # along it; a tilted shaft is cut obliquely, stretching the spot along its in-plane direction
+        a = r * tol.trus_spot_elongation * (1 + dist / tol.trus_spot_depth) / cos_tilt
+        b = r * tol.trus_spot_thickness
+        reach = max(a, b) + (tol.trus_tail_length if comet_tail else 0.0) + 2 * float(self.spacing.max())
+        rows = np.flatnonzero(np.abs(Y[:, 0] - c[1]) <= reach)
+        cols = np.flatnonzero(np.abs(X[0] - c[0]) <= reach)
+        if len(rows) == 0 or len(cols) == 0:
+            return
+        win = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+        img, X, Y = img[win], X[win], Y[win]
+        dx, dy = X - c[0], Y - c[1]
+        pa = dx * along[0] + dy * along[1]
+        pr = dx * radial[0] + dy * radial[1]
+        q = (pa / a) ** 2 + (pr / b) ** 2
+        spot = np.clip(1.5 - q, 0.0, 1.0)
+        np.maximum(img, 255.0 * spot, out=img)
+        if comet_tail:
+            # stripes every ~diameter (steel's faster sound shortens them), fading away from the probe
+            depth = pr - b
+            lateral = np.abs(pa) < a * tol.trus_tail_width
+            behind = (depth > 0) & (depth < tol.trus_tail_length) & lateral
+            stripes = 0.5 * (1 + np.cos(2 * math.pi * depth / (tol.trus_tail_period * diameter)))
+            fade = np.exp(-depth / (0.3 * tol.trus_tail_length))
+            tail = np.where(behind, tol.trus_tail_brightness * 255.0 * stripes * fade, 0.0)
+            np.maximum(img, tail, out=img)
+
+    # ------------------------------------------------------------------ the direct approach (4.4)
+    def direct_image(self, z: float, displacements: np.ndarray, *, band: float | None = None) -> np.ndarray:
+        """(R, C) float image of plane z by moving tagged voxels forward (Alg. 4.1): every acquired
+        voxel within ``band`` (mm, default half the slice spacing) of the plane after deformation is
+        splatted to its nearest pixel (mean where several land; holes keep the nominal image)."""
+        band = band if band is not None else 0.5 * float(np.median(np.diff(self.slice_z)))
+        s_near = self.slice_index(z)
+        base = self.volume[s_near].astype(np.float32).copy()
+        acc = np.zeros(self.shape)
+        cnt = np.zeros(self.shape)
+        u = np.asarray(displacements, float)
+        for s in range(len(self.slice_z)):
+            if abs(self.slice_z[s] - z) > band + np.abs(u[:, 2]).max():
+                continue
+            el = self._start_elements(s)
+            inside = el >= 0
+            X, Y = self.pixel_xy(s)
+            xs = np.stack([X[inside], Y[inside], np.full(int(inside.sum()), self.slice_z[s])], axis=1)
+            e = el[inside]
+            p = self.points[self.tets[e]]
+            J = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]], axis=2)
+            lam = np.linalg.solve(J, (xs - p[:, 0])[..., None])[..., 0]
+            w = np.concatenate([1 - lam.sum(axis=1, keepdims=True), lam], axis=1)
+            moved = xs + np.einsum("ki,kij->kj", w, u[self.tets[e]])
+            near = np.abs(moved[:, 2] - z) <= band
+            ci = np.rint((moved[near, 0] - self.offset[s_near, 0]) / self.spacing[1]).astype(int)
+            ri = np.rint((moved[near, 1] - self.offset[s_near, 1]) / self.spacing[0]).astype(int)
+            ok = (ri >= 0) & (ri < self.shape[0]) & (ci >= 0) & (ci < self.shape[1])
+            vals = self.volume[s][inside][near][ok].astype(float)
+            np.add.at(acc, (ri[ok], ci[ok]), vals)
+            np.add.at(cnt, (ri[ok], ci[ok]), 1.0)
+        hit = cnt > 0
+        base[hit] = acc[hit] / cnt[hit]
+        return base
