@@ -25,6 +25,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("brachyprep.cli.inspect", "summarise the contours of a patient directory"),
     "report": ("brachyprep.cli.report", "regenerate the mesh quality report of a bundle or a build output folder"),
     "validate": ("brachyprep.cli.validate", "check a bundle: layout, checksums, versions and mesh invariants"),
+    "simulate": ("brachyprep.cli.simulate", "simulate a needle insertion into a bundle: forces, plot, TRUS frames"),
 }
 
 

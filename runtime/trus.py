@@ -105,6 +105,11 @@ class TrusSynthesizer:
         """The acquired slice nearest to plane z (mm)."""
         return int(np.argmin(np.abs(self.slice_z - z)))
 
+    def plane_behind(self, z: float) -> float:
+        """The acquired slice plane at or behind z (towards the entry), e.g. the tip's: the needle crosses it."""
+        behind = self.slice_z[self.slice_z <= z + tol.trus_inside]
+        return float(behind.max() if len(behind) else self.slice_z.min())
+
     def pixel_xy(self, s: int) -> tuple[np.ndarray, np.ndarray]:
         """(R, C) scene x and y (mm) of the pixels of slice s's grid."""
         x = self.offset[s, 0] + self._cols * self.spacing[1]
@@ -299,7 +304,7 @@ class TrusSynthesizer:
     def needle_crossing(self, z: float, knots: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Where the knot polyline crosses plane z: (point (3,), unit tangent (3,)), or None."""
         dz = knots[:, 2] - z
-        cross = np.flatnonzero((dz[:-1] <= 0) & (dz[1:] > 0))
+        cross = np.flatnonzero((dz[:-1] <= 0) & (dz[1:] >= 0) & (dz[1:] != dz[:-1]))
         if len(cross) == 0:
             return None
         i = int(cross[0])
