@@ -23,6 +23,9 @@ Choices where the thesis leaves room (see README, *Simulation*):
   from outside) holds the tip until its axial force exceeds that region's puncture force; then it
   slips and becomes an ordinary shaft node.  Inside one region a new node takes the friction
   threshold at once.
+* **Motion direction** (Alg. 5.3's "TipMotion") is taken from the needle base's motion along the
+  shaft, the user's input: the tip's own axial motion also carries the needle's bending (second
+  order), which would flip the direction at a standstill.
 * **Friction** of a contact node = the friction per mm of the material it was added in x the needle
   length it represents: from it to the next contact node towards the tip, or to the tip (5.5).  It is
   the static threshold of a stuck node and the axial force of a slipping one.
@@ -209,7 +212,7 @@ class Simulator:
         self._f_local = np.zeros(0)
         self.tip_element = -1
         self.tip_region = -1
-        self._tip_prev: np.ndarray | None = None
+        self._base_prev: np.ndarray | None = None
         self.direction = 0.0
         self.steps = 0
         self._last_pos = np.zeros((0, 3))
@@ -380,16 +383,17 @@ class Simulator:
         knots = self._knots(base, R)
         tip = knots[-1]
         axis = R[:, 2]
-        if self._tip_prev is not None:
-            v = float(np.dot(tip - self._tip_prev, axis))
+        if self._base_prev is not None:
+            v = float(np.dot(base - self._base_prev, axis))
             new_dir = 0.0 if abs(v) <= tol.sim_still else math.copysign(1.0, v)
         else:
             new_dir = 0.0
         reversed_ = new_dir != 0.0 and self.direction != 0.0 and new_dir != self.direction
         if new_dir != 0.0:
             self.direction = new_dir
-        self._tip_prev = tip.copy()
-        self._maybe_add(tip, events)
+        self._base_prev = base.copy()
+        if self.direction >= 0:  # retracting, the tip goes back through elements it has cut: nothing to add
+            self._maybe_add(tip, events)
         switches = 0
         change = 0.0
         iterations = self.coupling_iterations if self.coupling == "damped" else 1
@@ -540,11 +544,12 @@ class Simulator:
         s = np.array([c.s for c in self.contacts])
         kf = self.needle.distribute(s, (-fs) @ R)  # needle frame
         target = self.needle.deflect(kf)
-        target[:, 2] = 0.0  # the shaft is axially rigid next to the tissue (compliance ~1e-5 of it)
         delta = self.gain * (target - self.u_hat)
         self.u_hat += delta
-        if not np.all(np.isfinite(self.u_hat)):
-            raise FemError("the needle deflection diverged", hint="lower needle_gain")
+        if not np.all(np.isfinite(self.u_hat)) or np.abs(self.u_hat).max() > tol.needle_diverged * self.needle.length:
+            raise FemError(f"the damped needle-tissue coupling diverged (needle_gain {self.gain}: deflection "
+                           f"{np.abs(self.u_hat).max():.3g} mm on a {self.needle.length:g} mm needle)",
+                           hint="lower needle_gain, or use coupling='implicit' (stable for any gain)")
         return float(np.abs(delta).max())
 
     def _release(self, events: list) -> None:

@@ -135,6 +135,8 @@ class Tolerances:
     trus_tail_brightness: float = 0.6
     #: TRUS synthesis: at most this many image bands in parallel threads.
     trus_threads: int = 4
+    #: A damped needle deflection larger than this fraction of the needle's length has diverged.
+    needle_diverged: float = 0.5
     #: Minimum number of nodes a culled loop keeps (a triangle).
     min_loop_nodes: int = 3
 

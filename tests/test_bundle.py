@@ -23,9 +23,8 @@ from brachyprep.samples.generate import sample_dir
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    out = tmp_path_factory.mktemp("bundle")
-    return build(sample_dir(), outdir=out)
+def built(sample_build):
+    return sample_build
 
 
 @pytest.fixture()

@@ -1,0 +1,21 @@
+"""Shared fixtures: the sample patient's bundle, built once per test process."""
+
+from __future__ import annotations
+
+import pytest
+
+from brachyprep.pipeline.build import build
+from brachyprep.runtime.bundle import BUNDLE_FILE_NAME
+from brachyprep.samples.generate import sample_dir
+
+
+@pytest.fixture(scope="session")
+def sample_build(tmp_path_factory):
+    """The full build of samples/trus_phantom (BuildResult)."""
+    return build(sample_dir(), outdir=tmp_path_factory.mktemp("sample_build"))
+
+
+@pytest.fixture(scope="session")
+def sample_bundle(sample_build):
+    """Path of the sample's bundle.vtkhdf (read-only: copy it before modifying)."""
+    return sample_build.outdir / BUNDLE_FILE_NAME

@@ -1,0 +1,175 @@
+"""Needle insertion into the sample bundle (thesis ch. 2, 5.5): contacts, stick/slip, puncture, coupling."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from brachyprep.runtime.bundle import open_bundle
+from brachyprep.runtime.errors import ConfigError, FemError
+from brachyprep.runtime.simulate import Simulator
+
+SPEED = 0.25  # mm per step
+
+
+@pytest.fixture(scope="module")
+def bundle(sample_bundle):
+    with open_bundle(sample_bundle) as b:
+        yield b
+
+
+@pytest.fixture(scope="module")
+def insertion(bundle):
+    """Flexible needle through D4 to 60 mm at 0.25 mm/step: (simulator, results)."""
+    sim = Simulator(bundle)
+    return sim, list(sim.insert("D4", 60.0, SPEED))
+
+
+def _event_depth(results, prefix):
+    for r in results:
+        for e in r.events:
+            if e.startswith(prefix):
+                return r.depth, e
+    raise AssertionError(f"no event {prefix!r}")
+
+
+def test_outside_the_tissue_nothing_touches_and_zero_load_gives_zero(bundle):
+    sim = Simulator(bundle)
+    base, R = sim.pose("D4", -5.0)
+    r = sim.step(base, R, nodes=[0, 10, 500])
+    assert len(r.nodes) == 0 and not np.any(r.force) and not np.any(r.torque)
+    assert np.array_equal(r.displacements, np.zeros((3, 3)))
+    assert np.allclose(r.tip, [*sim.hole_xy("D4"), sim.box[0, 2] - 5.0])
+
+
+def test_bad_hole_names_the_hole_and_the_choices(bundle):
+    sim = Simulator(bundle)
+    with pytest.raises(ConfigError, match=r"'Z9'.*D4"):
+        sim.pose("Z9", 10.0)
+    with pytest.raises(ConfigError, match="needle"):
+        Simulator(bundle, needle="bent")
+
+
+def test_insertion_results_are_finite_and_contacts_grow_along_the_path(insertion):
+    sim, res = insertion
+    for r in res:
+        for a in (r.force, r.torque, r.tip, r.knots, r.positions, r.forces):
+            assert np.all(np.isfinite(a))
+    assert len(res) == 240 and math.isclose(res[-1].depth, 60.0)
+    assert 8 <= len(res[-1].nodes) <= 20  # measured 13: one per element the tip entered along 60 mm
+    assert len(set(res[-1].nodes.tolist())) == len(res[-1].nodes)
+    stored = set(sim.bundle.kinv_nodes().tolist())
+    assert set(res[-1].nodes.tolist()) <= stored
+    # contact nodes lie on the needle.  The contact frames are those of the needle at the start of the
+    # step, so a node slipping along the old tangent is off the new polyline by slip x turn (measured 4e-5 mm)
+    P, _ = sim.needle.interpolate(res[-1].knots, np.array([c.s for c in sim.contacts]))
+    assert np.abs(P - res[-1].positions).max() < 1e-4
+
+
+def test_force_rises_at_the_prostate_capsule_then_drops_at_puncture(insertion, bundle):
+    """Thesis Fig. 5.3: the needle pushes the capsule in until its puncture force, then friction alone remains."""
+    _, res = insertion
+    names = list(bundle.region_names)
+    punct = float(bundle.read("/regions/puncture_force")[names.index("prostate")])
+    d_in, ev = _event_depth(res, "added")
+    assert "box (puncture)" in ev and d_in <= SPEED + 1e-9
+    d_cap, _ = _event_depth([r for r in res if r.depth > d_in + 1], "added")
+    d_pun, ev = _event_depth(res, "punctured prostate")
+    assert float(ev.split(" at ")[1].split()[0]) >= punct
+    depth = np.array([r.depth for r in res])
+    F = np.array([r.axial_force for r in res])
+    before = F[depth < d_cap - 1e-9][-1]
+    pushing = F[(depth >= d_cap - 1e-9) & (depth < d_pun - 1e-9)]
+    assert len(pushing) >= 2 and np.all(np.diff(pushing) > 0)  # rising while the capsule holds
+    assert pushing[-1] > before + 0.5  # measured: 0.14 N -> 0.95 N
+    after = F[depth >= d_pun - 1e-9][0]
+    assert after < pushing[-1] - 0.5  # the drop at puncture
+
+
+def test_friction_inside_the_prostate_grows_with_the_inserted_length(insertion, bundle):
+    """Each contact node carries friction per mm x the needle length it represents, so the axial force grows
+    at about the prostate's friction per mm once the tip is past the capsule."""
+    _, res = insertion
+    mu = float(bundle.read("/regions/friction_per_mm")[list(bundle.region_names).index("prostate")])
+    depth = np.array([r.depth for r in res])
+    F = np.array([r.axial_force for r in res])
+    a, b = np.searchsorted(depth, 25.0), np.searchsorted(depth, 50.0)
+    slope = (F[b] - F[a]) / (depth[b] - depth[a])
+    assert 0.8 * mu < slope < 1.2 * mu, (slope, mu)
+
+
+def test_rank_one_switches_equal_a_fresh_solve_after_the_insertion(insertion):
+    sim, res = insertion
+    assert sum(r.switches for r in res) >= 5
+    KW, fresh = sim.ws.KW, sim.ws.fresh()
+    assert np.linalg.norm(KW - fresh) / np.linalg.norm(fresh) <= 1e-9
+
+
+def test_displacements_read_only_the_rows_asked_for_and_match_the_block(insertion, bundle):
+    sim, _ = insertion
+    nodes = np.array([3, 77, 400, 1000, 1108])
+    u = sim.displacements(nodes)
+    W = [c.node for c in sim.contacts]
+    f = sim._forces_scene().ravel()
+    ref = (bundle.compliance(nodes, W) @ f).reshape(-1, 3)
+    assert np.allclose(u, ref, rtol=1e-12, atol=1e-15)
+    # the contact nodes move with the needle: their displacement is their position minus their rest position
+    uc = sim.displacements(W)
+    rest = np.array([c.rest for c in sim.contacts])
+    assert np.abs(rest + uc - sim._last_pos).max() < 1e-9
+
+
+@pytest.mark.parametrize("needle", ["rigid", "flexible"])
+def test_rolling_the_needle_about_its_axis_changes_nothing(bundle, needle):
+    """The contact frames' lateral axes follow the needle's roll; the physics must not."""
+    out = []
+    for roll in (0.0, math.radians(37.0)):
+        c, s = math.cos(roll), math.sin(roll)
+        Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+        sim = Simulator(bundle, needle=needle)
+        for d in np.arange(1, 41) * 0.5:
+            base, R = sim.pose("c3.5", float(d))
+            r = sim.step(base, R @ Rz)
+        out.append(r)
+    a, b = out
+    assert np.array_equal(a.nodes, b.nodes)
+    # the rigid needle exactly; the flexible one to the frame-update tolerance (frames turning by less
+    # than tol.frame_update keep KW, so the two rolls rebuild KW at different steps)
+    rtol = 1e-9 if needle == "rigid" else 1e-4
+    assert np.allclose(a.force, b.force, rtol=rtol, atol=1e-12)
+    assert np.allclose(a.tip, b.tip, atol=1e-6)
+
+
+def test_retraction_reverses_friction_and_releases_every_node(bundle):
+    sim = Simulator(bundle, needle="rigid")
+    res = list(sim.insert("D4", 30.0, 0.5))
+    assert res[-1].axial_force > 0.2
+    back = [sim.step(*sim.pose("D4", float(d))) for d in np.arange(29.5, -2.01, -0.5)]
+    assert sum("released" in e for r in back for e in r.events) == len(res[-1].nodes)
+    assert all(r.axial_force < 0 for r in back[2:len(back) // 2])  # friction now pulls the needle in
+    assert len(back[-1].nodes) == 0 and not np.any(back[-1].force)
+
+
+def test_damped_coupling_converges_to_the_implicit_solution(bundle):
+    """The thesis's damped iteration has the implicit solve's solution as its fixed point."""
+    sim = Simulator(bundle)
+    list(sim.insert("D4", 25.0, 0.5))
+    base, R = sim.pose("D4", 25.0)
+    for _ in range(100):  # held still, slipping nodes settle along the shaft
+        r = sim.step(base, R)
+    target_u, target_f = sim.u_hat.copy(), r.force
+    sim.coupling, sim.gain = "damped", 0.004
+    sim.u_hat[:] = 0.0
+    for _ in range(6000):
+        r = sim.step(base, R)
+    assert np.abs(sim.u_hat - target_u).max() < 1e-6
+    assert np.allclose(r.force, target_f, atol=1e-7)
+
+
+def test_damped_coupling_with_a_high_gain_is_reported_not_nan(bundle):
+    sim = Simulator(bundle, coupling="damped", needle_gain=1.0)
+    with pytest.raises(FemError, match="diverged"):
+        for r in sim.insert("D4", 30.0, 0.5):
+            assert np.all(np.isfinite(r.force))
