@@ -267,7 +267,7 @@ class TrusSynthesizer:
         k = _ORDERS[order]
         if k == 3:
             if self._coeffs is None:
-                self._coeffs = ndimage.spline_filter(self._float_volume(), order=3, output=np.float32)
+                self._coeffs = ndimage.spline_filter(self._float_volume(), order=3, mode="nearest", output=np.float32)
             v = ndimage.map_coordinates(self._coeffs, coords, order=3, mode="nearest", prefilter=False)
         else:
             v = ndimage.map_coordinates(self._float_volume(), coords, order=k, mode="nearest")

@@ -144,3 +144,42 @@ def test_build_the_eclipse_phantom_end_to_end_and_refuse_touching_structures(tmp
     assert main(["build", str(testdata("eclipse_prostate_phantom")), "--scene", str(scene), "-o", str(tmp_path / "o2")]) == 2
     line = _one_line(capsys.readouterr().err)
     assert "structures 'prostate' and 'bladder' touch" in line and "fix: leave 'bladder' out of the scene" in line
+
+
+def test_simulate_writes_the_force_log_plot_and_trus_frames(sample_bundle, tmp_path, capsys):
+    import csv
+
+    import matplotlib.image as mpimg
+
+    run = tmp_path / "run"
+    assert main(["simulate", str(sample_bundle.parent), "--hole", "D4", "--depth", "30", "--speed", "0.5",
+                 "--trus-every", "20", "-o", str(run), "-q"]) == 0
+    rows = list(csv.DictReader((run / "forces.csv").open()))
+    assert len(rows) == 60 and float(rows[-1]["depth_mm"]) == 30.0
+    assert rows[0]["events"].startswith("added") and any("punctured prostate" in r["events"] for r in rows)
+    peak = max(float(r["axial_force_N"]) for r in rows)
+    assert 0.5 < peak < 5.0
+    frames = sorted((run / "trus").glob("frame_*.png"))
+    assert [f.name for f in frames] == ["frame_0020.png", "frame_0040.png", "frame_0060.png"]
+    img = mpimg.imread(frames[-1])
+    assert img.shape[:2] == (480, 640) and img[..., 0].max() == 1.0  # the needle's white spot
+    assert mpimg.imread(run / "force_vs_depth.png").shape[0] > 100
+    summary = json.loads((run / "run.json").read_text())
+    assert summary["steps"] == 60 and summary["trus_frames"] == 3 and summary["events"]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary folder left
+    # a second run replaces the folder whole
+    assert main(["simulate", str(sample_bundle), "--hole", "c3.5", "--depth", "5", "-o", str(run), "-q"]) == 0
+    assert not (run / "trus").exists() and len(list(csv.DictReader((run / "forces.csv").open()))) == 20
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--hole", "Q7", "--depth", "10"], "template hole 'Q7'"),
+    (["--hole", "D4", "--depth", "-3"], "--depth must be > 0"),
+    (["--hole", "D4", "--depth", "10", "--speed", "0"], "--speed must be > 0"),
+])
+def test_simulate_bad_arguments_are_one_line_and_exit_2(sample_bundle, tmp_path, capsys, args, match):
+    run = tmp_path / "run"
+    assert main(["simulate", str(sample_bundle), *args, "-o", str(run)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and match in err[0]
+    assert not run.exists() and not list(tmp_path.iterdir())

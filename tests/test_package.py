@@ -79,12 +79,14 @@ def test_runtime_imports_with_only_numpy_scipy_h5py():
         mods = [m.name for m in pkgutil.walk_packages(rt.__path__, "brachyprep.runtime.")]
         for m in mods:
             importlib.import_module(m)
+        from brachyprep.runtime.needle import NeedleModel  # and the needle model assembles and solves
+        NeedleModel.build(length=50.0, diameter=1.27, youngs_modulus=2e5, poissons_ratio=0.3, sections=5)
         assert not [m for m in sys.modules if m.split(".")[0] in {HEAVY!r}]
         print(len(mods))
     """)
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
-    assert int(proc.stdout.strip()) >= 2  # errors, tolerances, ...
+    assert int(proc.stdout.strip()) >= 9  # errors, tolerances, bundle, working, fem, needle, simulate, trus, template
 
 
 def test_the_blocker_really_blocks():

@@ -1,0 +1,155 @@
+"""TRUS synthesis of the deformed tissue (thesis 4.4-4.7) on the sample bundle."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from brachyprep.runtime.bundle import open_bundle
+from brachyprep.runtime.errors import ConfigError
+from brachyprep.runtime.simulate import Simulator
+from brachyprep.runtime.trus import TrusSynthesizer, face_neighbours
+
+
+@pytest.fixture(scope="module")
+def bundle(sample_bundle):
+    with open_bundle(sample_bundle) as b:
+        yield b
+
+
+@pytest.fixture(scope="module")
+def synth(bundle):
+    s = TrusSynthesizer(bundle)
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def inserted(bundle):
+    sim = Simulator(bundle)
+    res = list(sim.insert("D4", 40.0, 0.5))
+    return sim, res[-1], sim.displacements()
+
+
+def _brute_nominal(synth, u, z, pixels):
+    """Reference for a few pixels: test every deformed tet (thesis Alg. 4.3 as written), in float64."""
+    s = synth.slice_index(z)
+    X, Y = synth.pixel_xy(s)
+    pd = (synth.points + u)[synth.tets]
+    J = np.stack([pd[:, 1] - pd[:, 0], pd[:, 2] - pd[:, 0], pd[:, 3] - pd[:, 0]], axis=2)
+    Jinv = np.linalg.inv(J)
+    out = []
+    for i, j in pixels:
+        x = np.array([X[i, j], Y[i, j], z])
+        lam = np.einsum("kij,kj->ki", Jinv, x - pd[:, 0])
+        w = np.concatenate([1 - lam.sum(1, keepdims=True), lam], axis=1)
+        e = int(np.argmax(w.min(axis=1)))
+        out.append(w[e] @ synth.points[synth.tets[e]] if w[e].min() > -1e-9 else x)
+    return np.array(out)
+
+
+def test_face_neighbours_are_mutual(bundle):
+    tets = bundle.tets
+    nb = face_neighbours(tets)
+    inner = nb >= 0
+    assert inner.sum() > 0.8 * nb.size
+    k, f = np.nonzero(inner)
+    assert np.all((nb[nb[k, f]] == k[:, None]).any(axis=1))  # symmetric adjacency
+    # a face shared by neighbours: the 3 corners opposite each other's missing corner coincide
+    shared = [len(set(tets[a]) & set(tets[b])) for a, b in zip(k[:200], nb[k[:200], f[:200]])]
+    assert set(shared) == {3}
+
+
+@pytest.mark.parametrize("order", ["nearest", "linear"])
+def test_no_deformation_gives_the_acquired_slice_exactly(synth, order):
+    for s in (0, 5, 11):
+        img = synth.image(float(synth.slice_z[s]), None, order=order)
+        assert np.array_equal(img, synth.volume[s])
+    zero = np.zeros_like(synth.points)
+    assert np.array_equal(synth.image(float(synth.slice_z[5]), zero), synth.volume[5])
+
+
+def test_cubic_interpolation_reproduces_the_slice(synth):
+    img = synth.image(float(synth.slice_z[5]), None, order="cubic")
+    assert np.array_equal(img, synth.volume[5])  # the spline interpolates its knots (float32: within 3e-5)
+
+
+def test_a_rigid_shift_of_the_tissue_shifts_the_image(synth):
+    d = np.array([0.9, -0.54, 0.0])  # mm: 5 and 3 pixels
+    u = np.tile(d, (len(synth.points), 1))
+    z = float(synth.slice_z[6])
+    X, st = synth.nominal_positions(z, u)
+    s = synth.slice_index(z)
+    px = np.stack(synth.pixel_xy(s), axis=-1)
+    inside = np.ones(synth.shape, bool)
+    inside[:10], inside[-10:], inside[:, :10], inside[:, -10:] = False, False, False, False
+    assert np.abs(X[..., :2][inside] - (px - d[:2])[inside]).max() < 1e-4
+    img = synth.image(z, u, order="nearest").astype(int)
+    shifted = np.roll(np.roll(synth.volume[s].astype(int), -3, axis=0), 5, axis=1)  # content moves with the tissue
+    assert np.array_equal(img[20:-20, 20:-20], shifted[20:-20, 20:-20])
+
+
+def test_inverse_map_of_the_insertion_matches_a_brute_force_search(synth, inserted):
+    _, r, u = inserted
+    z = float(synth.slice_z[5])
+    X, st = synth.nominal_positions(z, u)
+    assert st["walked"] > 0 and st["outside"] < 0.01 * st["pixels"]
+    rng = np.random.default_rng(7)
+    pix = np.concatenate([rng.integers(0, 480, (60, 1)), rng.integers(0, 640, (60, 1))], axis=1)
+    # and pixels right around the needle, where the deformation is largest
+    c = synth.needle_crossing(z, r.knots)[0]
+    s = synth.slice_index(z)
+    jc = int(round((c[0] - synth.offset[s, 0]) / synth.spacing[1]))
+    ic = int(round((c[1] - synth.offset[s, 1]) / synth.spacing[0]))
+    pix = np.concatenate([pix, [[ic + di, jc + dj] for di in range(-8, 9, 4) for dj in range(-8, 9, 4)]])
+    ref = _brute_nominal(synth, u, z, pix)
+    got = X[pix[:, 0], pix[:, 1]].astype(float)
+    assert np.abs(got - ref).max() < 2e-3  # float32 tables; measured ~1e-5 mm
+    assert np.abs(u).max() > 0.5  # a real deformation (mm)
+
+
+def test_map_stride_interpolates_the_map_with_a_small_error(synth, inserted):
+    _, _, u = inserted
+    z = float(synth.slice_z[5])
+    tb = synth._tables(z, u)
+    exact, _ = synth._map_rows(tb, slice(None))
+    strided, st = synth._map_rows(tb, slice(None), 2)
+    err = np.linalg.norm(exact - strided, axis=-1)
+    assert st["pixels_mapped"] < 0.3 * st["pixels"]
+    assert np.median(err) < 1e-4 and np.mean(err > 0.05) < 0.01
+
+
+def test_needle_overlay_is_a_bright_spot_at_the_crossing_with_a_tail_away_from_the_probe(synth, inserted):
+    _, r, u = inserted
+    z = float(synth.slice_z[5])
+    plain = synth.image(z, u).astype(int)
+    img = synth.image(z, u, needle=r.knots).astype(int)
+    c = synth.needle_crossing(z, r.knots)[0]
+    s = synth.slice_index(z)
+    j = int(round((c[0] - synth.offset[s, 0]) / synth.spacing[1]))
+    i = int(round((c[1] - synth.offset[s, 1]) / synth.spacing[0]))
+    assert img[i, j] == 255
+    changed = np.argwhere(img != plain)
+    assert len(changed) > 50
+    assert np.abs(changed - [i, j]).max() < 60  # only near the needle
+    # the probe is below (larger y): the comet tail extends upwards (smaller rows)
+    tail = changed[changed[:, 0] < i - 10]
+    assert len(tail) > 5 and np.abs(tail[:, 1] - j).max() < 15
+    assert not np.any(changed[:, 0] > i + 10)
+    none = synth.image(z, u, needle=r.knots + [0, 0, 500.0])  # needle entirely beyond the plane
+    assert np.array_equal(none, plain.astype(np.uint8))
+
+
+def test_direct_approach_agrees_with_the_inverted_one_in_the_bulk(synth, inserted):
+    _, _, u = inserted
+    z = float(synth.slice_z[5])
+    inv = synth.image(z, u, order="nearest").astype(float)
+    direct = synth.direct_image(z, u)
+    diff = np.abs(inv - direct)
+    assert np.median(diff) == 0.0 or np.mean(diff) < 0.5 * np.mean(np.abs(inv - inv.mean()))
+    assert np.array_equal(synth.direct_image(z, np.zeros_like(u)), synth.volume[5].astype(np.float32))
+
+
+def test_bad_interpolation_is_a_config_error(synth):
+    with pytest.raises(ConfigError, match="interpolation"):
+        synth.image(0.0, None, order="sinc")
