@@ -134,11 +134,12 @@ class TrusSynthesizer:
         """
         return self._map_rows(self._tables(z, displacements), rows)
 
-    def _tables(self, z: float, displacements: np.ndarray | None) -> dict:
+    def _tables(self, z: float, displacements: np.ndarray | None, dtype=np.float32) -> dict:
         """Per element, the affine maps of the deformed tet restricted to plane z, in float32 about the
         image centre (pixel gathers are memory-bound; 1e-5 mm resolution):
         weights w = Tx x + Ty y + Tc and nominal X = Ax x + Ay y + Ac.  Element k (one past the last)
-        is a virtual identity for pixels outside the mesh, so every pixel runs the same code."""
+        is a virtual identity for pixels outside the mesh, so every pixel runs the same code.
+        dtype float64 gives the reference map the benchmark measures the float32 one against."""
         s = self.slice_index(z)
         X, Y = self.pixel_xy(s)
         origin = np.array([X.mean(), Y.mean(), float(z)])
@@ -153,12 +154,12 @@ class TrusSynthesizer:
         Jn = np.stack([pn[:, 1] - pn[:, 0], pn[:, 2] - pn[:, 0], pn[:, 3] - pn[:, 0]], axis=2)
         l = -np.einsum("kij,kj->ki", Jinv, pd[:, 0])
         A = np.einsum("kij,kjl->kil", Jn, Jinv[:, :, :2])
-        Ax, Ay, Ac = (np.zeros((k + 1, 3), np.float32) for _ in range(3))
+        Ax, Ay, Ac = (np.zeros((k + 1, 3), dtype) for _ in range(3))
         Ax[:k], Ay[:k] = A[:, :, 0], A[:, :, 1]
         Ac[:k] = pn[:, 0] + np.einsum("kij,kj->ki", Jn, l) + origin
         Ax[k, 0] = Ay[k, 1] = 1.0
         Ac[k] = origin
-        Tx, Ty, Tc = (np.zeros((k + 1, 4), np.float32) for _ in range(3))
+        Tx, Ty, Tc = (np.zeros((k + 1, 4), dtype) for _ in range(3))
         Tx[:k, 1:], Ty[:k, 1:], Tc[:k, 1:] = Jinv[:, :, 0], Jinv[:, :, 1], l
         Tx[:k, 0], Ty[:k, 0] = -Tx[:k, 1:].sum(axis=1), -Ty[:k, 1:].sum(axis=1)
         Tc[:k, 0] = 1.0 - Tc[:k, 1:].sum(axis=1)
@@ -206,8 +207,8 @@ class TrusSynthesizer:
         origin = tb["origin"]
         e = np.array(start, np.int64).reshape(-1)
         e[e < 0] = k
-        x = (X.reshape(-1) - origin[0]).astype(np.float32)
-        y = (Y.reshape(-1) - origin[1]).astype(np.float32)
+        x = (X.reshape(-1) - origin[0]).astype(tb["Tx"].dtype)
+        y = (Y.reshape(-1) - origin[1]).astype(tb["Tx"].dtype)
         active = slice(None)
         bad = np.zeros(0, bool)
         for step in range(tol.trus_walk_steps + 1):
