@@ -10,7 +10,10 @@ For each bundle and needle (rigid, flexible) the needle goes through template ho
 turn a little every step, so its KW is rebuilt in the local frames every step anyway.  Baseline in the same run: the same
 held steps with KW rebuilt from the compliance every step (what a solver without the rank-one
 switch and frame caching does).  Also reported: working nodes, and the node-relocation error
-(how far contact nodes' rest positions were moved; compare with the element size).
+(how far contact nodes' rest positions were moved; compare with the element size).  Then, on the
+default bundle, node addition by relocation vs exact remeshing (thesis 2.6: K updated with the
+moved elements and refactorised): the cost of a step that adds a node, and how far the base force
+of the two differs along the insertion (the relocation approximation's error).
 """
 
 from __future__ import annotations
@@ -92,9 +95,35 @@ def main(argv=None) -> int:
                                  statistics.median(held) * 1e3, float(np.percentile(held, 95)) * 1e3,
                                  statistics.median(base_t) * 1e3, statistics.median(base_t) / statistics.median(held),
                                  switches, reloc, r.axial_force])
+            # node addition: relocation (K unchanged) vs exact remeshing (K updated and refactorised)
+            rrows = []
+            with open_bundle(Path(td) / "default" / "bundle.vtkhdf") as b:
+                runs = {}
+                for mode in ("relocate", "exact"):
+                    sim = Simulator(b, remesh=mode)
+                    add_t, F = [], []
+                    for d in np.arange(1, 241) * 0.25:
+                        base, R = sim.pose("D4", float(d))
+                        t0 = time.perf_counter()
+                        r = sim.step(base, R)
+                        dt = time.perf_counter() - t0
+                        F.append(r.axial_force)
+                        if any(e.startswith("added") for e in r.events):
+                            add_t.append(dt)
+                    runs[mode] = np.array(F)
+                    moved = [c for c in sim.contacts if c.remeshed]
+                    rrows.append([mode, len(add_t), statistics.median(add_t) * 1e3, max(add_t) * 1e3, len(moved),
+                                  max(c.relocation for c in sim.contacts), F[-1]])
+                dF = np.abs(runs["relocate"] - runs["exact"])
+                rrows.append(["|relocate - exact| (N)", "", "", "", "", f"mean {dF.mean():.3g}, median {np.median(dF):.3g}",
+                              f"max {dF.max():.3g}"])
     print(table(["nodes", "needle", "working nodes", "insert step ms (median)", "insert step ms (max)",
                  "held step ms (median)", "held step ms (p95)", "rebuild-KW step ms (median)", "x faster",
                  "switches", "max relocation mm", "axial force at 60 mm N"], rows))
+    print()
+    print("Node addition on the default bundle, flexible needle, D4 to 60 mm at 0.25 mm/step:")
+    print(table(["remesh", "nodes added", "adding step ms (median)", "adding step ms (max)", "nodes moved in the mesh",
+                 "max relocation error mm", "axial force at 60 mm N"], rrows))
     return 0
 
 

@@ -45,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--probe-z", type=float, default=None, help="TRUS plane z (mm, scene frame); default: the acquired slice at or just behind the tip")
     p.add_argument("--interpolation", choices=["nearest", "linear", "cubic"], default="linear", help="TRUS slice interpolation")
     p.add_argument("--needle", choices=["flexible", "rigid"], default="flexible", help="needle model (default flexible)")
+    p.add_argument("--remesh", choices=["relocate", "exact"], default="relocate",
+                   help="how a node joins the needle: relocate its rest position (fast, default) or move it in the mesh and update K (exact)")
     p.add_argument("-o", "--out", type=Path, default=None, help="run folder (default ./brachyprep-run/<hole>-<depth>mm)")
 
 
@@ -106,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
         with bundle:
-            sim = Simulator(bundle, needle=args.needle)
+            sim = Simulator(bundle, needle=args.needle, remesh=args.remesh)
             sim.hole_xy(args.hole)  # a bad hole fails before any work
             synth = None
             if args.trus_every:
@@ -128,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
                     t0 = time.perf_counter()
                     z = args.probe_z if args.probe_z is not None else synth.plane_behind(float(r.tip[2]))
                     img = synth.image(z, sim.displacements(), order=args.interpolation, needle=r.knots,
-                                      needle_diameter=sim.needle.diameter)
+                                      needle_diameter=sim.needle.diameter, nominal=sim.nominal_points())
                     trus_s.append(time.perf_counter() - t0)
                     _png(tmp / "trus" / f"frame_{i:04d}.png", img)
                 t_prev = time.perf_counter()
@@ -145,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
             summary = {
                 "bundle": str(_bundle_path(args.bundle)), "build_key": bundle.attrs().get("build_key"),
                 "hole": args.hole, "depth_mm": args.depth, "speed_mm_per_step": args.speed, "needle": args.needle,
+                "remesh": args.remesh,
                 "needle_model": {"nodes": sim.needle.nodes, "elements": sim.needle.elements, "sections": sim.needle.sections,
                                  "bending_scale": sim.needle.bending_scale},
                 "steps": len(rows), "peak_axial_force_N": peak["axial_force_N"], "peak_depth_mm": peak["depth_mm"],

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -67,7 +68,8 @@ class Contact:
     s : arclength on the needle from the base (mm); stuck : stick/slip state; threshold : friction
     (or puncture) force, N; region : the region it was added in; puncture : threshold is the
     region's puncture force (the node holds the tip); slip_sign : +1/-1, direction of the friction
-    force on the tissue along the shaft while slipping.
+    force on the tissue along the shaft while slipping; relocation : how far its rest position was
+    moved without updating K (mm; 0 when remeshed exactly).
     """
 
     node: int
@@ -79,6 +81,7 @@ class Contact:
     puncture: bool = False
     slip_sign: float = 1.0
     relocation: float = 0.0
+    remeshed: bool = False
 
 
 @dataclass
@@ -140,10 +143,16 @@ class Simulator:
         deflect the needle for the next step, scaled by ``needle_gain``).
     needle_gain : damping gain of the "damped" deflection update (0 < k <= 1).
     coupling_iterations : "damped" needle-tissue solves per step (1 = the thesis's haptic loop).
+    remesh : how a node joins the needle when the tip enters a new element (2.5-2.6): "relocate"
+        (default: its rest position moves onto the tip's nominal image, K unchanged; the move is
+        reported as the error) or "exact" (the node is moved in the mesh, K is updated with the
+        moved elements' stiffness (2.25) and refactorised: the thesis's remeshing, exact, ~10-100 ms
+        per added node instead of microseconds; K^-1 then comes from that factorisation).
     """
 
     def __init__(self, bundle: str | Path | Bundle, *, needle: str = "flexible", coupling: str = "implicit",
-                 needle_gain: float = 0.5, coupling_iterations: int = 1, needle_model: NeedleModel | None = None):
+                 needle_gain: float = 0.5, coupling_iterations: int = 1, remesh: str = "relocate",
+                 needle_model: NeedleModel | None = None):
         self.bundle = bundle if isinstance(bundle, Bundle) else open_bundle(bundle)
         if needle not in ("flexible", "rigid"):
             raise ConfigError(f"needle must be 'flexible' or 'rigid' (got {needle!r})")
@@ -154,6 +163,9 @@ class Simulator:
             raise ConfigError(f"needle_gain must be in (0, 1] (got {needle_gain})")
         if coupling_iterations < 1:
             raise ConfigError(f"coupling_iterations must be >= 1 (got {coupling_iterations})")
+        if remesh not in ("relocate", "exact"):
+            raise ConfigError(f"remesh must be 'relocate' or 'exact' (got {remesh!r})")
+        self.remesh = remesh
         b = self.bundle
         self.points = b.points
         self.tets = b.tets
@@ -177,6 +189,8 @@ class Simulator:
         self._rows: dict[int, np.ndarray] = {}  # node -> its (3, 3c) rows of the stored K^-1 block
         self._block: np.ndarray | None = None
         self._prepare_tube(stored)
+        if remesh == "exact":
+            self._init_exact()
         self.reset()
 
     # ------------------------------------------------------------------ setup
@@ -202,12 +216,96 @@ class Simulator:
             self._rings[e] = np.concatenate([[self._tube_pos[e]], pos[(pos >= 0) & (around != e)]])
         return self._rings[e]
 
+    def _init_exact(self) -> None:
+        b = self.bundle
+        self._K = b.K().tocsr()
+        self._fixed_dof = np.zeros(self._K.shape[0], bool)
+        self._fixed_dof[(3 * b.read("/fem/fixed_nodes")[:, None] + np.arange(3)).ravel()] = True
+        self._E_el = b.read("/regions/youngs_modulus").astype(float)[self.region]
+        self._nu_el = b.read("/regions/poissons_ratio").astype(float)[self.region]
+        self._stored[:] = True  # every column is available from the factorisation
+        self._lu = None
+        self.remesh_seconds: list[float] = []
+
+    def _factor(self):
+        if self._lu is None:
+            import scipy.sparse.linalg as spla
+
+            self._lu = spla.splu(self._K.tocsc())
+        return self._lu
+
+    def _exact_columns(self) -> np.ndarray:
+        """(3n, 3w) columns of the current K'^-1 at the contact nodes' dofs (cached per contact set)."""
+        if self._Xw is None:
+            dofs = (3 * np.array([c.node for c in self.contacts], np.int64)[:, None] + np.arange(3)).ravel()
+            E = np.zeros((self._K.shape[0], len(dofs)))
+            E[dofs, np.arange(len(dofs))] = 1.0
+            self._Xw = self._factor().solve(E)
+        return self._Xw
+
+    def _move_node(self, node: int, target: np.ndarray) -> bool:
+        """Remesh (2.25): move ``node``'s nominal position to ``target``, K' = K - sum Ke(P) + sum Ke(P').
+        False (and nothing changed) if the node is fixed or a surrounding tet would invert."""
+        from brachyprep.runtime import fem
+
+        if self._fixed_dof[3 * node]:
+            return False
+        ptr, idx = self._node_el
+        els = idx[ptr[node]:ptr[node + 1]]
+        trial = self.nominal.copy()
+        trial[node] = target
+        try:
+            new = fem.element_stiffness(trial, self.tets[els], self._E_el[els], self._nu_el[els])
+        except FemError:
+            return False  # a surrounding tet would turn inside out
+        g, vol = fem.shape_gradients(trial, self.tets[els])
+        edges = trial[self.tets[els]][:, [1, 2, 3, 2, 3, 3]] - trial[self.tets[els]][:, [0, 0, 0, 1, 1, 2]]
+        if np.any(vol < tol.degenerate_tet * np.linalg.norm(edges, axis=2).mean(axis=1) ** 3):
+            return False
+        old = fem.element_stiffness(self.nominal, self.tets[els], self._E_el[els], self._nu_el[els])
+        dofs = (3 * self.tets[els][:, :, None] + np.arange(3)).reshape(len(els), 12)
+        dK = new - old
+        keep = ~self._fixed_dof[dofs]
+        dK *= keep[:, :, None] & keep[:, None, :]  # fixed dofs keep their identity rows and columns
+        import scipy.sparse as sp
+
+        n = self._K.shape[0]
+        D = sp.coo_matrix((dK.ravel(), (np.repeat(dofs, 12, axis=1).ravel(), np.tile(dofs, (1, 12)).ravel())), shape=(n, n))
+        self._K = (self._K + D).tocsr()
+        self.nominal = trial
+        self._lu, self._Xw = None, None
+        pos = self._tube_pos[els]
+        ok = pos >= 0
+        if ok.any():
+            p = trial[self.tets[els[ok]]]
+            self._tube_inv[pos[ok]] = np.linalg.inv(np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]], axis=2))
+            self._tube_p0[pos[ok]] = p[:, 0]
+        return True
+
+    def nominal_points(self) -> np.ndarray:
+        """(n, 3) the nominal mesh as the simulation uses it (mm): remeshed nodes moved ("exact"), or the
+        current contact nodes at their relocated rest positions ("relocate").  TRUS synthesis maps
+        pixels through this mesh."""
+        if self.remesh == "exact":
+            return self.nominal
+        P = self.points.copy()
+        for c in self.contacts:
+            P[c.node] = c.rest
+        return P
+
     def reset(self) -> None:
         """Back to the needle outside the tissue, nothing in contact."""
         self.contacts: list[Contact] = []
         self.u_hat = np.zeros((self.needle.sections + 1, 3))  # needle deflection, needle frame
         self.ws: WorkingSystem | None = None
         self._C_w: np.ndarray | None = None  # condensed compliance of the current contact set
+        self._Xw: np.ndarray | None = None  # remesh "exact": K'^-1 columns of the contact set
+        if self.remesh == "exact":
+            if hasattr(self, "nominal") and not np.array_equal(self.nominal, self.points):
+                self._init_exact()  # back to the bundle's mesh and its K
+                self._prepare_tube(self.bundle.kinv_nodes())
+                self._stored[:] = True
+            self.nominal = self.points.copy()
         self._frames: np.ndarray | None = None
         self._f_local = np.zeros(0)
         self.tip_element = -1
@@ -244,12 +342,32 @@ class Simulator:
                 self._rows[node] = np.asarray(ds[3 * node:3 * node + 3, :], dtype=np.float64)
         return self._rows[node]
 
+    def _prefetch(self, point: np.ndarray, axis: np.ndarray) -> None:
+        """Read, in one go, the K^-1 rows of the stored nodes within ``tol.sim_prefetch_radius`` of the
+        needle line (so adding contact nodes later is a cache hit, not an HDF5 read in the loop)."""
+        if self._block is not None or self.remesh == "exact":
+            return
+        stored = np.flatnonzero(self._stored)
+        rel = self.points[stored] - point
+        d = np.linalg.norm(rel - np.outer(rel @ axis, axis), axis=1)
+        want = [int(v) for v in stored[d <= tol.sim_prefetch_radius] if int(v) not in self._rows]
+        if not want:
+            return
+        rows = (3 * np.array(sorted(want))[:, None] + np.arange(3)).ravel()
+        block = np.asarray(self.bundle.dataset("/fem/kinv/block")[rows, :], dtype=np.float64)
+        for k, v in enumerate(sorted(want)):
+            self._rows[v] = block[3 * k:3 * k + 3]
+
     def _cols(self, nodes) -> np.ndarray:
         return (3 * np.array([self._col[int(n)] for n in nodes], dtype=np.int64)[:, None] + np.arange(3)).ravel()
 
     def compliance_w(self) -> np.ndarray:
         """(3w, 3w) condensed compliance of the contact nodes, scene frame, mm/N (thesis 2.2)."""
         nodes = [c.node for c in self.contacts]
+        if self.remesh == "exact":
+            dofs = (3 * np.array(nodes, np.int64)[:, None] + np.arange(3)).ravel()
+            C = self._exact_columns()[dofs]
+            return 0.5 * (C + C.T)
         cols = self._cols(nodes)
         return np.vstack([self._node_rows(n)[:, cols] for n in nodes])
 
@@ -259,8 +377,11 @@ class Simulator:
         nodes = np.arange(len(self.points)) if nodes is None else np.asarray(nodes, np.int64).reshape(-1)
         if not self.contacts:
             return np.zeros((len(nodes), 3))
-        cols = self._cols([c.node for c in self.contacts])
         f = self._forces_scene().ravel()
+        if self.remesh == "exact":
+            rows = (3 * nodes[:, None] + np.arange(3)).ravel()
+            return (self._exact_columns()[rows] @ f).reshape(-1, 3)
+        cols = self._cols([c.node for c in self.contacts])
         if len(nodes) > tol.sim_row_read_nodes:
             if self._block is None:
                 self._block = np.asarray(self.bundle.dataset("/fem/kinv/block")[()], dtype=np.float64)
@@ -349,16 +470,25 @@ class Simulator:
             events.append(f"element {e} has no stored K^-1 column; not coupled")
             return
         u_c = self._displacement_of(cand) if self.contacts else np.zeros((len(cand), 3))
-        d = np.linalg.norm(self.points[cand] + u_c - tip, axis=1)
+        base_pts = self.nominal if self.remesh == "exact" else self.points
+        d = np.linalg.norm(base_pts[cand] + u_c - tip, axis=1)
         k = int(np.argmin(d))
         node = cand[k]
         rest = tip - u_c[k]
+        moved = float(np.linalg.norm(rest - base_pts[node]))
+        remeshed = False
+        if self.remesh == "exact":
+            t0 = time.perf_counter()
+            remeshed = self._move_node(node, rest)
+            self.remesh_seconds.append(time.perf_counter() - t0)
+            if not remeshed:
+                events.append(f"node {node} could not be moved (fixed, or a tet would invert): relocated instead")
         c = Contact(node=node, rest=rest, s=self.needle.length, stuck=True, region=reg, puncture=punct,
-                    relocation=float(np.linalg.norm(rest - self.points[node])))
+                    relocation=0.0 if remeshed else moved, remeshed=remeshed)
         self.contacts.append(c)
         self.tip_region = reg
         events.append(f"added {node} {self.region_names[reg]}" + (" (puncture)" if punct else ""))
-        self.ws, self._C_w = None, None  # the contact set changed: rebuild KW
+        self.ws, self._C_w, self._Xw = None, None, None  # the contact set changed: rebuild KW
 
     def _nearest_tip_contact(self) -> int | None:
         if not self.contacts:
@@ -370,6 +500,8 @@ class Simulator:
         return self._last_pos[j] - c.rest if j < len(self._last_pos) else np.zeros(3)
 
     def _displacement_of(self, nodes: list[int]) -> np.ndarray:
+        if self.remesh == "exact":
+            return self.displacements(nodes)
         cols = self._cols([c.node for c in self.contacts])
         f = self._forces_scene().ravel()
         return np.vstack([self._node_rows(n)[:, cols] @ f for n in nodes]).reshape(-1, 3)
@@ -392,6 +524,8 @@ class Simulator:
         if new_dir != 0.0:
             self.direction = new_dir
         self._base_prev = base.copy()
+        if not self.contacts and self.direction >= 0:
+            self._prefetch(tip, axis)
         if self.direction >= 0:  # retracting, the tip goes back through elements it has cut: nothing to add
             self._maybe_add(tip, events)
         switches = 0
@@ -564,7 +698,7 @@ class Simulator:
             self._f_local = self._f_local.reshape(-1, 3)[keep].ravel()
             self._last_pos = self._last_pos[keep]
             self._frames = self._frames[keep] if self._frames is not None else None
-            self.ws, self._C_w = None, None
+            self.ws, self._C_w, self._Xw = None, None, None
 
     # ------------------------------------------------------------------ convenience
     def insert(self, hole: str, depth: float, speed: float = 1.0, *, start: float = 0.0, nodes=None):

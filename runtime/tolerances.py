@@ -111,6 +111,9 @@ class Tolerances:
     sim_state_passes: int = 16
     #: A slipping node this far (mm) past the tip has slid off the needle and is released.
     sim_release: float = 1e-6
+    #: K^-1 rows of the stored nodes within this distance (mm) of the needle line are read in one go
+    #: when the needle first meets the tissue (later node additions are then cache hits).
+    sim_prefetch_radius: float = 10.0
     #: Displacements of more nodes than this are computed from the whole K^-1 block (read once).
     sim_row_read_nodes: int = 64
     #: TRUS synthesis: a pixel whose smallest weight in a deformed tet is above -this lies in it

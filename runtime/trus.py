@@ -134,7 +134,7 @@ class TrusSynthesizer:
         """
         return self._map_rows(self._tables(z, displacements), rows)
 
-    def _tables(self, z: float, displacements: np.ndarray | None, dtype=np.float32) -> dict:
+    def _tables(self, z: float, displacements: np.ndarray | None, dtype=np.float32, nominal: np.ndarray | None = None) -> dict:
         """Per element, the affine maps of the deformed tet restricted to plane z, in float32 about the
         image centre (pixel gathers are memory-bound; 1e-5 mm resolution):
         weights w = Tx x + Ty y + Tc and nominal X = Ax x + Ay y + Ac.  Element k (one past the last)
@@ -148,9 +148,10 @@ class TrusSynthesizer:
             return tb
         u = np.asarray(displacements, float)
         k = len(self.tets)
-        pd = (self.points + u - origin)[self.tets]
+        P = self.points if nominal is None else np.asarray(nominal, float)
+        pd = (P + u - origin)[self.tets]
         Jinv = np.linalg.inv(np.stack([pd[:, 1] - pd[:, 0], pd[:, 2] - pd[:, 0], pd[:, 3] - pd[:, 0]], axis=2))
-        pn = (self.points - origin)[self.tets]
+        pn = (P - origin)[self.tets]
         Jn = np.stack([pn[:, 1] - pn[:, 0], pn[:, 2] - pn[:, 0], pn[:, 3] - pn[:, 0]], axis=2)
         l = -np.einsum("kij,kj->ki", Jinv, pd[:, 0])
         A = np.einsum("kij,kjl->kil", Jn, Jinv[:, :, :2])
@@ -276,15 +277,17 @@ class TrusSynthesizer:
 
     def image(self, z: float, displacements: np.ndarray | None = None, *, order: str = "linear",
               needle: np.ndarray | None = None, needle_diameter: float = 1.27, comet_tail: bool = True,
-              map_stride: int = 1) -> np.ndarray:
+              map_stride: int = 1, nominal: np.ndarray | None = None) -> np.ndarray:
         """(R, C) uint8 B-mode image of plane z (mm) with the tissue deformed by ``displacements`` (n, 3) mm.
 
         order : "nearest", "linear" or "cubic" interpolation of the acquired slices.
         needle : (m, 3) knot positions (scene frame, base first) to overlay where they cross the plane.
         map_stride : compute the deformed-to-nominal map on every map_stride-th pixel and interpolate
             it between (1 = every pixel, exact).
+        nominal : (n, 3) the nominal mesh the displacements refer to, if not the bundle's
+            (``Simulator.nominal_points()``: relocated or remeshed contact nodes).
         """
-        tb = self._tables(z, displacements)
+        tb = self._tables(z, displacements, nominal=nominal)
         img = np.empty(self.shape, np.float32)
         bands = np.array_split(np.arange(self.shape[0]), self.threads)
 

@@ -173,3 +173,35 @@ def test_damped_coupling_with_a_high_gain_is_reported_not_nan(bundle):
     with pytest.raises(FemError, match="diverged"):
         for r in sim.insert("D4", 30.0, 0.5):
             assert np.all(np.isfinite(r.force))
+
+
+def test_exact_remeshing_updates_K_as_a_fresh_assembly_of_the_moved_mesh(bundle):
+    """remesh='exact' (thesis 2.5-2.6): the moved node's elements are re-assembled into K, and the
+    factorised K' gives the same compliance as the stored K^-1 before anything moved."""
+    from brachyprep.runtime import fem
+
+    sim = Simulator(bundle, remesh="exact")
+    # before any move: the factorisation reproduces the bundle's K^-1 block
+    from brachyprep.runtime.simulate import Contact
+
+    nodes = [int(v) for v in bundle.kinv_nodes()[:4]]
+    sim.contacts = [Contact(node=v, rest=sim.points[v].copy(), s=0.0) for v in nodes]
+    C_exact = sim.compliance_w()
+    C_block = bundle.compliance(nodes, nodes)
+    assert np.abs(C_exact - C_block).max() <= 1e-9 * np.abs(C_block).max()
+    sim.reset()
+    res = list(sim.insert("D4", 40.0, 0.5))
+    moved = [c for c in sim.contacts if c.remeshed]
+    assert len(moved) >= 5 and all(c.relocation == 0.0 for c in moved)
+    assert np.abs(sim.nominal - sim.points).max() > 1.0  # nodes really moved (mm)
+    E = bundle.read("/regions/youngs_modulus")[sim.region]
+    nu = bundle.read("/regions/poissons_ratio")[sim.region]
+    K_fresh = fem.apply_dirichlet(fem.assemble_stiffness(sim.nominal, sim.tets, E, nu), bundle.read("/fem/fixed_nodes"))
+    diff = abs(sim._K - K_fresh).max()
+    assert diff <= 1e-12 * abs(K_fresh).max()
+    # the relocation approximation (K unchanged) gives nearly the same forces on this path
+    rel = Simulator(bundle)
+    res_rel = list(rel.insert("D4", 40.0, 0.5))
+    assert abs(res[-1].axial_force - res_rel[-1].axial_force) < 0.1 * res[-1].axial_force
+    sim.reset()
+    assert np.array_equal(sim.nominal, sim.points) and abs(sim._K - bundle.K()).max() == 0
