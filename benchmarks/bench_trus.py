@@ -1,6 +1,6 @@
 """TRUS synthesis of a deformed plane: speed and error of the inverted approach and its options vs the direct one.
 
-    python benchmarks/bench_trus.py [--repeats 9]
+    python benchmarks/bench_trus.py [--repeats 15]
 
 The sample bundle, the flexible needle inserted through D4 to 40 mm; the plane of slice 5 (z = 25
 mm, the needle crosses it), 640 x 480 pixels.  Reference: the inverted map computed in float64
@@ -24,12 +24,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import machine_info, median_time, table  # noqa: E402
+from _common import machine_info, table  # noqa: E402
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=9)
+    ap.add_argument("--repeats", type=int, default=15)
     args = ap.parse_args(argv)
     from brachyprep.pipeline.build import build
     from brachyprep.runtime.bundle import open_bundle
@@ -49,25 +49,35 @@ def main(argv=None) -> int:
             X_ref, _ = one._map_rows(one._tables(z, u, dtype=np.float64), slice(None))
             ref = one.sample(X_ref, "linear")
             rows = []
-
-            def row(name, fn, X=None):
-                t, img = median_time(fn, args.repeats)
-                d = np.abs(np.asarray(img, float) - ref)
+            X32, _ = one.nominal_positions(z, u)
+            X2, _ = one._map_rows(one._tables(z, u), slice(None), 2)
+            for order in ("nearest", "linear", "cubic"):
+                one.image(z, u, order=order)  # warm the caches (cubic: the spline coefficients)
+            cases = [
+                ("inverted, nearest, 1 thread", lambda: one.image(z, u, order="nearest"), X32),
+                ("inverted, linear, 1 thread", lambda: one.image(z, u), X32),
+                ("inverted, cubic, 1 thread", lambda: one.image(z, u, order="cubic"), X32),
+                ("inverted, linear, 2 threads", lambda: two.image(z, u), X32),
+                ("inverted, linear, 2 threads, map stride 2", lambda: two.image(z, u, map_stride=2), X2),
+                ("inverted, linear, 2 threads, with needle overlay", lambda: two.image(z, u, needle=r.knots), None),
+                ("direct (4.4), 1 thread", lambda: one.direct_image(z, u), None),
+            ]
+            # round-robin repeats: a noisy spell of the machine slows every method alike
+            times = {name: [] for name, _, _ in cases}
+            images = {}
+            for _ in range(args.repeats):
+                for name, fn, _ in cases:
+                    t0 = time.perf_counter()
+                    images[name] = fn()
+                    times[name].append(time.perf_counter() - t0)
+            for name, _, X in cases:
+                t = float(np.median(times[name]))
+                d = np.abs(np.asarray(images[name], float) - ref)
                 mx = me = float("nan")
                 if X is not None:
                     e = np.linalg.norm(np.asarray(X, float) - X_ref, axis=-1)
                     mx, me = float(e.max()), float(e.mean())
                 rows.append([name, t * 1e3, 1.0 / t, mx, me, float(d.mean()), float(np.percentile(d, 99))])
-
-            X32, _ = one.nominal_positions(z, u)
-            X2, _ = one._map_rows(one._tables(z, u), slice(None), 2)
-            for order in ("nearest", "linear", "cubic"):
-                one.image(z, u, order=order)  # warm the caches (cubic: the spline coefficients)
-                row(f"inverted, {order}, 1 thread", lambda o=order: one.image(z, u, order=o), X32)
-            row("inverted, linear, 2 threads", lambda: two.image(z, u), X32)
-            row("inverted, linear, 2 threads, map stride 2", lambda: two.image(z, u, map_stride=2), X2)
-            row("inverted, linear, 2 threads, with needle overlay", lambda: two.image(z, u, needle=r.knots), None)
-            row("direct (4.4), 1 thread", lambda: one.direct_image(z, u))
             # Alg. 4.3 as written: every element for every pixel, on a sample of pixels
             pd = (b.points + u)[b.tets]
             Jinv = np.linalg.inv(np.stack([pd[:, 1] - pd[:, 0], pd[:, 2] - pd[:, 0], pd[:, 3] - pd[:, 0]], axis=2))

@@ -240,15 +240,6 @@ class TrusSynthesizer:
         out += tb["Ac"][e]
         return out.reshape(*shape, 3), stats
 
-    def _start(self, s: int) -> tuple[np.ndarray, np.ndarray]:
-        """Slice s's pixel elements (flat) and the indices of the pixels inside the nominal mesh (cached)."""
-        key = -1 - s
-        if key not in self._tags:
-            el = self._start_elements(s).reshape(-1)
-            self._tags[key] = np.flatnonzero(el >= 0)
-        return self._start_elements(s).reshape(-1), self._tags[key]
-        return out.reshape(*self.shape, 3), stats
-
     # ------------------------------------------------------------------ intensities
     def _float_volume(self) -> np.ndarray:
         if self._vol_float is None:

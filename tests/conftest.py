@@ -19,3 +19,12 @@ def sample_build(tmp_path_factory):
 def sample_bundle(sample_build):
     """Path of the sample's bundle.vtkhdf (read-only: copy it before modifying)."""
     return sample_build.outdir / BUNDLE_FILE_NAME
+
+
+@pytest.fixture(scope="session")
+def bundle(sample_bundle):
+    """The sample bundle opened for reading (runtime.bundle.Bundle), shared by the runtime tests."""
+    from brachyprep.runtime.bundle import open_bundle
+
+    with open_bundle(sample_bundle) as b:
+        yield b

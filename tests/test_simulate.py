@@ -7,17 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from brachyprep.runtime.bundle import open_bundle
 from brachyprep.runtime.errors import ConfigError, FemError
 from brachyprep.runtime.simulate import Simulator
 
 SPEED = 0.25  # mm per step
-
-
-@pytest.fixture(scope="module")
-def bundle(sample_bundle):
-    with open_bundle(sample_bundle) as b:
-        yield b
 
 
 @pytest.fixture(scope="module")

@@ -5,16 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from brachyprep.runtime.bundle import open_bundle
 from brachyprep.runtime.errors import ConfigError
 from brachyprep.runtime.simulate import Simulator
 from brachyprep.runtime.trus import TrusSynthesizer, face_neighbours
-
-
-@pytest.fixture(scope="module")
-def bundle(sample_bundle):
-    with open_bundle(sample_bundle) as b:
-        yield b
 
 
 @pytest.fixture(scope="module")
