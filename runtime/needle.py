@@ -138,6 +138,7 @@ class NeedleModel:
     bending_scale: float = 1.0
     nodes: int = 0
     elements: int = 0
+    _mesh: dict | None = field(default=None, repr=False)
 
     @property
     def second_moment(self) -> float:
@@ -183,9 +184,13 @@ class NeedleModel:
             C = C / scale  # modulus x scale  ->  compliance / scale
         knot_z = np.linspace(0.0, length, sections + 1)
         log.debug("needle: %d nodes, %d tets, %d layers/section, bending scale %.3f", len(pts), len(tets), layers, scale)
+        g, vol = fem.shape_gradients(pts, tets)
+        lam, mu = fem.lame(np.array([youngs_modulus * scale]), np.array([poissons_ratio]))
+        mesh = {"points": pts, "tets": tets, "grad": g, "vol": vol, "lam": float(lam[0]), "mu": float(mu[0]),
+                "lu": lu, "scale": scale, "interfaces": ifc, "fixed": ifc[0]}
         return cls(length=float(length), diameter=float(diameter), youngs_modulus=float(youngs_modulus),
                    poissons_ratio=float(poissons_ratio), sections=int(sections), layers=layers, ring=ring,
-                   C=C, knot_z=knot_z, bending_scale=float(scale), nodes=len(pts), elements=len(tets))
+                   C=C, knot_z=knot_z, bending_scale=float(scale), nodes=len(pts), elements=len(tets), _mesh=mesh)
 
     def deflect(self, knot_forces: np.ndarray) -> np.ndarray:
         """(s + 1, 3) knot displacements (mm, needle frame; row 0 the clamped base = 0) for (s + 1, 3) knot forces (N)."""
@@ -215,3 +220,169 @@ class NeedleModel:
         pos = knots[i] + t * seg
         tang = seg / np.linalg.norm(seg, axis=1, keepdims=True)
         return pos, tang
+
+    # ------------------------------------------------------------------ quadratic strain (2.30-2.31)
+    def nodal_forces(self, knot_forces: np.ndarray) -> np.ndarray:
+        """(3 N,) mesh nodal forces of (s + 1, 3) knot forces (each shared equally by its interface)."""
+        m = self._mesh
+        ifc = m["interfaces"]
+        f = np.zeros((len(m["points"]), 3))
+        F = np.asarray(knot_forces, float)
+        for k in range(1, self.sections + 1):
+            f[ifc[k]] += F[k] / ifc.shape[1]
+        return f.ravel()
+
+    def knot_displacements(self, u_mesh: np.ndarray) -> np.ndarray:
+        """(s + 1, 3) knot displacements (interface means) of a (3 N,) mesh displacement."""
+        u = np.asarray(u_mesh, float).reshape(-1, 3)
+        return u[self._mesh["interfaces"]].mean(axis=1)
+
+    def _kinematics(self, u_mesh: np.ndarray):
+        m = self._mesh
+        ue = np.asarray(u_mesh, float).reshape(-1, 3)[m["tets"]]  # (k, 4, 3)
+        H = np.einsum("kai,kaj->kij", ue, m["grad"])  # displacement gradient du_i/dX_j
+        eye = np.eye(3)
+        Fd = eye + H
+        # Green-Lagrange strain, as (H + H^T + H^T H) / 2: forming F^T F - I would cancel catastrophically
+        # for small displacements (relative noise ~1e-16 / |H|)
+        E = 0.5 * (H + np.transpose(H, (0, 2, 1)) + np.einsum("kji,kjl->kil", H, H))
+        S = m["lam"] * np.trace(E, axis1=1, axis2=2)[:, None, None] * eye + 2 * m["mu"] * E  # St Venant-Kirchhoff
+        return H, Fd, S
+
+    def _assemble_vector(self, fe: np.ndarray) -> np.ndarray:
+        m = self._mesh
+        f = np.zeros((len(m["points"]), 3))
+        np.add.at(f, m["tets"], fe)
+        f[m["fixed"]] = 0.0
+        return f.ravel()
+
+    def internal_force(self, u_mesh: np.ndarray) -> np.ndarray:
+        """(3 N,) internal force of the quadratic-strain (Green-Lagrange, St Venant-Kirchhoff) needle, N."""
+        m = self._mesh
+        _, Fd, S = self._kinematics(u_mesh)
+        P = np.einsum("kij,kjl->kil", Fd, S)  # first Piola-Kirchhoff stress
+        return self._assemble_vector(m["vol"][:, None, None] * np.einsum("kij,kaj->kai", P, m["grad"]))
+
+    def quadratic_remainder(self, u_mesh: np.ndarray) -> np.ndarray:
+        """f_q(u) of (2.30): the quadratic-strain internal force minus its linear part K_l u, (3 N,) N."""
+        m = self._mesh
+        H, _, _ = self._kinematics(u_mesh)
+        eps = 0.5 * (H + np.transpose(H, (0, 2, 1)))
+        Pl = m["lam"] * np.trace(eps, axis1=1, axis2=2)[:, None, None] * np.eye(3) + 2 * m["mu"] * eps
+        fl = self._assemble_vector(m["vol"][:, None, None] * np.einsum("kij,kaj->kai", Pl, m["grad"]))
+        return self.internal_force(u_mesh) - fl
+
+    def _tangent_lu(self, u_mesh: np.ndarray):
+        """LU of the tangent stiffness at u (material + geometric, clamped base)."""
+        import scipy.sparse as sp
+
+        m = self._mesh
+        g, vol, lam, mu, tets = m["grad"], m["vol"], m["lam"], m["mu"], m["tets"]
+        _, Fd, S = self._kinematics(u_mesh)
+        Fg = np.einsum("kij,kaj->kai", Fd, g)  # (F g_a)_i
+        FFt = np.einsum("kij,klj->kil", Fd, Fd)
+        gg = np.einsum("kai,kbi->kab", g, g)
+        gSg = np.einsum("kai,kij,kbj->kab", g, S, g)
+        Ke = (lam * np.einsum("kai,kbj->kaibj", Fg, Fg)
+              + mu * (np.einsum("kij,kab->kaibj", FFt, gg) + np.einsum("kbi,kaj->kaibj", Fg, Fg))
+              + np.einsum("kab,ij->kaibj", gSg, np.eye(3))) * vol[:, None, None, None, None]
+        Ke = Ke.reshape(len(tets), 12, 12)
+        dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(len(tets), 12)
+        n = 3 * len(m["points"])
+        K = sp.coo_matrix((Ke.ravel(), (np.repeat(dofs, 12, axis=1).ravel(), np.tile(dofs, (1, 12)).ravel())), shape=(n, n)).tocsr()
+        return spla.splu(fem.apply_dirichlet(K, m["fixed"]).tocsc())
+
+    def deflect_newton(self, knot_forces: np.ndarray, u0: np.ndarray | None = None, *, load_steps: int = 1,
+                       max_iterations: int | None = None, tolerance: float | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+        """Knot displacements under quadratic strain by Newton's method on the tangent stiffness (material +
+        geometric), the load applied in ``load_steps`` increments (halved again where one fails).
+        u0 : a mesh displacement to start from (e.g. the last step's), with the whole load at once.
+        Returns (knots, mesh u, info).  Tested against the elastica (tests/test_needle.py)."""
+        max_it = int(max_iterations or tol.needle_newton_iterations)
+        eps = float(tolerance or tol.needle_quadratic_tolerance)
+        f = self.nodal_forces(knot_forces)
+        u = np.zeros_like(f) if u0 is None else np.array(u0, float)
+        done, step = (0.0, 1.0 / max(1, load_steps)) if u0 is None else (0.0, 1.0)
+        info = {"converged": False, "iterations": 0, "load_steps": 0, "reason": ""}
+        while done < 1.0 - 1e-12:
+            lam = min(1.0, done + step)
+            trial = u.copy()
+            ok = False
+            for _ in range(max_it):
+                r = lam * f - self.internal_force(trial)
+                du = self._tangent_lu(trial).solve(r)
+                info["iterations"] += 1
+                if not np.all(np.isfinite(du)):
+                    break
+                trial += du
+                # converged when the Newton increment is negligible next to the displacement (the residual
+                # itself has a rounding floor of ~1e-16 x the axial stiffness, far above small loads)
+                if float(np.abs(du).max()) <= eps * max(float(np.abs(trial).max()), 1e-300):
+                    ok = True
+                    break
+            if ok:
+                u, done = trial, lam
+                info["load_steps"] += 1
+            else:
+                step *= 0.5
+                if step < tol.needle_newton_min_step:
+                    info["reason"] = f"Newton failed at load fraction {done:.3g}"
+                    log.warning("quadratic needle: %s; using the linear needle", info["reason"])
+                    u_lin = self.solve_mesh(f)
+                    return self.knot_displacements(u_lin), u_lin, info
+        info["converged"] = True
+        return self.knot_displacements(u), u, info
+
+    def solve_mesh(self, f: np.ndarray) -> np.ndarray:
+        """K_l^-1 f on the whole needle mesh (clamped base; the calibrated modulus), mm."""
+        m = self._mesh
+        f = np.array(f, float)
+        f.reshape(-1, 3)[m["fixed"]] = 0.0
+        return m["lu"].solve(f) / m["scale"]
+
+    def deflect_quadratic(self, knot_forces: np.ndarray, u0: np.ndarray | None = None, *, gain: float = 1.0,
+                          max_iterations: int | None = None, tolerance: float | None = None,
+                          fallback: str = "newton") -> tuple[np.ndarray, np.ndarray, dict]:
+        """Knot displacements (s + 1, 3) under quadratic strain by the iteration (2.31),
+        u_{i+1} = u_i + gain (K_l^-1 [f - f_q(u_i)] - u_i).
+
+        Returns (knot displacements, mesh displacement (3 N,), info).  The iteration is known to diverge
+        (the thesis, 2.7): its Jacobian K_l^-1 df_q/du carries the axial stiffness EA against the bending
+        stiffness EI / L^2, ~2.5e5 times larger for a brachytherapy needle, so on a slender needle it
+        diverges at once whatever the load.  Divergence is detected (no convergence within
+        ``max_iterations``, a change growing ``tol.needle_quadratic_growth`` times over, or non-finite
+        values), reported in info, and the answer comes from ``fallback``: "newton"
+        (:meth:`deflect_newton`, the default) or "linear".  Never NaN.
+        """
+        max_it = int(max_iterations or tol.needle_quadratic_iterations)
+        eps = float(tolerance or tol.needle_quadratic_tolerance)
+        f = self.nodal_forces(knot_forces)
+        u_lin = self.solve_mesh(f)
+        u = u_lin.copy() if u0 is None else np.array(u0, float)
+        scale = max(float(np.abs(u_lin).max()), 1e-300)
+        first = None
+        info = {"converged": False, "iterations": 0, "change": float("nan"), "reason": ""}
+        for it in range(1, max_it + 1):
+            target = self.solve_mesh(f - self.quadratic_remainder(u))
+            step = gain * (target - u)
+            u = u + step
+            change = float(np.abs(step).max()) / scale
+            info.update(iterations=it, change=change)
+            if not np.all(np.isfinite(u)):
+                info["reason"] = "non-finite"
+                break
+            first = change if first is None else first
+            if change <= eps:
+                info["converged"] = True
+                return self.knot_displacements(u), u, info
+            if change > tol.needle_quadratic_growth * first:
+                info["reason"] = f"diverging (change {change:.3g} after {it} iterations)"
+                break
+        else:
+            info["reason"] = f"not converged in {max_it} iterations (change {info['change']:.3g})"
+        if fallback == "newton":
+            log.info("quadratic needle iteration (2.31) failed (%s); solving by Newton instead", info["reason"])
+            knots, u, ninfo = self.deflect_newton(knot_forces, load_steps=tol.needle_newton_load_steps)
+            return knots, u, {**info, "fallback": "newton", "newton": ninfo, "converged": ninfo["converged"]}
+        log.warning("quadratic needle iteration failed (%s); using the linear needle", info["reason"])
+        return self.knot_displacements(u_lin), u_lin, {**info, "fallback": "linear"}

@@ -148,11 +148,15 @@ class Simulator:
         reported as the error) or "exact" (the node is moved in the mesh, K is updated with the
         moved elements' stiffness (2.25) and refactorised: the thesis's remeshing, exact, ~10-100 ms
         per added node instead of microseconds; K^-1 then comes from that factorisation).
+    needle_strain : "linear" (default) or "quadratic": the needle's Green-Lagrange strain (2.30).  Each
+        step then adds to the linear coupled solve the needle's nonlinear correction under the last
+        step's forces (Newton on the needle mesh, warm-started: ~0.1-0.3 s per step, an offline
+        option); where that does not converge the step says so and stays linear.
     """
 
     def __init__(self, bundle: str | Path | Bundle, *, needle: str = "flexible", coupling: str = "implicit",
                  needle_gain: float = 0.5, coupling_iterations: int = 1, remesh: str = "relocate",
-                 needle_model: NeedleModel | None = None):
+                 needle_strain: str = "linear", needle_model: NeedleModel | None = None):
         self.bundle = bundle if isinstance(bundle, Bundle) else open_bundle(bundle)
         if needle not in ("flexible", "rigid"):
             raise ConfigError(f"needle must be 'flexible' or 'rigid' (got {needle!r})")
@@ -163,6 +167,11 @@ class Simulator:
             raise ConfigError(f"needle_gain must be in (0, 1] (got {needle_gain})")
         if coupling_iterations < 1:
             raise ConfigError(f"coupling_iterations must be >= 1 (got {coupling_iterations})")
+        if needle_strain not in ("linear", "quadratic"):
+            raise ConfigError(f"needle_strain must be 'linear' or 'quadratic' (got {needle_strain!r})")
+        if needle_strain == "quadratic" and (needle != "flexible" or coupling != "implicit"):
+            raise ConfigError("needle_strain='quadratic' needs needle='flexible' and coupling='implicit'")
+        self.needle_strain = needle_strain
         if remesh not in ("relocate", "exact"):
             raise ConfigError(f"remesh must be 'relocate' or 'exact' (got {remesh!r})")
         self.remesh = remesh
@@ -297,6 +306,8 @@ class Simulator:
         """Back to the needle outside the tissue, nothing in contact."""
         self.contacts: list[Contact] = []
         self.u_hat = np.zeros((self.needle.sections + 1, 3))  # needle deflection, needle frame
+        self._u_nl: np.ndarray | None = None  # quadratic needle: last mesh displacement
+        self._delta = np.zeros(3 * self.needle.sections)  # quadratic needle: knot correction over linear
         self.ws: WorkingSystem | None = None
         self._C_w: np.ndarray | None = None  # condensed compliance of the current contact set
         self._Xw: np.ndarray | None = None  # remesh "exact": K'^-1 columns of the contact set
@@ -540,6 +551,8 @@ class Simulator:
         self._release(events)
         self.steps += 1
         fs = self._forces_scene()
+        if self.needle_strain == "quadratic":
+            self._quadratic_correction(R, events)
         knots = self._knots(base, R)
         kf = self.needle.distribute(np.array([c.s for c in self.contacts]), (-fs) @ R) if self.contacts else np.zeros((self.needle.sections + 1, 3))
         kf_scene = kf @ R.T
@@ -657,15 +670,30 @@ class Simulator:
         P0 = base + np.outer(s, R[:, 2])  # straight needle
         q0 = Q @ ((P0 - rest) @ R).ravel() + Bn @ f0_loc
         H = nd.C @ G.T
-        v = H @ q0
+        rhs = self._delta - H @ q0  # the quadratic needle's correction (zero when linear) rides along
         M = Q @ G
-        z = np.linalg.solve(np.eye(3 * w) + M @ H, M @ v)
+        z = np.linalg.solve(np.eye(3 * w) + M @ H, M @ rhs)
         u = np.zeros((nd.sections + 1, 3))
-        u[1:] = (-v + H @ z).reshape(-1, 3)
+        u[1:] = (rhs - H @ z).reshape(-1, 3)
         if not np.all(np.isfinite(u)):
             raise FemError("the coupled needle-tissue system is singular for the current contact states",
                            hint="report this bundle and needle pose")
         return u
+
+    def _quadratic_correction(self, R: np.ndarray, events: list) -> None:
+        """Update the knot correction (quadratic minus linear needle) for this step's needle forces."""
+        nd = self.needle
+        if not self.contacts:
+            self._delta[:], self._u_nl = 0.0, None
+            return
+        kf = nd.distribute(np.array([c.s for c in self.contacts]), (-self._forces_scene()) @ R)
+        knots_q, u_nl, info = nd.deflect_newton(kf, self._u_nl)
+        if not info["converged"]:
+            events.append(f"quadratic needle did not converge ({info['reason']}): linear needle this step")
+            self._delta[:], self._u_nl = 0.0, None
+            return
+        self._u_nl = u_nl
+        self._delta = (knots_q[1:] - nd.deflect(kf)[1:]).ravel()
 
     def _deflect(self, R: np.ndarray) -> float:
         if self.needle_kind == "rigid":

@@ -138,6 +138,17 @@ class Tolerances:
     trus_tail_brightness: float = 0.6
     #: TRUS synthesis: at most this many image bands in parallel threads.
     trus_threads: int = 4
+    #: Quadratic-strain needle (2.31): iterations allowed, convergence (max change / max linear
+    #: displacement), and growth of the change over its first value that counts as diverging.
+    needle_quadratic_iterations: int = 100
+    needle_quadratic_tolerance: float = 1e-8
+    needle_quadratic_growth: float = 1e3
+    #: Newton solve of the quadratic needle: initial load increments, and the smallest increment
+    #: (fraction of the load) tried before giving up.
+    needle_newton_load_steps: int = 2
+    needle_newton_min_step: float = 1.0 / 64
+    #: Newton iterations per load increment (it converges quadratically: ~5-15 when it works).
+    needle_newton_iterations: int = 30
     #: A damped needle deflection larger than this fraction of the needle's length has diverged.
     needle_diverged: float = 0.5
     #: Minimum number of nodes a culled loop keeps (a triangle).

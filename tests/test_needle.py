@@ -105,3 +105,63 @@ def test_force_projection_onto_knots_preserves_force_and_moment(needle):
     knots[:, 2] = z
     pos, tang = needle.interpolate(knots, s)
     assert np.allclose(pos[:, 2], s) and np.allclose(tang, [0, 0, 1])
+
+
+def _elastica(alpha):
+    """Cantilever under a fixed-direction tip force, exact (inextensible elastica): tip deflection / L and
+    axial shortening / L for alpha = F L^2 / (E I).  Solved here with scipy's BVP solver."""
+    from scipy.integrate import solve_bvp
+
+    def f(s, y):
+        return np.vstack([y[1], -alpha * np.cos(y[0]), np.sin(y[0]), np.cos(y[0])])
+
+    def bc(a, b):
+        return np.array([a[0], b[1], a[2], a[3]])
+
+    s = np.linspace(0, 1, 200)
+    y0 = np.zeros((4, s.size))
+    y0[3] = s
+    sol = solve_bvp(f, bc, s, y0, tol=1e-10)
+    assert sol.success
+    end = sol.sol(1.0)
+    return float(end[2]), float(1 - end[3])
+
+
+@pytest.fixture(scope="module")
+def long_needle():
+    return NeedleModel.build(length=160.0, diameter=needle_diameter(18), youngs_modulus=E_STEEL, poissons_ratio=0.3, sections=32)
+
+
+@pytest.mark.parametrize("alpha", [1.0, 3.0])
+def test_quadratic_needle_matches_the_elastica_at_large_deflection(long_needle, alpha):
+    """Quadratic strain (2.30): a 0.6-3 N tip force bends a 160 mm 18 G needle by 30-60 % of its length
+    (the thesis's Fig. 3.7: > 6 cm at 0.6 N).  Newton on the needle mesh against the exact elastica."""
+    nd = long_needle
+    EI = E_STEEL * nd.second_moment
+    F = np.zeros((nd.sections + 1, 3))
+    F[-1, 0] = alpha * EI / nd.length ** 2
+    knots, u, info = nd.deflect_newton(F, load_steps=2)
+    assert info["converged"]
+    dv, dh = _elastica(alpha)
+    assert abs(knots[-1, 0] / nd.length - dv) < 0.01 * dv  # measured 0.03-0.05 %
+    assert abs(-knots[-1, 2] / nd.length - dh) < 0.02 * dh  # the shortening too
+    lin = nd.deflect(F)[-1, 0] / nd.length
+    assert lin > dv * 1.05  # the linear needle overshoots: the nonlinearity matters here
+
+
+def test_the_fixed_point_iteration_2_31_diverges_on_a_slender_needle_and_says_so(long_needle):
+    nd = long_needle
+    F = np.zeros((nd.sections + 1, 3))
+    F[-1, 1] = 0.1 * E_STEEL * nd.second_moment / nd.length ** 2
+    knots, u, info = nd.deflect_quadratic(F, fallback="linear")
+    assert not info["converged"] and "diverging" in info["reason"] and info["fallback"] == "linear"
+    assert np.all(np.isfinite(knots)) and np.allclose(knots, nd.deflect(F), rtol=1e-9, atol=1e-6)  # mm; 5 mm deflection
+    knots, u, info = nd.deflect_quadratic(F)  # default: Newton takes over
+    assert info["converged"] and info["fallback"] == "newton"
+    assert abs(knots[-1, 1] / nd.length - _elastica(0.1)[0]) < 1e-3
+    # a load small enough for the iteration's Jacobian to contract: it converges by itself
+    F[-1, 1] = 1e-9
+    knots, u, info = nd.deflect_quadratic(F)
+    assert info["converged"] and "fallback" not in info
+    lin = nd.deflect(F)
+    assert np.abs(knots - lin).max() < 1e-6 * np.abs(lin).max()

@@ -198,3 +198,18 @@ def test_exact_remeshing_updates_K_as_a_fresh_assembly_of_the_moved_mesh(bundle)
     assert abs(res[-1].axial_force - res_rel[-1].axial_force) < 0.1 * res[-1].axial_force
     sim.reset()
     assert np.array_equal(sim.nominal, sim.points) and abs(sim._K - bundle.K()).max() == 0
+
+
+def test_quadratic_needle_strain_in_the_simulation_stays_close_to_linear_for_small_deflections(bundle):
+    """needle_strain='quadratic' (2.30): each step adds the needle's nonlinear correction; inside the
+    tissue the needle bends by fractions of a mm, so forces match the linear needle to 1 %."""
+    lin = list(Simulator(bundle).insert("D4", 15.0, 1.5))
+    sim = Simulator(bundle, needle_strain="quadratic")
+    quad = list(sim.insert("D4", 15.0, 1.5))
+    assert not [e for r in quad for e in r.events if "quadratic" in e]  # it converged every step
+    assert np.abs(sim._delta).max() > 0
+    for a, b in zip(lin, quad):
+        assert np.all(np.isfinite(b.force))
+        assert np.abs(a.force - b.force).max() <= 0.01 * max(np.abs(a.force).max(), 0.01)
+    with pytest.raises(ConfigError, match="quadratic"):
+        Simulator(bundle, needle="rigid", needle_strain="quadratic")
