@@ -120,6 +120,9 @@ class Tolerances:
     #: (float32 weights; the deformed-to-nominal map is continuous, so a pixel this far outside its
     #: tet is mapped with an error of this times the element size times the map's gradient jump).
     trus_inside: float = 1e-4
+    #: TRUS synthesis: a plane this close (mm) to an acquired slice uses that slice's tag weights to skip
+    #: the inside test for pixels deep inside their element.
+    trus_on_slice: float = 1e-6
     #: TRUS synthesis: face-to-face steps a pixel may walk from its tagged element (then it is kept nominal).
     trus_walk_steps: int = 32
     #: Needle spot: long axis = this x shaft radius x (1 + depth / trus_spot_depth) (orbital elongation).

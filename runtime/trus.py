@@ -165,7 +165,14 @@ class TrusSynthesizer:
         Tx[:k, 0], Ty[:k, 0] = -Tx[:k, 1:].sum(axis=1), -Ty[:k, 1:].sum(axis=1)
         Tc[:k, 0] = 1.0 - Tc[:k, 1:].sum(axis=1)
         Tc[k, 0] = 1.0
-        tb.update(k=k, Ax=Ax, Ay=Ay, Ac=Ac, Tx=Tx, Ty=Ty, Tc=Tc)
+        # How far the deformation moves any point's weights in its element: the weights' change is affine,
+        # so its largest value over the tet is at a corner (the deformed weights of the nominal corners
+        # minus the identity).  A pixel whose nominal weights all exceed this is surely inside.
+        lam_c = np.einsum("kij,kaj->kai", Jinv, pn - pd[:, :1])  # (k, 4 corners, weights 1..3)
+        wc = np.concatenate([1 - lam_c.sum(axis=2, keepdims=True), lam_c], axis=2) - np.eye(4)
+        bound = np.full(k + 1, -np.inf, np.float32)
+        bound[:k] = np.abs(wc).max(axis=(1, 2))
+        tb.update(k=k, Ax=Ax, Ay=Ay, Ac=Ac, Tx=Tx, Ty=Ty, Tc=Tc, bound=bound)
         return tb
 
     def _map_rows(self, tb: dict, rows: slice, stride: int = 1) -> tuple[np.ndarray, dict]:
@@ -178,7 +185,8 @@ class TrusSynthesizer:
         s = tb["s"]
         X, Y = self.pixel_xy(s)
         X, Y = X[rows], Y[rows]
-        return self._map_pixels(tb, X, Y, self._start_elements(s)[rows])
+        margin = self._margins(s) if abs(tb["z"] - self.slice_z[s]) <= tol.trus_on_slice else None
+        return self._map_pixels(tb, X, Y, self._start_elements(s)[rows], None if margin is None else margin[rows])
 
     def _map_rows_strided(self, tb: dict, rows: slice, m: int) -> tuple[np.ndarray, dict]:
         s = tb["s"]
@@ -199,7 +207,18 @@ class TrusSynthesizer:
         stats["pixels"] = out.shape[0] * out.shape[1]
         return out, stats
 
-    def _map_pixels(self, tb: dict, X: np.ndarray, Y: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, dict]:
+    def _margins(self, s: int) -> np.ndarray | None:
+        """(R, C) float32 smallest nominal weight of each pixel of slice s in its tagged element (cached;
+        None unless the tags cover every pixel, stride 1)."""
+        if self.stride != 1 or "/tags/weights" not in self.bundle:
+            return None
+        key = ("margin", s)
+        if key not in self._tags:
+            self._tags[key] = np.asarray(self.bundle.dataset("/tags/weights")[s], np.float64).min(axis=-1).astype(np.float32)
+        return self._tags[key]
+
+    def _map_pixels(self, tb: dict, X: np.ndarray, Y: np.ndarray, start: np.ndarray,
+                    margin: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
         shape = X.shape
         stats = {"pixels": X.size, "walked": 0, "walk_steps": 0, "outside": 0}
         if tb["identity"]:
@@ -211,6 +230,9 @@ class TrusSynthesizer:
         x = (X.reshape(-1) - origin[0]).astype(tb["Tx"].dtype)
         y = (Y.reshape(-1) - origin[1]).astype(tb["Tx"].dtype)
         active = slice(None)
+        if margin is not None:  # pixels deep inside their element need no test at all
+            active = np.flatnonzero(~(margin.reshape(-1) > tb["bound"][e] - tol.trus_inside))
+            stats["tested"] = int(len(active))
         bad = np.zeros(0, bool)
         for step in range(tol.trus_walk_steps + 1):
             ea = e[active]
@@ -226,9 +248,7 @@ class TrusSynthesizer:
             stats["walk_steps"] += int(bad.sum())
             if step == 0:
                 stats["walked"] = int(bad.sum())
-                idx = np.flatnonzero(bad)
-            else:
-                idx = active[bad]
+            idx = np.flatnonzero(bad) if isinstance(active, slice) else active[bad]
             nxt[nxt < 0] = k  # walked out of the deformed mesh: the pixel keeps its own position
             e[idx] = nxt
             active = idx[nxt < k]

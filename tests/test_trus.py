@@ -99,6 +99,13 @@ def test_inverse_map_of_the_insertion_matches_a_brute_force_search(synth, insert
     got = X[pix[:, 0], pix[:, 1]].astype(float)
     assert np.abs(got - ref).max() < 2e-3  # float32 tables; measured ~1e-5 mm
     assert np.abs(u).max() > 0.5  # a real deformation (mm)
+    assert st["tested"] < 0.8 * st["pixels"]  # the tag weights spared the others the inside test
+    # a plane between acquired slices: no tag margins, starts from the nearest slice's tags
+    z2 = z + 1.3
+    X2, st2 = synth.nominal_positions(z2, u)
+    assert "tested" not in st2
+    ref2 = _brute_nominal(synth, u, z2, pix[:60])
+    assert np.abs(X2[pix[:60, 0], pix[:60, 1]].astype(float) - ref2).max() < 2e-3
 
 
 def test_map_stride_interpolates_the_map_with_a_small_error(synth, inserted):
