@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 
 import numpy as np
 from scipy import ndimage
@@ -146,34 +147,58 @@ class TrusSynthesizer:
         tb = {"s": s, "z": float(z), "origin": origin, "identity": displacements is None or not np.any(displacements)}
         if tb["identity"]:
             return tb
-        u = np.asarray(displacements, float)
         k = len(self.tets)
         P = self.points if nominal is None else np.asarray(nominal, float)
-        pd = (P + u - origin)[self.tets]
-        Jinv = np.linalg.inv(np.stack([pd[:, 1] - pd[:, 0], pd[:, 2] - pd[:, 0], pd[:, 3] - pd[:, 0]], axis=2))
-        pn = (P - origin)[self.tets]
-        Jn = np.stack([pn[:, 1] - pn[:, 0], pn[:, 2] - pn[:, 0], pn[:, 3] - pn[:, 0]], axis=2)
-        l = -np.einsum("kij,kj->ki", Jinv, pd[:, 0])
-        A = np.einsum("kij,kjl->kil", Jn, Jinv[:, :, :2])
-        Ax, Ay, Ac = (np.zeros((k + 1, 3), dtype) for _ in range(3))
-        Ax[:k], Ay[:k] = A[:, :, 0], A[:, :, 1]
-        Ac[:k] = pn[:, 0] + np.einsum("kij,kj->ki", Jn, l) + origin
-        Ax[k, 0] = Ay[k, 1] = 1.0
-        Ac[k] = origin
-        Tx, Ty, Tc = (np.zeros((k + 1, 4), dtype) for _ in range(3))
-        Tx[:k, 1:], Ty[:k, 1:], Tc[:k, 1:] = Jinv[:, :, 0], Jinv[:, :, 1], l
-        Tx[:k, 0], Ty[:k, 0] = -Tx[:k, 1:].sum(axis=1), -Ty[:k, 1:].sum(axis=1)
-        Tc[:k, 0] = 1.0 - Tc[:k, 1:].sum(axis=1)
-        Tc[k, 0] = 1.0
-        # How far the deformation moves any point's weights in its element: the weights' change is affine,
-        # so its largest value over the tet is at a corner (the deformed weights of the nominal corners
-        # minus the identity).  A pixel whose nominal weights all exceed this is surely inside.
-        lam_c = np.einsum("kij,kaj->kai", Jinv, pn - pd[:, :1])  # (k, 4 corners, weights 1..3)
-        wc = np.concatenate([1 - lam_c.sum(axis=2, keepdims=True), lam_c], axis=2) - np.eye(4)
-        bound = np.full(k + 1, -np.inf, np.float32)
-        bound[:k] = np.abs(wc).max(axis=(1, 2))
-        tb.update(k=k, Ax=Ax, Ay=Ay, Ac=Ac, Tx=Tx, Ty=Ty, Tc=Tc, bound=bound)
+        tb.update(k=k, P=P - origin, D=P + np.asarray(displacements, float) - origin, lock=threading.Lock(),
+                  have=np.zeros(k + 1, bool),
+                  Ax=np.zeros((k + 1, 3), dtype), Ay=np.zeros((k + 1, 3), dtype), Ac=np.zeros((k + 1, 3), dtype),
+                  Tx=np.zeros((k + 1, 4), dtype), Ty=np.zeros((k + 1, 4), dtype), Tc=np.zeros((k + 1, 4), dtype),
+                  bound=np.full(k + 1, -np.inf, np.float32))
+        tb["Ax"][k, 0] = tb["Ay"][k, 1] = 1.0
+        tb["Ac"][k] = origin
+        tb["Tc"][k, 0] = 1.0
+        tb["have"][k] = True
+        self._ensure(tb, self._slice_elements(s))
         return tb
+
+    def _slice_elements(self, s: int) -> np.ndarray:
+        """The elements the tags of slice s start pixels in (cached)."""
+        key = ("elements", s)
+        if key not in self._tags:
+            el = np.unique(self._start_elements(s))
+            self._tags[key] = el[el >= 0]
+        return self._tags[key]
+
+    def _ensure(self, tb: dict, elements: np.ndarray) -> None:
+        """Fill the tables of these elements if not done yet this frame (only elements pixels visit are
+        computed: a plane cuts a tenth of the mesh)."""
+        need = elements[~tb["have"][elements]]
+        if len(need) == 0:
+            return
+        with tb["lock"]:
+            need = np.unique(need[~tb["have"][need]])
+            if len(need) == 0:
+                return
+            t = self.tets[need]
+            pd, pn = tb["D"][t], tb["P"][t]
+            Jinv = np.linalg.inv(np.stack([pd[:, 1] - pd[:, 0], pd[:, 2] - pd[:, 0], pd[:, 3] - pd[:, 0]], axis=2))
+            Jn = np.stack([pn[:, 1] - pn[:, 0], pn[:, 2] - pn[:, 0], pn[:, 3] - pn[:, 0]], axis=2)
+            l = -np.einsum("kij,kj->ki", Jinv, pd[:, 0])
+            A = np.einsum("kij,kjl->kil", Jn, Jinv[:, :, :2])
+            tb["Ax"][need], tb["Ay"][need] = A[:, :, 0], A[:, :, 1]
+            tb["Ac"][need] = pn[:, 0] + np.einsum("kij,kj->ki", Jn, l) + tb["origin"]
+            Tx, Ty, Tc = np.empty((len(need), 4)), np.empty((len(need), 4)), np.empty((len(need), 4))
+            Tx[:, 1:], Ty[:, 1:], Tc[:, 1:] = Jinv[:, :, 0], Jinv[:, :, 1], l
+            Tx[:, 0], Ty[:, 0] = -Tx[:, 1:].sum(axis=1), -Ty[:, 1:].sum(axis=1)
+            Tc[:, 0] = 1.0 - Tc[:, 1:].sum(axis=1)
+            tb["Tx"][need], tb["Ty"][need], tb["Tc"][need] = Tx, Ty, Tc
+            # How far the deformation moves any point's weights in its element: the weights' change is
+            # affine, so its largest value over the tet is at a corner (the deformed weights of the nominal
+            # corners minus the identity).  A pixel whose nominal weights all exceed it is surely inside.
+            lam_c = np.einsum("kij,kaj->kai", Jinv, pn - pd[:, :1])
+            wc = np.concatenate([1 - lam_c.sum(axis=2, keepdims=True), lam_c], axis=2) - np.eye(4)
+            tb["bound"][need] = np.abs(wc).max(axis=(1, 2))
+            tb["have"][need] = True
 
     def _map_rows(self, tb: dict, rows: slice, stride: int = 1) -> tuple[np.ndarray, dict]:
         """Nominal positions of the pixels of ``rows``.  With stride > 1 the map is computed on every
@@ -182,27 +207,37 @@ class TrusSynthesizer:
         pixels next to element faces and is small (``benchmarks/bench_trus.py`` reports it)."""
         if stride > 1:
             return self._map_rows_strided(tb, rows, stride)
-        s = tb["s"]
-        X, Y = self.pixel_xy(s)
-        X, Y = X[rows], Y[rows]
-        margin = self._margins(s) if abs(tb["z"] - self.slice_z[s]) <= tol.trus_on_slice else None
-        return self._map_pixels(tb, X, Y, self._start_elements(s)[rows], None if margin is None else margin[rows])
+        # (Filling in between a coarser exact grid where the four neighbours share an element was tried:
+        # on the slice planes, which pass through the contour nodes, half the pixels have neighbours in
+        # different elements, and it was slower than mapping every pixel.)
+        return self._map_pixels(tb, *self._band(tb, rows))
 
-    def _map_rows_strided(self, tb: dict, rows: slice, m: int) -> tuple[np.ndarray, dict]:
+    def _band(self, tb: dict, rows, cols=slice(None)):
+        """Pixel x, y, start elements and margins of a block of slice tb["s"]."""
         s = tb["s"]
-        r = np.arange(self.shape[0])[rows]
-        c = np.arange(self.shape[1])
-        rs = np.unique(np.append(r[::m], r[-1]))
-        cs = np.unique(np.append(c[::m], c[-1]))
         X, Y = self.pixel_xy(s)
-        sub, stats = self._map_pixels(tb, X[np.ix_(rs, cs)], Y[np.ix_(rs, cs)], self._start_elements(s)[np.ix_(rs, cs)])
-        # separable linear interpolation: columns, then rows
+        start = self._start_elements(s)
+        margin = self._margins(s) if abs(tb["z"] - self.slice_z[s]) <= tol.trus_on_slice else None
+        idx = (rows, cols) if isinstance(rows, slice) else np.ix_(rows, cols)
+        return X[idx], Y[idx], start[idx], None if margin is None else margin[idx]
+
+    @staticmethod
+    def _interpolate(sub: np.ndarray, r: np.ndarray, c: np.ndarray, rs: np.ndarray, cs: np.ndarray):
+        """Separable bilinear interpolation of a map given on the grid rs x cs onto r x c."""
         ci = np.minimum(np.searchsorted(cs, c, side="right") - 1, len(cs) - 2)
         ct = ((c - cs[ci]) / (cs[ci + 1] - cs[ci])).astype(np.float32)[None, :, None]
         tmp = sub[:, ci] * (1 - ct) + sub[:, ci + 1] * ct
         ri = np.minimum(np.searchsorted(rs, r, side="right") - 1, len(rs) - 2)
         rt = ((r - rs[ri]) / (rs[ri + 1] - rs[ri])).astype(np.float32)[:, None, None]
-        out = tmp[ri] * (1 - rt) + tmp[ri + 1] * rt
+        return tmp[ri] * (1 - rt) + tmp[ri + 1] * rt
+
+    def _map_rows_strided(self, tb: dict, rows: slice, m: int) -> tuple[np.ndarray, dict]:
+        r = np.arange(self.shape[0])[rows]
+        c = np.arange(self.shape[1])
+        rs = np.unique(np.append(r[::m], r[-1]))
+        cs = np.unique(np.append(c[::m], c[-1]))
+        sub, stats = self._map_pixels(tb, *self._band(tb, rs, cs))
+        out = self._interpolate(sub, r, c, rs, cs)
         stats["pixels_mapped"] = stats.pop("pixels")
         stats["pixels"] = out.shape[0] * out.shape[1]
         return out, stats
@@ -218,15 +253,18 @@ class TrusSynthesizer:
         return self._tags[key]
 
     def _map_pixels(self, tb: dict, X: np.ndarray, Y: np.ndarray, start: np.ndarray,
-                    margin: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+                    margin: np.ndarray | None = None, elements: bool = False):
+        """Map pixels (any shape) directly: (nominal positions (..., 3), stats[, final elements (...)])."""
         shape = X.shape
         stats = {"pixels": X.size, "walked": 0, "walk_steps": 0, "outside": 0}
         if tb["identity"]:
-            return np.stack([X, Y, np.full(shape, tb["z"])], axis=-1).astype(np.float32), stats
+            out = np.stack([X, Y, np.full(shape, tb["z"])], axis=-1).astype(np.float32)
+            return (out, stats, np.full(shape, -1)) if elements else (out, stats)
         k, Tx, Ty, Tc = tb["k"], tb["Tx"], tb["Ty"], tb["Tc"]
         origin = tb["origin"]
         e = np.array(start, np.int64).reshape(-1)
         e[e < 0] = k
+        self._ensure(tb, e[~tb["have"][e]])
         x = (X.reshape(-1) - origin[0]).astype(tb["Tx"].dtype)
         y = (Y.reshape(-1) - origin[1]).astype(tb["Tx"].dtype)
         active = slice(None)
@@ -250,6 +288,7 @@ class TrusSynthesizer:
                 stats["walked"] = int(bad.sum())
             idx = np.flatnonzero(bad) if isinstance(active, slice) else active[bad]
             nxt[nxt < 0] = k  # walked out of the deformed mesh: the pixel keeps its own position
+            self._ensure(tb, nxt)
             e[idx] = nxt
             active = idx[nxt < k]
         if bad.any():
@@ -258,6 +297,8 @@ class TrusSynthesizer:
         out = tb["Ax"][e] * x[:, None]
         out += tb["Ay"][e] * y[:, None]
         out += tb["Ac"][e]
+        if elements:
+            return out.reshape(*shape, 3), stats, e.reshape(shape)
         return out.reshape(*shape, 3), stats
 
     # ------------------------------------------------------------------ intensities
