@@ -341,7 +341,7 @@ class TrusSynthesizer:
         """
         tb = self._tables(z, displacements, nominal=nominal)
         img = np.empty(self.shape, np.float32)
-        bands = np.array_split(np.arange(self.shape[0]), self.threads)
+        bands = np.array_split(np.arange(self.shape[0]), self.threads)  # (smaller bands measured slower)
 
         def band(r: np.ndarray) -> None:
             rows = slice(int(r[0]), int(r[-1]) + 1)
@@ -351,7 +351,8 @@ class TrusSynthesizer:
         if self.threads > 1:  # numpy and ndimage release the GIL: bands run on separate cores
             list(self._pool().map(band, bands))
         else:
-            band(bands[0])
+            for r in bands:
+                band(r)
         if needle is not None:
             self.overlay_needle(img, z, np.asarray(needle, float), needle_diameter, comet_tail)
         return np.clip(np.rint(img), 0, 255).astype(np.uint8)
