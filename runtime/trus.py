@@ -87,6 +87,14 @@ class TrusSynthesizer:
         self._cols = np.arange(C, dtype=float)
         self.threads = max(1, int(threads if threads is not None else min(os.cpu_count() or 1, tol.trus_threads)))
         self._executor = None
+        # Uniformly spaced slices with one origin: volume index coordinates are affine in the scene
+        # coordinates, and the per-element tables can give them directly (no conversion per pixel).
+        dz = np.diff(self.slice_z)
+        self._grid = None
+        if len(dz) and np.ptp(dz) <= tol.uniform_spacing * abs(dz.mean()) and \
+                np.ptp(self.offset, axis=0).max() <= tol.pixel_spacing_match:
+            self._grid = (float(self.slice_z[0]), float(dz.mean()), float(self.offset[0, 0]), float(self.offset[0, 1]),
+                          float(self.spacing[0]), float(self.spacing[1]))
 
     def _pool(self):
         if self._executor is None:
@@ -157,6 +165,9 @@ class TrusSynthesizer:
         tb["Ax"][k, 0] = tb["Ay"][k, 1] = 1.0
         tb["Ac"][k] = origin
         tb["Tc"][k, 0] = 1.0
+        if self._grid is not None:  # I[q] = (kx, ky, kc): volume index q (slice, row, column) = kx x + ky y + kc
+            tb["I"] = np.zeros((3, 3, k + 1), np.float32)
+            self._index_rows(tb, np.array([k]))
         tb["have"][k] = True
         self._ensure(tb, self._slice_elements(s))
         return tb
@@ -198,7 +209,17 @@ class TrusSynthesizer:
             lam_c = np.einsum("kij,kaj->kai", Jinv, pn - pd[:, :1])
             wc = np.concatenate([1 - lam_c.sum(axis=2, keepdims=True), lam_c], axis=2) - np.eye(4)
             tb["bound"][need] = np.abs(wc).max(axis=(1, 2))
+            if "I" in tb:
+                self._index_rows(tb, need)
             tb["have"][need] = True
+
+    def _index_rows(self, tb: dict, els: np.ndarray) -> None:
+        """Index-coordinate tables of these elements from their millimetre ones."""
+        z0, dz, ox, oy, dr, dc = self._grid
+        for q, (m, off, h) in enumerate(((2, z0, dz), (1, oy, dr), (0, ox, dc))):
+            tb["I"][q, 0, els] = tb["Ax"][els, m] / h
+            tb["I"][q, 1, els] = tb["Ay"][els, m] / h
+            tb["I"][q, 2, els] = (tb["Ac"][els, m] - off) / h
 
     def _map_rows(self, tb: dict, rows: slice, stride: int = 1) -> tuple[np.ndarray, dict]:
         """Nominal positions of the pixels of ``rows``.  With stride > 1 the map is computed on every
@@ -260,6 +281,17 @@ class TrusSynthesizer:
         if tb["identity"]:
             out = np.stack([X, Y, np.full(shape, tb["z"])], axis=-1).astype(np.float32)
             return (out, stats, np.full(shape, -1)) if elements else (out, stats)
+        e, x, y = self._walk(tb, X, Y, start, margin, stats)
+        out = tb["Ax"][e] * x[:, None]
+        out += tb["Ay"][e] * y[:, None]
+        out += tb["Ac"][e]
+        if elements:
+            return out.reshape(*shape, 3), stats, e.reshape(shape)
+        return out.reshape(*shape, 3), stats
+
+    def _walk(self, tb: dict, X: np.ndarray, Y: np.ndarray, start: np.ndarray, margin: np.ndarray | None,
+              stats: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each pixel's deformed element (flat; k = outside), and its x, y about the image centre."""
         k, Tx, Ty, Tc = tb["k"], tb["Tx"], tb["Ty"], tb["Tc"]
         origin = tb["origin"]
         e = np.array(start, np.int64).reshape(-1)
@@ -294,12 +326,22 @@ class TrusSynthesizer:
         if bad.any():
             e[np.flatnonzero(bad) if isinstance(active, slice) else active[bad]] = k
         stats["outside"] = int(np.sum(e == k))
-        out = tb["Ax"][e] * x[:, None]
-        out += tb["Ay"][e] * y[:, None]
-        out += tb["Ac"][e]
-        if elements:
-            return out.reshape(*shape, 3), stats, e.reshape(shape)
-        return out.reshape(*shape, 3), stats
+        return e, x, y
+
+    def _sample_rows(self, tb: dict, rows: slice, order: str) -> np.ndarray | None:
+        """Intensities of a band straight from the index tables (None where they do not apply)."""
+        if tb["identity"] or "I" not in tb or order not in _ORDERS:
+            return None
+        X, Y, start, margin = self._band(tb, rows)
+        stats: dict = {"walked": 0, "walk_steps": 0}
+        e, x, y = self._walk(tb, X, Y, start, margin, stats)
+        I = tb["I"]
+        coords = np.empty((3, len(e)), np.float32)
+        for q in range(3):
+            np.multiply(I[q, 0][e], x, out=coords[q])
+            coords[q] += I[q, 1][e] * y
+            coords[q] += I[q, 2][e]
+        return self._interp(coords, order).reshape(X.shape)
 
     # ------------------------------------------------------------------ intensities
     def _float_volume(self) -> np.ndarray:
@@ -317,15 +359,16 @@ class TrusSynthesizer:
         s0 = np.clip(np.rint(zi).astype(int), 0, len(self.slice_z) - 1)
         ri = (X[:, 1] - self.offset[s0, 1]) / self.spacing[0]
         ci = (X[:, 0] - self.offset[s0, 0]) / self.spacing[1]
-        coords = np.stack([zi, ri, ci])
+        return self._interp(np.stack([zi, ri, ci]), order).reshape(shp)
+
+    def _interp(self, coords: np.ndarray, order: str) -> np.ndarray:
+        """The acquired volume at index coordinates (3, m): slice, row, column (float32)."""
         k = _ORDERS[order]
         if k == 3:
             if self._coeffs is None:
                 self._coeffs = ndimage.spline_filter(self._float_volume(), order=3, mode="nearest", output=np.float32)
-            v = ndimage.map_coordinates(self._coeffs, coords, order=3, mode="nearest", prefilter=False)
-        else:
-            v = ndimage.map_coordinates(self._float_volume(), coords, order=k, mode="nearest")
-        return v.reshape(shp)
+            return ndimage.map_coordinates(self._coeffs, coords, order=3, mode="nearest", prefilter=False)
+        return ndimage.map_coordinates(self._float_volume(), coords, order=k, mode="nearest")
 
     def image(self, z: float, displacements: np.ndarray | None = None, *, order: str = "linear",
               needle: np.ndarray | None = None, needle_diameter: float = 1.27, comet_tail: bool = True,
@@ -343,10 +386,16 @@ class TrusSynthesizer:
         img = np.empty(self.shape, np.float32)
         bands = np.array_split(np.arange(self.shape[0]), self.threads)  # (smaller bands measured slower)
 
+        if order not in _ORDERS:
+            raise ConfigError(f"interpolation must be one of {', '.join(_ORDERS)} (got {order!r})")
+
         def band(r: np.ndarray) -> None:
             rows = slice(int(r[0]), int(r[-1]) + 1)
-            X, _ = self._map_rows(tb, rows, map_stride)
-            img[rows] = self.sample(X, order)
+            v = self._sample_rows(tb, rows, order) if map_stride == 1 else None
+            if v is None:
+                X, _ = self._map_rows(tb, rows, map_stride)
+                v = self.sample(X, order)
+            img[rows] = v
 
         if self.threads > 1:  # numpy and ndimage release the GIL: bands run on separate cores
             list(self._pool().map(band, bands))
