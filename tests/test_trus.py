@@ -153,3 +153,20 @@ def test_direct_approach_agrees_with_the_inverted_one_in_the_bulk(synth, inserte
 def test_bad_interpolation_is_a_config_error(synth):
     with pytest.raises(ConfigError, match="interpolation"):
         synth.image(0.0, None, order="sinc")
+
+
+def test_hand_written_trilinear_and_nearest_equal_scipy_map_coordinates(synth):
+    """The GIL-free interpolation against scipy.ndimage.map_coordinates, inside and beyond the volume."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(3)
+    S, R, C = synth.volume.shape
+    coords = np.stack([rng.uniform(-2, S + 1, 20000), rng.uniform(-5, R + 5, 20000), rng.uniform(-5, C + 5, 20000)])
+    coords[:, :50] = np.array([[S - 1], [R - 1], [C - 1]])  # the far corner exactly
+    vol = synth.volume.astype(np.float32)
+    lin = synth._interp(coords.astype(np.float32), "linear")
+    ref = ndimage.map_coordinates(vol, coords.astype(np.float32), order=1, mode="nearest")
+    assert np.abs(lin - ref).max() < 1e-3
+    near = synth._interp(coords, "nearest")
+    ref0 = ndimage.map_coordinates(vol, coords, order=0, mode="nearest")
+    assert np.mean(near == ref0) > 0.999  # they may round exact halves differently
