@@ -394,10 +394,15 @@ class Simulator:
             return (self._exact_columns()[rows] @ f).reshape(-1, 3)
         cols = self._cols([c.node for c in self.contacts])
         if len(nodes) > tol.sim_row_read_nodes:
-            if self._block is None:
-                self._block = np.asarray(self.bundle.dataset("/fem/kinv/block")[()], dtype=np.float64)
-            A = self._block[:, cols]
             rows = (3 * nodes[:, None] + np.arange(3)).ravel()
+            ds = self.bundle.dataset("/fem/kinv/block")
+            if self._block is None and ds.size * 8 <= tol.sim_block_cache_bytes:
+                self._block = np.asarray(ds[()], dtype=np.float64)  # small enough: read once, keep
+            if self._block is not None:
+                return (self._block[rows][:, cols] @ f).reshape(-1, 3)
+            order = np.argsort(cols)  # too big to keep: read just the contact columns (h5py wants them sorted)
+            A = np.empty((ds.shape[0], len(cols)))
+            A[:, order] = ds[:, cols[order]]
             return (A[rows] @ f).reshape(-1, 3)
         return np.vstack([self._node_rows(int(n))[:, cols] @ f for n in nodes]).reshape(-1, 3)
 

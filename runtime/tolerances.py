@@ -114,6 +114,9 @@ class Tolerances:
     #: K^-1 rows of the stored nodes within this distance (mm) of the needle line are read in one go
     #: when the needle first meets the tissue (later node additions are then cache hits).
     sim_prefetch_radius: float = 10.0
+    #: A K^-1 block up to this size (bytes) is read once and kept when many nodes' displacements are
+    #: asked for (TRUS); a larger one (a full-mode bundle) has just the contact columns read each time.
+    sim_block_cache_bytes: int = 512 << 20
     #: Displacements of more nodes than this are computed from the whole K^-1 block (read once).
     sim_row_read_nodes: int = 64
     #: TRUS synthesis: a pixel whose smallest weight in a deformed tet is above -this lies in it

@@ -213,3 +213,18 @@ def test_quadratic_needle_strain_in_the_simulation_stays_close_to_linear_for_sma
         assert np.abs(a.force - b.force).max() <= 0.01 * max(np.abs(a.force).max(), 0.01)
     with pytest.raises(ConfigError, match="quadratic"):
         Simulator(bundle, needle="rigid", needle_strain="quadratic")
+
+
+def test_all_node_displacements_without_keeping_the_block_match_the_cached_read(bundle, monkeypatch):
+    from brachyprep.runtime.tolerances import Tolerances, tol
+    import brachyprep.runtime.simulate as S
+
+    sim = Simulator(bundle)
+    list(sim.insert("D4", 30.0, 1.0))
+    u_cached = sim.displacements()
+    assert sim._block is not None
+    monkeypatch.setattr(S, "tol", Tolerances(**{**tol.__dict__, "sim_block_cache_bytes": 0}))
+    sim._block = None
+    u_cols = sim.displacements()
+    assert sim._block is None
+    assert np.allclose(u_cols, u_cached, rtol=1e-12, atol=1e-15)
