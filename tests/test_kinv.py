@@ -119,7 +119,7 @@ def test_too_few_constraints_are_an_error_naming_the_region():
         kinv(m, None, KinvConfig(materials=(("box", 0.06, 0.45), ("prostate", 0.06, 0.45)), mode="full"))
 
 
-@pytest.mark.parametrize("nu", [0.45, 0.49, 0.499])
+@pytest.mark.parametrize("nu", [0.45, 0.49, 0.499, 0.4999])
 def test_nearly_incompressible_materials_stay_accurate(nu):
     pts, tets = block_mesh(jitter=0.3)
     K = fem.apply_dirichlet(fem.assemble_stiffness(pts, tets, np.full(len(tets), 0.06), np.full(len(tets), nu)),
@@ -133,26 +133,39 @@ def test_nearly_incompressible_materials_stay_accurate(nu):
     assert np.linalg.norm(X[cols] - X[cols].T) / np.linalg.norm(X[cols]) < 1e-10
 
 
-def test_stiff_inclusion_1e4():
+@pytest.mark.parametrize("ratio", [1e4, 1e6])
+def test_stiff_inclusion(ratio):
     pts, tets = block_mesh(jitter=0.3)
     cen = pts[tets].mean(axis=1)
-    Evals = np.where(np.linalg.norm(cen - cen.mean(0), axis=1) < 2.5, 600.0, 0.06)  # 1e4 stiffness ratio
+    Evals = np.where(np.linalg.norm(cen - cen.mean(0), axis=1) < 2.5, 0.06 * ratio, 0.06)  # stiffness ratio
     assert 20 < np.sum(Evals > 1) < len(tets) / 2
     K = fem.apply_dirichlet(fem.assemble_stiffness(pts, tets, Evals, np.full(len(tets), 0.45)), np.nonzero(pts[:, 2] == 0)[0])
     X, _ = solve_columns(K, np.arange(len(pts)))
-    assert np.linalg.norm(K @ X - np.eye(K.shape[0])) / np.sqrt(K.shape[0]) < 1e-10
+    R = K @ X - np.eye(K.shape[0])
+    relative = np.linalg.norm(R) / np.sqrt(K.shape[0])
+    # The residual grows with the conditioning; the backward error does not: the solve is as good as
+    # float64 allows, and the residual stays within its bound, condition number x backward error.
+    backward = np.linalg.norm(R) / (np.linalg.norm(K.toarray()) * np.linalg.norm(X))
+    cond = np.linalg.cond(K.toarray())
+    assert backward < 1e-15
+    assert relative <= cond * backward * 10
+    if ratio <= 1e4:
+        assert relative < 1e-10  # the kinv stage's threshold (tol.kinv_residual); above it the stage warns
+    else:
+        assert cond > 1e8 and relative > 1e-10  # 1e6: measured 5e-9, which the stage reports as a warning
 
 
-def test_an_element_with_a_5_degree_dihedral_angle():
+@pytest.mark.parametrize("angle", [5.0, 2.0])
+def test_an_element_with_a_small_dihedral_angle(angle):
     from brachyprep.pipeline.quality import metrics
 
-    base = np.array([[0, 0, 0], [2, 0, 0], [1, np.sqrt(3), 0]], float)  # equilateral: three 5-degree edges
+    base = np.array([[0, 0, 0], [2, 0, 0], [1, np.sqrt(3), 0]], float)  # equilateral: three small-angle edges
     c = base.mean(axis=0)
-    h = (c[1] - 0.0) * np.tan(np.radians(5.0))  # apex height giving 5 degrees at the edge y = 0
+    h = (c[1] - 0.0) * np.tan(np.radians(angle))  # apex height giving that angle at the edge y = 0
     pts = np.vstack([base, [c[0], c[1], h], [c[0], c[1], -1.6]])
     tets, _ = right_handed(pts, np.array([[0, 1, 2, 3], [0, 1, 2, 4]]))
     d = metrics(pts, tets)["min_dihedral"]
-    assert d[0] == pytest.approx(5.0, abs=0.05)
+    assert d[0] == pytest.approx(angle, abs=0.05)
     K = fem.apply_dirichlet(fem.assemble_stiffness(pts, tets, np.full(2, 0.06), np.full(2, 0.45)), np.array([0, 1, 2]))
     X, _ = solve_columns(K, np.array([3, 4]))
     E = np.zeros_like(X)

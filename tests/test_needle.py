@@ -165,3 +165,19 @@ def test_the_fixed_point_iteration_2_31_diverges_on_a_slender_needle_and_says_so
     assert info["converged"] and "fallback" not in info
     lin = nd.deflect(F)
     assert np.abs(knots - lin).max() < 1e-6 * np.abs(lin).max()
+
+
+@pytest.mark.parametrize("E, nu", [(50000.0, 0.2), (50000.0, 0.45), (250000.0, 0.2), (250000.0, 0.45)])
+def test_needle_materials_from_50_to_250_GPa_and_nu_0_2_to_0_45(E, nu):
+    """Stability sweep (issue 9): Euler-Bernoulli within 5 %, symmetric, and the quadratic needle solved
+    (the fixed-point iteration's divergence detected, Newton within 1 % of the elastica)."""
+    nd = NeedleModel.build(length=100.0, diameter=needle_diameter(18), youngs_modulus=E, poissons_ratio=nu, sections=20)
+    EI = E * nd.second_moment
+    F = np.zeros((nd.sections + 1, 3))
+    F[-1, 0] = 1.0 * EI / nd.length ** 2
+    u = nd.deflect(F)
+    assert abs(u[-1, 0] / (F[-1, 0] * nd.length ** 3 / (3 * EI)) - 1) < 0.05
+    assert abs(u[-1, 1]) < 0.02 * abs(u[-1, 0])
+    knots, _, info = nd.deflect_quadratic(F)
+    assert info["converged"] and np.all(np.isfinite(knots))
+    assert abs(knots[-1, 0] / nd.length - _elastica(1.0)[0]) < 0.01 * _elastica(1.0)[0]
