@@ -333,8 +333,8 @@ def _clean_loop(xy: np.ndarray, origin: str, issues: Issues) -> np.ndarray | Non
     return out
 
 
-def _group_planes(loops: list[tuple[float, np.ndarray, str]]) -> list[tuple[float, list[tuple[np.ndarray, str]]]]:
-    """Cluster loops by z (gap > tol.plane_merge starts a new plane)."""
+def _group_planes(loops: list[tuple[float, np.ndarray, str]]) -> list[list[tuple[float, np.ndarray, str]]]:
+    """Cluster loops (z, xy, origin) by z: a gap > tol.plane_merge starts a new plane."""
     loops = sorted(loops, key=lambda t: t[0])
     planes: list[list[tuple[float, np.ndarray, str]]] = []
     for item in loops:
@@ -342,7 +342,55 @@ def _group_planes(loops: list[tuple[float, np.ndarray, str]]) -> list[tuple[floa
             planes[-1].append(item)
         else:
             planes.append([item])
-    return [(float(np.mean([z for z, _, _ in grp])), [(xy, o) for _, xy, o in grp]) for grp in planes]
+    return planes
+
+
+def _sources(group: list[tuple[float, np.ndarray, str]]) -> list[list[tuple[np.ndarray, str]]]:
+    """The group's loops split by source plane (z within tol.duplicate_point): one slice each."""
+    out: list[list[tuple[np.ndarray, str]]] = []
+    last = None
+    for z, xy, o in group:  # sorted by z
+        if last is None or z - last > tol.duplicate_point:
+            out.append([])
+        out[-1].append((xy, o))
+        last = z
+    return out
+
+
+def _plane(spec: StructureSpec, roi_name: str, group: list[tuple[float, np.ndarray, str]], issues: Issues) -> Plane:
+    """One contour plane from a z cluster.  Loops of one source plane nest by depth parity (holes).
+    Loops of source planes closer than tol.plane_merge are one slice contoured twice (or rounding):
+    they are united, not nested, so that a second drawing inside the first never becomes a hole."""
+    z = float(np.mean([g[0] for g in group]))
+    sources = _sources(group)
+    if len(sources) == 1:
+        return Plane(z=z, loops=_nest(sources[0]))
+    zs = [group[0][0]] + [g[0] for a, g in zip(group, group[1:]) if g[0] - a[0] > tol.duplicate_point]
+    from shapely.geometry import Polygon
+    from shapely.ops import unary_union
+
+    shapes = []
+    for src in sources:
+        nested = _nest(src)
+        outers = [Polygon(l.points) for l in nested if not l.hole]
+        holes = [Polygon(l.points) for l in nested if l.hole]
+        shapes.append(unary_union(outers).difference(unary_union(holes)) if holes else unary_union(outers))
+    union = unary_union(shapes)
+    polys = list(getattr(union, "geoms", [union]))
+    loops = []
+    origin = "; ".join(o for src in sources for _, o in src)
+    for poly in polys:
+        if poly.is_empty:
+            continue
+        loops.append((np.asarray(poly.exterior.coords)[:-1], origin))
+        loops += [(np.asarray(r.coords)[:-1], origin) for r in poly.interiors]
+    issues.repairable(
+        f"ROI '{roi_name}': contour planes at z = {', '.join(f'{v:.3f}' for v in zs)} mm are closer than "
+        f"{tol.plane_merge} mm: one slice contoured {len(sources)} times; merged into one plane at z = {z:.3f} mm, "
+        f"the drawings united ({len(polys)} region(s))",
+        hint="delete the duplicate contours in the planning system",
+    )
+    return Plane(z=z, loops=_nest(loops))
 
 
 def _nest(loops: list[tuple[np.ndarray, str]]) -> tuple[Loop, ...]:
@@ -426,7 +474,7 @@ def _structure(spec: StructureSpec, rois: dict[int, tuple[str, str]], raw: dict[
             return Structure(name=spec.name, roi_name=roi_name, roi_number=num, planes=(), markers=marker_pts)
         issues.repairable(msg + "; left out of the scene")
         return None
-    planes = [Plane(z=z, loops=_nest(grp)) for z, grp in _group_planes(loops)]
+    planes = [_plane(spec, roi_name, grp, issues) for grp in _group_planes(loops)]
     _check_against_images(spec, roi_name, planes, images, rt, issues)
     _check_gaps(spec, roi_name, planes, images, rt, issues)
     return Structure(
