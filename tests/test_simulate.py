@@ -228,3 +228,38 @@ def test_all_node_displacements_without_keeping_the_block_match_the_cached_read(
     u_cols = sim.displacements()
     assert sim._block is None
     assert np.allclose(u_cols, u_cached, rtol=1e-12, atol=1e-15)
+
+
+def test_every_hole_over_the_target_inserts_cleanly(bundle):
+    """All 33 template holes over the prostate, flexible needle, 1 mm steps to 70 mm (past the base)."""
+    holes = [str(h) for h in bundle.read("/template/holes_over_target")]
+    assert len(holes) == 33
+    needle = None
+    punctured = 0
+    for h in holes:
+        sim = Simulator(bundle, needle_model=needle)
+        needle = sim.needle  # build the needle model once
+        res = list(sim.insert(h, 70.0, 1.0))
+        assert all(np.all(np.isfinite(r.force)) and np.all(np.isfinite(r.tip)) for r in res), h
+        assert 5 <= len(sim.contacts) <= 20, h
+        events = [e for r in res for e in r.events]
+        assert not [e for e in events if "not coupled" in e], h
+        punctured += any(e.startswith("punctured prostate") for e in events)
+    assert punctured >= 0.8 * len(holes)  # edge holes may enter the gland through an already coupled element
+
+
+def test_an_insertion_tilted_by_5_degrees_follows_its_axis(bundle):
+    sim = Simulator(bundle)
+    a = np.radians(5.0)
+    R = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])  # shaft turned towards -y
+    axis = R[:, 2]
+    entry = np.array([*sim.hole_xy("D3"), sim.box[0, 2]])
+    for d in np.arange(1, 51) * 1.0:
+        r = sim.step(entry + (d - sim.needle.length) * axis, R, depth=d)
+    assert np.all(np.isfinite(r.force)) and len(r.nodes) >= 5
+    straight_tip = entry + 50.0 * axis
+    assert np.linalg.norm(r.tip - straight_tip) < 1.0  # the needle bends by well under a mm in this tissue
+    assert r.tip[1] < entry[1] - 50.0 * np.sin(a) + 1.0  # it went where it was pointed
+    P, _ = sim.needle.interpolate(r.knots, np.array([c.s for c in sim.contacts]))
+    # the contact nodes ride on the tilted needle, to slip x the frames' turn within a step (1 mm steps)
+    assert np.abs(P - r.positions).max() < 1e-3
