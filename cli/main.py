@@ -26,6 +26,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "report": ("brachyprep.cli.report", "regenerate the mesh quality report of a bundle or a build output folder"),
     "validate": ("brachyprep.cli.validate", "check a bundle: layout, checksums, versions and mesh invariants"),
     "simulate": ("brachyprep.cli.simulate", "simulate a needle insertion into a bundle: forces, plot, TRUS frames"),
+    "bench": ("brachyprep.cli.bench", "cost against error over variants of a scene, and the stability cases"),
 }
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 from brachyprep.pipeline import dag
 from brachyprep.pipeline.dicomio import PatientDir
 from brachyprep.pipeline.runner import BuildResult, RunnerHooks, run_build
-from brachyprep.pipeline.scene import SCENE_FILE_NAME, Scene, load_scene
+from brachyprep.pipeline.scene import SCENE_FILE_NAME, Scene, load_scene, scene_from_mapping
 
 __all__ = ["build", "load_stages", "resolve_scene", "default_outdir", "STAGE_MODULES", "DEFAULT_OUT_ROOT"]
 
@@ -33,12 +33,29 @@ def load_stages() -> dict[str, dag.Stage]:
     return dag.STAGES
 
 
-def resolve_scene(patient_dir: Path, scene_file: Path | None) -> Scene:
-    """``--scene FILE`` if given, else ``PATIENT_DIR/scene.toml`` if present, else the defaults."""
-    if scene_file is not None:
-        return load_scene(Path(scene_file))
-    candidate = Path(patient_dir) / SCENE_FILE_NAME
-    return load_scene(candidate if candidate.is_file() else None)
+def resolve_scene(patient_dir: Path, scene_file: Path | None, overrides: dict | None = None) -> Scene:
+    """``--scene FILE`` if given, else ``PATIENT_DIR/scene.toml`` if present, else the defaults;
+    ``overrides`` (a nested mapping, e.g. ``{"cull": {"threshold": 3.0}}``) are merged on top."""
+    path = Path(scene_file) if scene_file is not None else Path(patient_dir) / SCENE_FILE_NAME
+    if scene_file is None and not path.is_file():
+        path = None
+    if not overrides:
+        return load_scene(path)
+    import sys
+
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover
+        import tomli as tomllib
+    raw = tomllib.loads(path.read_text(encoding="utf-8")) if path is not None else {}
+    return scene_from_mapping(_merge(raw, overrides), source=f"{path or '<defaults>'} + overrides")
+
+
+def _merge(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def default_outdir(patient_dir: Path) -> Path:
@@ -55,10 +72,11 @@ def build(
     until: str | None = None,
     jobs: int = 1,
     hooks: RunnerHooks | None = None,
+    scene_overrides: dict | None = None,
 ) -> BuildResult:
     """Build the simulation bundle for one patient directory (see README)."""
     source = PatientDir(Path(patient_dir))
-    scene = resolve_scene(source.root, scene_file)
+    scene = resolve_scene(source.root, scene_file, scene_overrides)
     stages = load_stages()
     out = Path(outdir) if outdir is not None else default_outdir(source.root)
     return run_build(

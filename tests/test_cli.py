@@ -183,3 +183,26 @@ def test_simulate_bad_arguments_are_one_line_and_exit_2(sample_bundle, tmp_path,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and match in err[0]
     assert not run.exists() and not list(tmp_path.iterdir())
+
+
+def test_bench_quick_writes_the_report_with_real_numbers(tmp_path, capsys):
+    out = tmp_path / "bench"
+    assert main(["bench", "--quick", "--repeats", "1", "-o", str(out), "-q"]) == 0
+    data = json.loads((out / "bench.json").read_text())
+    cull, sizes = data["culling"], data["element_size"]
+    assert [c["threshold_mm"] for c in cull] == [3.0, 5.0]
+    assert cull[0]["contour_nodes"] > cull[1]["contour_nodes"] and cull[0]["hausdorff_mm"] < cull[1]["hausdorff_mm"]
+    assert all(c["pareto"] for c in cull)  # fewer nodes or closer to the contours: neither beats the other
+    assert sizes[-1]["reference"] and sizes[0]["mesh_nodes"] < sizes[-1]["mesh_nodes"]
+    assert 0.0 < sizes[0]["fem_error_rel_l2"] < 0.2 and sizes[-1]["fem_error_rel_l2"] == 0.0
+    assert {t["interpolation"] for t in data["trus"]} == {"nearest", "linear", "cubic"}
+    assert all(r["finite"] for r in data["stability"]) and len(data["stability"]) == 11
+    md = (out / "bench.md").read_text()
+    assert "## Culling threshold" in md and "## Stability" in md and (out / "element_size.png").stat().st_size > 1000
+
+
+def test_pareto_front():
+    from brachyprep.pipeline.benchreport import pareto
+
+    assert pareto([1, 2, 3, 4], [4, 3, 3.5, 1]) == [True, True, False, True]
+    assert pareto([1, 1], [2, 2]) == [True, True]

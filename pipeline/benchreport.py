@@ -1,0 +1,318 @@
+"""``brachyprep bench``: cost against error over variants of a scene, with a stability section.
+
+Every variant is a real build of the patient directory with scene overrides.  Sweeps:
+
+* **culling threshold** -> contour nodes kept, Hausdorff distance of the tiled surface to the
+  original contours, volume error, mesh nodes, K^-1 time;
+* **element size** (prostate h, box 2 h) -> mesh nodes, build time per stage, bundle size, one simulation step,
+  and the FEM error: relative L2 of the displacement over the tagged voxels inside the prostate
+  under a reference load (0.1 N needle-tip force at template hole D4, mid-gland, shared out over its
+  element's corners by the barycentric weights), against the finest mesh of the sweep;
+* **TRUS interpolation** (nearest / linear / cubic) -> time per frame and grey error against a float64
+  map with linear interpolation;
+* **stability**: hard cases of the FEM and the needle with their condition numbers and errors.
+
+For each sweep the configurations not beaten on both cost and error are marked (the Pareto front).
+The mesher, K^-1 and scaling comparisons are the scripts in ``benchmarks/``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from brachyprep.pipeline.fsutil import atomic_write_text
+
+__all__ = ["run_bench", "pareto"]
+
+log = logging.getLogger(__name__)
+
+#: Sweeps: full and --quick.  Element sizes are the prostate's (mm); the last is the FEM reference.
+CULL_THRESHOLDS = {"full": [2.0, 3.0, 4.0, 5.0, 6.0], "quick": [3.0, 5.0]}
+ELEMENT_SIZES = {"full": [10.0, 7.0, 5.0, 4.0, 3.0], "quick": [7.0, 4.0]}
+#: The box's element size follows the prostate's (the thesis's 7 / 14 mm): with the prostate surface
+#: kept at the culled contour nodes, the prostate's own size alone hardly changes the mesh.
+BOX_FACTOR = 2.0
+LOAD_HOLE = "D4"
+LOAD_N = 0.1
+
+
+def pareto(cost: list[float], error: list[float]) -> list[bool]:
+    """True for the entries no other entry beats on both cost and error (ties allowed)."""
+    out = []
+    for i, (c, e) in enumerate(zip(cost, error)):
+        out.append(not any((c2 <= c and e2 <= e) and (c2 < c or e2 < e) for j, (c2, e2) in enumerate(zip(cost, error)) if j != i))
+    return out
+
+
+def _build(patient: Path, work: Path, name: str, overrides: dict):
+    from brachyprep.pipeline.build import build
+
+    t0 = time.perf_counter()
+    r = build(patient, outdir=work / name, scene_overrides=overrides)
+    return r, time.perf_counter() - t0
+
+
+def _structure_summary(r, name: str = "prostate") -> dict:
+    return r.records["tile"].summary["structures"][name]
+
+
+def _reference_displacement(bundle_path: Path):
+    """The displacement (mm) under the reference load at every 4th tagged voxel, and which of them lie in the prostate."""
+    import scipy.sparse.linalg as spla
+
+    from brachyprep.runtime.bundle import open_bundle
+    from brachyprep.runtime.simulate import Simulator
+
+    with open_bundle(bundle_path) as b:
+        sim = Simulator(b, needle="rigid")
+        xy = sim.hole_xy(LOAD_HOLE)
+        pts, tets = b.points, b.tets
+        names = b.region_names
+        pro = names.index("prostate")
+        zs = pts[np.unique(tets[b.region == pro])][:, 2]
+        p = np.array([xy[0], xy[1], 0.5 * (zs.min() + zs.max())])
+        e, w = sim.locate(p)
+        if e < 0:
+            raise RuntimeError(f"the reference load point {p.tolist()} is not in the mesh")
+        f = np.zeros(3 * len(pts))
+        for corner, wi in zip(tets[e], w):
+            f[3 * corner] += wi * LOAD_N  # lateral (x) tip force, shared by the barycentric weights
+        u = spla.splu(b.K().tocsc()).solve(f).reshape(-1, 3)
+        field, sub_el = _voxel_field(u, tets, b.read("/tags/element"), b.dataset("/tags/weights"))
+        return field, np.where(sub_el >= 0, b.region[np.maximum(sub_el, 0)] == pro, False)
+
+
+def _voxel_field(u, tets, el, wt, step: int = 4):
+    """u at every step-th tagged voxel (s, r, c, 3), NaN outside the mesh, and the voxel elements."""
+    sub_el = np.asarray(el[:, ::step, ::step], np.int64)
+    sub_w = np.asarray(wt[:, ::step, ::step, :], float)
+    out = np.full(sub_el.shape + (3,), np.nan)
+    inside = sub_el >= 0
+    out[inside] = np.einsum("ki,kij->kj", sub_w[inside], u[tets[sub_el[inside]]])
+    return out, sub_el
+
+
+def _step_ms(bundle_path: Path, steps: int = 200) -> float:
+    from brachyprep.runtime.bundle import open_bundle
+    from brachyprep.runtime.simulate import Simulator
+
+    with open_bundle(bundle_path) as b:
+        sim = Simulator(b)
+        list(sim.insert(LOAD_HOLE, 50.0, 0.5))
+        base, R = sim.pose(LOAD_HOLE, 50.0)
+        ts = []
+        for i in range(steps):
+            bb = base.copy()
+            bb[2] += 0.05 * np.sin(2 * np.pi * i / 40)
+            t0 = time.perf_counter()
+            sim.step(bb, R)
+            ts.append(time.perf_counter() - t0)
+        return float(np.median(ts) * 1e3)
+
+
+def _trus_rows(bundle_path: Path, repeats: int) -> list[dict]:
+    from brachyprep.runtime.bundle import open_bundle
+    from brachyprep.runtime.simulate import Simulator
+    from brachyprep.runtime.trus import TrusSynthesizer
+
+    with open_bundle(bundle_path) as b:
+        sim = Simulator(b)
+        tip = list(sim.insert(LOAD_HOLE, 40.0, 0.5))[-1].tip
+        u = sim.displacements()
+        synth = TrusSynthesizer(b)
+        z = synth.plane_behind(float(tip[2]))
+        X, _ = synth._map_rows(synth._tables(z, u, dtype=np.float64), slice(None))
+        ref = synth.sample(X, "linear")
+        rows = []
+        for order in ("nearest", "linear", "cubic"):
+            synth.image(z, u, order=order)
+            ts = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                img = synth.image(z, u, order=order)
+                ts.append(time.perf_counter() - t0)
+            d = np.abs(img.astype(float) - ref)
+            rows.append({"interpolation": order, "ms": float(np.median(ts) * 1e3), "grey_error_mean": float(d.mean()),
+                         "grey_error_p99": float(np.percentile(d, 99))})
+        synth.close()
+        return rows
+
+
+def _stability_rows() -> list[dict]:
+    """FEM and needle hard cases on small meshes: condition numbers, residuals and errors."""
+    from brachyprep.runtime import fem
+    from brachyprep.runtime.needle import NeedleModel, needle_diameter
+
+    rows = []
+    n = 5
+    g = np.stack(np.meshgrid(*[np.arange(n) * 2.0] * 2, np.arange(9) * 2.0, indexing="ij"), -1).reshape(-1, 3)
+    idx = np.arange(len(g)).reshape(n, n, 9)
+    cubes = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            for k in range(8):
+                v = [idx[i, j, k], idx[i + 1, j, k], idx[i + 1, j + 1, k], idx[i, j + 1, k],
+                     idx[i, j, k + 1], idx[i + 1, j, k + 1], idx[i + 1, j + 1, k + 1], idx[i, j + 1, k + 1]]
+                cubes += [[v[0], v[1], v[3], v[4]], [v[1], v[2], v[3], v[6]], [v[1], v[4], v[5], v[6]],
+                          [v[3], v[4], v[6], v[7]], [v[1], v[3], v[4], v[6]]]
+    tets = np.array(cubes)
+    p = g[tets]
+    vol = np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0])
+    tets[vol < 0] = tets[vol < 0][:, [0, 2, 1, 3]]
+    fixed = np.nonzero(g[:, 2] == 0)[0]
+    cen = g[tets].mean(axis=1)
+    inner = np.linalg.norm(cen - cen.mean(0), axis=1) < 2.5
+
+    def case(name, E, nu):
+        K = fem.apply_dirichlet(fem.assemble_stiffness(g, tets, E, nu), fixed).toarray()
+        X = np.linalg.solve(K, np.eye(len(K)))
+        R = K @ X - np.eye(len(K))
+        rows.append({"case": name, "condition": float(np.linalg.cond(K)),
+                     "residual": float(np.linalg.norm(R) / np.sqrt(len(K))),
+                     "backward_error": float(np.linalg.norm(R) / (np.linalg.norm(K) * np.linalg.norm(X))),
+                     "finite": bool(np.all(np.isfinite(X)))})
+
+    for nu in (0.45, 0.49, 0.499, 0.4999):
+        case(f"Poisson's ratio {nu}", np.full(len(tets), 0.06), np.full(len(tets), nu))
+    for ratio in (1e2, 1e4, 1e6):
+        case(f"stiffness ratio {ratio:.0e}", np.where(inner, 0.06 * ratio, 0.06), np.full(len(tets), 0.45))
+    for E in (50000.0, 250000.0):
+        for nu in (0.2, 0.45):
+            nd = NeedleModel.build(length=100.0, diameter=needle_diameter(18), youngs_modulus=E, poissons_ratio=nu, sections=20)
+            F = np.zeros((nd.sections + 1, 3))
+            F[-1, 0] = 0.01
+            u = nd.deflect(F)[-1]
+            eb = 0.01 * nd.length ** 3 / (3 * E * nd.second_moment)
+            rows.append({"case": f"needle E {E / 1000:g} GPa, nu {nu}", "condition": float(np.linalg.cond(nd.C)),
+                         "residual": abs(u[0] / eb - 1), "backward_error": abs(u[1] / u[0]), "finite": bool(np.all(np.isfinite(u)))})
+    return rows
+
+
+def _machine() -> dict:
+    from importlib import metadata
+
+    versions = {}
+    for name in ("brachyprep", "numpy", "scipy", "gmsh"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    return {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(), **versions}
+
+
+def _table(headers: list[str], rows: list[list]) -> str:
+    def fmt(v):
+        return f"{v:.3g}" if isinstance(v, float) else str(v)
+
+    return "\n".join(["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+                     + ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows])
+
+
+def _plot(path: Path, x, y, labels, xlabel, ylabel, front) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5), dpi=100)
+    ax.plot(x, y, "o-", color="C0")
+    for xi, yi, lab, f in zip(x, y, labels, front):
+        ax.annotate(lab + (" *" if f else ""), (xi, yi), fontsize=8, xytext=(4, 4), textcoords="offset points")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5) -> dict:
+    """Build the variants, measure, write ``out/bench.md``, ``out/bench.json`` and the plots; return the data."""
+    mode = "quick" if quick else "full"
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    data: dict = {"machine": _machine(), "mode": mode, "patient": Path(patient).name}
+    with tempfile.TemporaryDirectory(prefix="brachyprep-bench-") as td:
+        work = Path(td)
+        cull = []
+        for th in CULL_THRESHOLDS[mode]:
+            r, secs = _build(patient, work, f"cull{th:g}", {"cull": {"threshold": th}})
+            s = _structure_summary(r)
+            cull.append({"threshold_mm": th, "contour_nodes": r.records["cull"].summary["structures"]["prostate"]["nodes_after"],
+                         "hausdorff_mm": s["hausdorff_original_mm"], "volume_error_pct": s["volume_error_pct"],
+                         "mesh_nodes": r.records["mesh"].summary["nodes"], "kinv_s": r.records["kinv"].seconds,
+                         "build_s": secs})
+        front = pareto([c["mesh_nodes"] for c in cull], [c["hausdorff_mm"] for c in cull])
+        for c, f in zip(cull, front):
+            c["pareto"] = f
+        data["culling"] = cull
+        sizes = []
+        fields = []
+        for h in ELEMENT_SIZES[mode]:
+            r, secs = _build(patient, work, f"size{h:g}", {"structures": {"prostate": {"element_size": h}},
+                                                            "box": {"element_size": BOX_FACTOR * h}})
+            bundle = r.outdir / "bundle.vtkhdf"
+            fields.append(_reference_displacement(bundle))
+            sizes.append({"prostate_element_mm": h, "mesh_nodes": r.records["mesh"].summary["nodes"],
+                          "stage_s": {n: rec.seconds for n, rec in r.records.items()},
+                          "bundle_mb": bundle.stat().st_size / 1e6, "step_ms": _step_ms(bundle), "build_s": secs})
+        ref_field, ref_mask = fields[-1]
+        for row, (fld, _) in zip(sizes, fields):
+            m = ref_mask & np.isfinite(fld).all(axis=-1)
+            row["fem_error_rel_l2"] = float(np.linalg.norm(fld[m] - ref_field[m]) / np.linalg.norm(ref_field[m]))
+        sizes[-1]["reference"] = True
+        front = pareto([s["mesh_nodes"] for s in sizes[:-1]], [s["fem_error_rel_l2"] for s in sizes[:-1]]) + [False]
+        for s, f in zip(sizes, front):
+            s["pareto"] = f
+        data["element_size"] = sizes
+        default_bundle = work / f"size{ELEMENT_SIZES[mode][0]:g}" / "bundle.vtkhdf"
+        data["trus"] = _trus_rows(default_bundle, repeats)
+    data["stability"] = _stability_rows()
+    _write(out, data)
+    return data
+
+
+def _write(out: Path, data: dict) -> None:
+    cull, sizes = data["culling"], data["element_size"]
+    _plot(out / "culling.png", [c["mesh_nodes"] for c in cull], [c["hausdorff_mm"] for c in cull],
+          [f"{c['threshold_mm']:g} mm" for c in cull], "mesh nodes", "Hausdorff to the contours (mm)", [c["pareto"] for c in cull])
+    ss = sizes[:-1]
+    _plot(out / "element_size.png", [s["mesh_nodes"] for s in ss], [s["fem_error_rel_l2"] for s in ss],
+          [f"{s['prostate_element_mm']:g} mm" for s in ss], "mesh nodes", "FEM displacement error (rel. L2)", [s["pareto"] for s in ss])
+    m = data["machine"]
+    md = [f"# brachyprep bench ({data['mode']}) — {data['patient']}", "",
+          f"machine: {m['platform']}, {m['cpus']} cores, python {m['python']}; "
+          + ", ".join(f"{k} {v}" for k, v in m.items() if k not in ("platform", "cpus", "python")), "",
+          "`*` / pareto = not beaten on both cost and error by another configuration of the sweep.", "",
+          "## Culling threshold", "", "![culling](culling.png)", "",
+          _table(["threshold mm", "contour nodes", "Hausdorff to contours mm", "volume error %", "mesh nodes", "K^-1 s", "build s", "pareto"],
+                 [[c["threshold_mm"], c["contour_nodes"], c["hausdorff_mm"], c["volume_error_pct"], c["mesh_nodes"], c["kinv_s"],
+                   c["build_s"], "*" if c["pareto"] else ""] for c in cull]), "",
+          f"## Element size (prostate h, box {BOX_FACTOR:g} h)", "",
+          f"FEM error: relative L2 of the displacement over the tagged voxels inside the prostate (every 4th pixel) "
+          f"under a {LOAD_N} N lateral force at hole {LOAD_HOLE}, mid-gland, against the finest mesh (the last row).", "",
+          "![element size](element_size.png)", "",
+          _table(["prostate element mm", "mesh nodes", "mesh s", "K^-1 s", "tag s", "bundle MB", "step ms", "FEM error", "pareto"],
+                 [[s["prostate_element_mm"], s["mesh_nodes"], s["stage_s"].get("mesh", 0.0), s["stage_s"].get("kinv", 0.0),
+                   s["stage_s"].get("tag", 0.0), s["bundle_mb"], s["step_ms"],
+                   "reference" if s.get("reference") else s["fem_error_rel_l2"], "*" if s["pareto"] else ""] for s in sizes]), "",
+          "## TRUS interpolation (640 x 480, the needle inserted 40 mm at D4)", "",
+          _table(["interpolation", "ms per frame", "grey error mean", "grey error p99"],
+                 [[t["interpolation"], t["ms"], t["grey_error_mean"], t["grey_error_p99"]] for t in data["trus"]]), "",
+          "## Stability", "",
+          "FEM rows: a 5 x 5 x 9-node block, 2 mm tets, base fixed: condition number of K, relative residual "
+          "||K X - I|| / sqrt(n) and backward error of the inverse.  Needle rows: condition number of the knot "
+          "compliance, Euler-Bernoulli error of the tip deflection (residual column) and orthogonal coupling "
+          "(backward-error column).", "",
+          _table(["case", "condition", "residual / EB error", "backward error / coupling", "finite"],
+                 [[r["case"], r["condition"], r["residual"], r["backward_error"], r["finite"]] for r in data["stability"]]), ""]
+    atomic_write_text(out / "bench.md", "\n".join(md))
+    atomic_write_text(out / "bench.json", json.dumps(data, indent=1, default=float))
