@@ -6,8 +6,8 @@ Every variant is a real build of the patient directory with scene overrides.  Sw
   original contours, volume error, mesh nodes, K^-1 time;
 * **element size** (prostate h, box 2 h) -> mesh nodes, build time per stage, bundle size, one simulation step,
   and the FEM error: relative L2 of the displacement over the tagged voxels inside the prostate
-  under a reference load (0.1 N needle-tip force at template hole D4, mid-gland, shared out over its
-  element's corners by the barycentric weights), against the finest mesh of the sweep;
+  under a reference load (0.1 N lateral, a Gaussian force density of 4 mm width about template hole
+  D4's path mid-gland, lumped onto the nodes), against the finest mesh of the sweep;
 * **TRUS interpolation** (nearest / linear / cubic) -> time per frame and grey error against a float64
   map with linear interpolation;
 * **stability**: hard cases of the FEM and the needle with their condition numbers and errors.
@@ -40,8 +40,10 @@ ELEMENT_SIZES = {"full": [10.0, 7.0, 5.0, 4.0, 3.0], "quick": [7.0, 4.0]}
 #: The box's element size follows the prostate's (the thesis's 7 / 14 mm): with the prostate surface
 #: kept at the culled contour nodes, the prostate's own size alone hardly changes the mesh.
 BOX_FACTOR = 2.0
+DEFAULT_SIZE = 7.0  # the sample scene's prostate element size: TRUS is timed on that variant
 LOAD_HOLE = "D4"
 LOAD_N = 0.1
+LOAD_SIGMA = 4.0  # mm
 
 
 def pareto(cost: list[float], error: list[float]) -> list[bool]:
@@ -79,13 +81,17 @@ def _reference_displacement(bundle_path: Path):
         pro = names.index("prostate")
         zs = pts[np.unique(tets[b.region == pro])][:, 2]
         p = np.array([xy[0], xy[1], 0.5 * (zs.min() + zs.max())])
-        e, w = sim.locate(p)
-        if e < 0:
-            raise RuntimeError(f"the reference load point {p.tolist()} is not in the mesh")
-        f = np.zeros(3 * len(pts))
-        for corner, wi in zip(tets[e], w):
-            f[3 * corner] += wi * LOAD_N  # lateral (x) tip force, shared by the barycentric weights
-        u = spla.splu(b.K().tocsc()).solve(f).reshape(-1, 3)
+        # A smooth load: a point force makes a singular field whose discretisation error depends on where
+        # the nodes happen to fall, not on h.  So the force density is a Gaussian of width LOAD_SIGMA about
+        # the point, lumped onto the nodes by their share of the tet volumes, and scaled to LOAD_N in total.
+        q = pts[tets]
+        vol = np.abs(np.einsum("ij,ij->i", np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]), q[:, 3] - q[:, 0])) / 6
+        lumped = np.zeros(len(pts))
+        np.add.at(lumped, tets, np.repeat(vol[:, None] / 4, 4, axis=1))
+        dens = lumped * np.exp(-np.sum((pts - p) ** 2, axis=1) / (2 * LOAD_SIGMA ** 2))
+        f = np.zeros((len(pts), 3))
+        f[:, 0] = LOAD_N * dens / dens.sum()  # lateral (x)
+        u = spla.splu(b.K().tocsc()).solve(f.ravel()).reshape(-1, 3)
         field, sub_el = _voxel_field(u, tets, b.read("/tags/element"), b.dataset("/tags/weights"))
         return field, np.where(sub_el >= 0, b.region[np.maximum(sub_el, 0)] == pro, False)
 
@@ -257,8 +263,11 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
         sizes = []
         fields = []
         for h in ELEMENT_SIZES[mode]:
+            # the box faces are held (the same boundary for every mesh: the default prostate patch is a
+            # node set that changes with the mesh, and its change would swamp the discretisation error)
             r, secs = _build(patient, work, f"size{h:g}", {"structures": {"prostate": {"element_size": h}},
-                                                            "box": {"element_size": BOX_FACTOR * h}})
+                                                            "box": {"element_size": BOX_FACTOR * h},
+                                                            "fixed": {"method": "box_faces"}})
             bundle = r.outdir / "bundle.vtkhdf"
             fields.append(_reference_displacement(bundle))
             sizes.append({"prostate_element_mm": h, "mesh_nodes": r.records["mesh"].summary["nodes"],
@@ -273,7 +282,9 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
         for s, f in zip(sizes, front):
             s["pareto"] = f
         data["element_size"] = sizes
-        default_bundle = work / f"size{ELEMENT_SIZES[mode][0]:g}" / "bundle.vtkhdf"
+        h_trus = DEFAULT_SIZE if DEFAULT_SIZE in ELEMENT_SIZES[mode] else ELEMENT_SIZES[mode][0]
+        data["trus_bundle_element_mm"] = h_trus
+        default_bundle = work / f"size{h_trus:g}" / "bundle.vtkhdf"
         data["trus"] = _trus_rows(default_bundle, repeats)
     data["stability"] = _stability_rows()
     _write(out, data)
@@ -298,13 +309,15 @@ def _write(out: Path, data: dict) -> None:
                    c["build_s"], "*" if c["pareto"] else ""] for c in cull]), "",
           f"## Element size (prostate h, box {BOX_FACTOR:g} h)", "",
           f"FEM error: relative L2 of the displacement over the tagged voxels inside the prostate (every 4th pixel) "
-          f"under a {LOAD_N} N lateral force at hole {LOAD_HOLE}, mid-gland, against the finest mesh (the last row).", "",
+          f"under a {LOAD_N} N lateral load (Gaussian density, {LOAD_SIGMA:g} mm wide) on hole {LOAD_HOLE}'s path mid-gland, "
+          "against the finest mesh (the last row).  These builds hold the box faces zmin, zmax, ymin (the same boundary "
+          "for every mesh; the default prostate patch is a node set that changes with the mesh).", "",
           "![element size](element_size.png)", "",
           _table(["prostate element mm", "mesh nodes", "mesh s", "K^-1 s", "tag s", "bundle MB", "step ms", "FEM error", "pareto"],
                  [[s["prostate_element_mm"], s["mesh_nodes"], s["stage_s"].get("mesh", 0.0), s["stage_s"].get("kinv", 0.0),
                    s["stage_s"].get("tag", 0.0), s["bundle_mb"], s["step_ms"],
                    "reference" if s.get("reference") else s["fem_error_rel_l2"], "*" if s["pareto"] else ""] for s in sizes]), "",
-          "## TRUS interpolation (640 x 480, the needle inserted 40 mm at D4)", "",
+          f"## TRUS interpolation (640 x 480, the needle inserted 40 mm at {LOAD_HOLE}, the {data['trus_bundle_element_mm']:g} mm variant)", "",
           _table(["interpolation", "ms per frame", "grey error mean", "grey error p99"],
                  [[t["interpolation"], t["ms"], t["grey_error_mean"], t["grey_error_p99"]] for t in data["trus"]]), "",
           "## Stability", "",
