@@ -36,6 +36,9 @@ log = logging.getLogger(__name__)
 
 #: Sweeps: full and --quick.  Element sizes are the prostate's (mm); the last is the FEM reference.
 CULL_THRESHOLDS = {"full": [2.0, 3.0, 4.0, 5.0, 6.0], "quick": [3.0, 5.0]}
+#: K^-1 variants (mode, dtype) besides the default (needle, float64), and tag strides besides 1.
+KINV_VARIANTS = {"full": [("needle", "float32"), ("full", "float64"), ("full", "float32")], "quick": [("needle", "float32")]}
+TAG_STRIDES = {"full": [2, 4], "quick": [2]}
 ELEMENT_SIZES = {"full": [10.0, 7.0, 5.0, 4.0, 3.0], "quick": [7.0, 4.0]}
 #: The box's element size follows the prostate's (the thesis's 7 / 14 mm): with the prostate surface
 #: kept at the culled contour nodes, the prostate's own size alone hardly changes the mesh.
@@ -202,6 +205,86 @@ def _stability_rows() -> list[dict]:
     return rows
 
 
+def _insertion_displacements(bundle_path: Path) -> np.ndarray:
+    from brachyprep.runtime.bundle import open_bundle
+    from brachyprep.runtime.simulate import Simulator
+
+    with open_bundle(bundle_path) as b:
+        sim = Simulator(b, needle="rigid")
+        list(sim.insert(LOAD_HOLE, 40.0, 0.5))
+        return sim.displacements()
+
+
+def _stage_seconds(outdir: Path, stage: str) -> float:
+    return float(json.loads((outdir / "build.json").read_text())["stages"][stage]["seconds"])
+
+
+def _kinv_rows(patient: Path, work: Path, default: Path, mode: str) -> list[dict]:
+    """K^-1 mode and precision: time, block size, residual, and the error of a simulated insertion's
+    displacement field (D4 to 40 mm, rigid needle) against the full float64 inverse."""
+    from brachyprep.runtime.bundle import open_bundle
+
+    builds = [("needle", "float64", default)]
+    for m, dt in KINV_VARIANTS[mode]:
+        r, _ = _build(patient, work, f"kinv-{m}-{dt}", {"kinv": {"mode": m, "dtype": dt}})
+        builds.append((m, dt, r.outdir))
+    ref_dir = next((d for m, dt, d in builds if (m, dt) == ("full", "float64")), default)
+    ref = _insertion_displacements(ref_dir / "bundle.vtkhdf")
+    rows = []
+    for m, dt, d in builds:
+        with open_bundle(d / "bundle.vtkhdf") as b:
+            attrs = b.attrs("/fem/kinv")
+            block_mb = b.dataset("/fem/kinv/block").nbytes / 1e6
+        u = _insertion_displacements(d / "bundle.vtkhdf")
+        rows.append({"mode": m, "dtype": dt, "kinv_s": _stage_seconds(d, "kinv"), "block_mb": block_mb,
+                     "bundle_mb": (d / "bundle.vtkhdf").stat().st_size / 1e6,
+                     "residual": float(attrs.get("residual", float("nan"))),
+                     "float32_error": float(attrs.get("float32_relative_error", 0.0)),
+                     "displacement_error": float(np.linalg.norm(u - ref) / np.linalg.norm(ref)),
+                     "reference": d == ref_dir})
+    return rows
+
+
+def _tag_rows(patient: Path, work: Path, default: Path, mode: str, repeats: int) -> list[dict]:
+    """Tag stride: tag time, bundle size, and TRUS frame time and grey difference from stride 1."""
+    from brachyprep.runtime.bundle import open_bundle
+    from brachyprep.runtime.simulate import Simulator
+    from brachyprep.runtime.trus import TrusSynthesizer
+
+    dirs = [(1, default)] + [(st, _build(patient, work, f"stride{st}", {"tag": {"stride": st}})[0].outdir)
+                             for st in TAG_STRIDES[mode]]
+    rows, ref = [], None
+    for st, d in dirs:
+        with open_bundle(d / "bundle.vtkhdf") as b:
+            sim = Simulator(b, needle="rigid")
+            tip = list(sim.insert(LOAD_HOLE, 40.0, 0.5))[-1].tip
+            u = sim.displacements()
+            synth = TrusSynthesizer(b)
+            z = synth.plane_behind(float(tip[2]))
+            synth.image(z, u)
+            ts = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                img = synth.image(z, u).astype(float)
+                ts.append(time.perf_counter() - t0)
+            synth.close()
+        ref = img if ref is None else ref
+        rows.append({"stride": st, "tag_s": _stage_seconds(d, "tag"), "bundle_mb": (d / "bundle.vtkhdf").stat().st_size / 1e6,
+                     "trus_ms": float(np.median(ts) * 1e3), "grey_difference_max": float(np.abs(img - ref).max())})
+    return rows
+
+
+def _growth(sizes: list[dict]) -> dict:
+    """Fitted exponent b of seconds ~ nodes^b per stage over the element-size sweep."""
+    n = np.log([s["mesh_nodes"] for s in sizes])
+    out = {}
+    for stage in ("mesh", "renumber", "kinv", "tag", "bundle"):
+        t = np.array([s["stage_s"].get(stage, 0.0) for s in sizes])
+        if np.all(t > 0) and np.ptp(n) > 0:
+            out[stage] = float(np.polyfit(n, np.log(t), 1)[0])
+    return out
+
+
 def _machine() -> dict:
     from importlib import metadata
 
@@ -260,6 +343,9 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
         for c, f in zip(cull, front):
             c["pareto"] = f
         data["culling"] = cull
+        default = work / "cull5"  # the scene's defaults (threshold 5 mm is the default)
+        data["kinv"] = _kinv_rows(patient, work, default, mode)
+        data["tags"] = _tag_rows(patient, work, default, mode, repeats)
         sizes = []
         fields = []
         for h in ELEMENT_SIZES[mode]:
@@ -282,6 +368,7 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
         for s, f in zip(sizes, front):
             s["pareto"] = f
         data["element_size"] = sizes
+        data["growth"] = _growth(sizes)
         h_trus = DEFAULT_SIZE if DEFAULT_SIZE in ELEMENT_SIZES[mode] else ELEMENT_SIZES[mode][0]
         data["trus_bundle_element_mm"] = h_trus
         default_bundle = work / f"size{h_trus:g}" / "bundle.vtkhdf"
@@ -317,6 +404,19 @@ def _write(out: Path, data: dict) -> None:
                  [[s["prostate_element_mm"], s["mesh_nodes"], s["stage_s"].get("mesh", 0.0), s["stage_s"].get("kinv", 0.0),
                    s["stage_s"].get("tag", 0.0), s["bundle_mb"], s["step_ms"],
                    "reference" if s.get("reference") else s["fem_error_rel_l2"], "*" if s["pareto"] else ""] for s in sizes]), "",
+          "## K^-1 mode and precision (the default scene)", "",
+          "Displacement error: relative L2 over all nodes of a simulated insertion (D4 to 40 mm, rigid needle) "
+          "against the full float64 inverse.", "",
+          _table(["mode", "dtype", "K^-1 s", "block MB", "bundle MB", "residual", "float32 error", "displacement error"],
+                 [[k["mode"], k["dtype"], k["kinv_s"], k["block_mb"], k["bundle_mb"], k["residual"], k["float32_error"],
+                   "reference" if k["reference"] else k["displacement_error"]] for k in data["kinv"]]), "",
+          "## Tag stride (the default scene)", "",
+          "The TRUS map stays exact at any stride (the walk corrects the coarser start elements); stride trades tag "
+          "time and bundle size against the margin shortcut, which needs stride 1.", "",
+          _table(["stride", "tag s", "bundle MB", "TRUS ms per frame", "grey difference from stride 1 (max)"],
+                 [[t["stride"], t["tag_s"], t["bundle_mb"], t["trus_ms"], t["grey_difference_max"]] for t in data["tags"]]), "",
+          "## Growth with mesh size (fitted over the element-size sweep: seconds ~ nodes^b)", "",
+          _table(["stage", "b"], [[k, v] for k, v in data["growth"].items()]), "",
           f"## TRUS interpolation (640 x 480, the needle inserted 40 mm at {LOAD_HOLE}, the {data['trus_bundle_element_mm']:g} mm variant)", "",
           _table(["interpolation", "ms per frame", "grey error mean", "grey error p99"],
                  [[t["interpolation"], t["ms"], t["grey_error_mean"], t["grey_error_p99"]] for t in data["trus"]]), "",

@@ -197,6 +197,12 @@ def test_bench_quick_writes_the_report_with_real_numbers(tmp_path, capsys):
     assert 0.0 < sizes[0]["fem_error_rel_l2"] < 0.2 and sizes[-1]["fem_error_rel_l2"] == 0.0
     assert {t["interpolation"] for t in data["trus"]} == {"nearest", "linear", "cubic"}
     assert all(r["finite"] for r in data["stability"]) and len(data["stability"]) == 11
+    k64, k32 = data["kinv"]
+    assert (k64["dtype"], k32["dtype"]) == ("float64", "float32") and k32["block_mb"] < 0.6 * k64["block_mb"]
+    assert 0 < k32["displacement_error"] < 1e-5  # float32 K^-1 moves the simulated tissue by < 1e-5 relative
+    t1, t2 = data["tags"]
+    assert t2["bundle_mb"] < 0.6 * t1["bundle_mb"] and t2["grey_difference_max"] == 0.0  # the TRUS map stays exact
+    assert set(data["growth"]) >= {"mesh", "kinv"} and 0.3 < data["growth"]["kinv"] < 3
     md = (out / "bench.md").read_text()
     assert "## Culling threshold" in md and "## Stability" in md and (out / "element_size.png").stat().st_size > 1000
 
