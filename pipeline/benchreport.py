@@ -39,7 +39,7 @@ CULL_THRESHOLDS = {"full": [2.0, 3.0, 4.0, 5.0, 6.0], "quick": [3.0, 5.0]}
 #: K^-1 variants (mode, dtype) besides the default (needle, float64), and tag strides besides 1.
 KINV_VARIANTS = {"full": [("needle", "float32"), ("full", "float64"), ("full", "float32")], "quick": [("needle", "float32")]}
 TAG_STRIDES = {"full": [2, 4], "quick": [2]}
-ELEMENT_SIZES = {"full": [10.0, 7.0, 5.0, 4.0, 3.0], "quick": [7.0, 4.0]}
+ELEMENT_SIZES = {"full": [10.0, 7.0, 5.0, 4.0, 3.0, 2.0], "quick": [7.0, 4.0]}
 #: The box's element size follows the prostate's (the thesis's 7 / 14 mm): with the prostate surface
 #: kept at the culled contour nodes, the prostate's own size alone hardly changes the mesh.
 BOX_FACTOR = 2.0
@@ -275,13 +275,16 @@ def _tag_rows(patient: Path, work: Path, default: Path, mode: str, repeats: int)
 
 
 def _growth(sizes: list[dict]) -> dict:
-    """Fitted exponent b of seconds ~ nodes^b per stage over the element-size sweep."""
+    """Per stage: fitted exponent b of seconds ~ nodes^b over the element-size sweep, and the peak
+    resident memory (MiB) at the smallest and the largest mesh."""
     n = np.log([s["mesh_nodes"] for s in sizes])
     out = {}
-    for stage in ("mesh", "renumber", "kinv", "tag", "bundle"):
+    for stage in ("tile", "mesh", "renumber", "kinv", "tag", "report", "bundle"):
         t = np.array([s["stage_s"].get(stage, 0.0) for s in sizes])
         if np.all(t > 0) and np.ptp(n) > 0:
-            out[stage] = float(np.polyfit(n, np.log(t), 1)[0])
+            peaks = [s.get("stage_peak_mb", {}).get(stage) for s in (sizes[0], sizes[-1])]
+            out[stage] = {"exponent": float(np.polyfit(n, np.log(t), 1)[0]), "seconds_small": float(t[0]),
+                          "seconds_large": float(t[-1]), "peak_mb_small": peaks[0], "peak_mb_large": peaks[1]}
     return out
 
 
@@ -358,6 +361,7 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
             fields.append(_reference_displacement(bundle))
             sizes.append({"prostate_element_mm": h, "mesh_nodes": r.records["mesh"].summary["nodes"],
                           "stage_s": {n: rec.seconds for n, rec in r.records.items()},
+                          "stage_peak_mb": {n: rec.peak_rss_mb for n, rec in r.records.items()},
                           "bundle_mb": bundle.stat().st_size / 1e6, "step_ms": _step_ms(bundle), "build_s": secs})
         ref_field, ref_mask = fields[-1]
         for row, (fld, _) in zip(sizes, fields):
@@ -415,8 +419,14 @@ def _write(out: Path, data: dict) -> None:
           "time and bundle size against the margin shortcut, which needs stride 1.", "",
           _table(["stride", "tag s", "bundle MB", "TRUS ms per frame", "grey difference from stride 1 (max)"],
                  [[t["stride"], t["tag_s"], t["bundle_mb"], t["trus_ms"], t["grey_difference_max"]] for t in data["tags"]]), "",
-          "## Growth with mesh size (fitted over the element-size sweep: seconds ~ nodes^b)", "",
-          _table(["stage", "b"], [[k, v] for k, v in data["growth"].items()]), "",
+          f"## Growth with mesh size ({sizes[0]['mesh_nodes']} to {sizes[-1]['mesh_nodes']} nodes, the element-size sweep)", "",
+          "b is fitted to seconds ~ nodes^b; peak memory is the process's resident high-water mark during the stage "
+          "(Linux VmHWM, reset before each stage; it includes what earlier stages left in memory).", "",
+          _table(["stage", "b", f"s at {sizes[0]['mesh_nodes']}", f"s at {sizes[-1]['mesh_nodes']}",
+                  f"peak MiB at {sizes[0]['mesh_nodes']}", f"peak MiB at {sizes[-1]['mesh_nodes']}"],
+                 [[k, v["exponent"], v["seconds_small"], v["seconds_large"],
+                   "n/a" if v["peak_mb_small"] is None else v["peak_mb_small"],
+                   "n/a" if v["peak_mb_large"] is None else v["peak_mb_large"]] for k, v in data["growth"].items()]), "",
           f"## TRUS interpolation (640 x 480, the needle inserted 40 mm at {LOAD_HOLE}, the {data['trus_bundle_element_mm']:g} mm variant)", "",
           _table(["interpolation", "ms per frame", "grey error mean", "grey error p99"],
                  [[t["interpolation"], t["ms"], t["grey_error_mean"], t["grey_error_p99"]] for t in data["trus"]]), "",

@@ -66,6 +66,9 @@ class StageRecord:
     warnings: list[str] = field(default_factory=list)
     summary: dict[str, Any] = field(default_factory=dict)
     outputs: list[str] = field(default_factory=list)
+    #: the process's peak resident memory while the stage ran (MiB; Linux, stages run one at a time),
+    #: else None
+    peak_rss_mb: float | None = None
 
 
 @dataclass
@@ -198,6 +201,7 @@ def run_build(
         stage = stages[name]
         rec = records[name]
         hooks.on_start(name)
+        measure = jobs <= 1 and _reset_peak_rss()
         t0 = time.perf_counter()
         cfg = stage.configure(scene)
         rec.key = stage_key(stage, cfg, [digests[d] for d in stage.inputs])
@@ -233,6 +237,8 @@ def run_build(
                 atomic_write_bytes(outdir / fname, data)
                 rec.outputs.append(fname)
         rec.seconds = time.perf_counter() - t0
+        if measure:
+            rec.peak_rss_mb = _peak_rss_mb()
         with lock:
             artifacts[name] = value
             digests[name] = rec.digest
@@ -269,6 +275,27 @@ def run_build(
     if error is not None:
         raise error
     return BuildResult(outdir=outdir, records=records, artifacts=artifacts, build_json=path)
+
+
+def _reset_peak_rss() -> bool:
+    """Reset the process's peak-RSS mark (Linux /proc/self/clear_refs "5"); False where unsupported."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
+def _peak_rss_mb() -> float | None:
+    """Peak resident memory since the last reset (VmHWM), MiB."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError):
+        pass
+    return None
 
 
 def _schedule(order: list[str], stages: dict[str, dag.Stage], run_one: Callable[[str], None], jobs: int) -> None:
