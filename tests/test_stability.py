@@ -72,3 +72,18 @@ def test_structures_0_5_mm_apart_on_a_plane_mesh_without_overlap(tmp_path):
     pro = set(m.tets[m.region == 1].ravel().tolist())
     rec = set(m.tets[m.region == 2].ravel().tolist())
     assert not pro & rec
+
+
+def test_two_lobes_of_one_roi_0_5_mm_apart_stay_two_bodies(tmp_path):
+    """One ROI drawn as two loops 0.5 mm apart on every plane: two bodies, meshed apart (the gap is
+    box tissue, not bridged by prostate elements), conforming."""
+    rois = {"prostate": {z: [circle(30, 40, 9.75), circle(50, 40, 9.75)] for z in ZS}}
+    r = _build(tmp_path, rois)
+    assert r.records["tile"].summary["structures"]["prostate"]["bodies"] == 2
+    m = r.artifacts["renumber"]
+    assert all(c["conforming"] for c in m.conformity.values())
+    pro = m.tets[m.region == 1]
+    centres = m.points[pro].mean(axis=1)
+    left, right = pro[centres[:, 0] < 40], pro[centres[:, 0] >= 40]
+    assert len(left) > 20 and len(right) > 20
+    assert not set(left.ravel().tolist()) & set(right.ravel().tolist())  # no prostate element spans the gap
