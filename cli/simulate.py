@@ -50,14 +50,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--out", type=Path, default=None, help="run folder (default ./brachyprep-run/<hole>-<depth>mm)")
 
 
-def _bundle_path(path: Path) -> Path:
-    if path.is_dir():
-        from brachyprep.runtime.bundle import BUNDLE_FILE_NAME
-
-        path = path / BUNDLE_FILE_NAME
-    return path
-
-
 def _png(path: Path, img: np.ndarray) -> None:
     import matplotlib
 
@@ -92,7 +84,7 @@ def _plot(path: Path, rows: list[dict], hole: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from brachyprep.runtime.bundle import open_bundle
+    from brachyprep.runtime.bundle import bundle_path, open_bundle
     from brachyprep.runtime.simulate import Simulator
 
     if args.depth <= 0:
@@ -101,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--speed must be > 0 mm per step (got {args.speed})")
     if args.trus_every < 0:
         raise ConfigError(f"--trus-every must be >= 0 (got {args.trus_every})")
-    bundle = open_bundle(_bundle_path(args.bundle))
+    path = bundle_path(args.bundle)
+    bundle = open_bundle(path)
     out = args.out or Path("brachyprep-run") / f"{args.hole}-{args.depth:g}mm"
     out = out.resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -145,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
             _plot(tmp / "force_vs_depth.png", rows, args.hole)
             peak = max(rows, key=lambda r: r["axial_force_N"])
             summary = {
-                "bundle": str(_bundle_path(args.bundle)), "build_key": bundle.attrs().get("build_key"),
+                "bundle": str(path), "build_key": bundle.attrs().get("build_key"),
                 "hole": args.hole, "depth_mm": args.depth, "speed_mm_per_step": args.speed, "needle": args.needle,
                 "remesh": args.remesh,
                 "needle_model": {"nodes": sim.needle.nodes, "elements": sim.needle.elements, "sections": sim.needle.sections,

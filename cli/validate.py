@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from brachyprep.runtime.bundle import validate
+from brachyprep.runtime.bundle import bundle_path, validate
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -16,11 +16,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    path = args.bundle
-    if path.is_dir():
-        from brachyprep.runtime.bundle import BUNDLE_FILE_NAME
-
-        path = path / BUNDLE_FILE_NAME
+    path = bundle_path(args.bundle)
     res = validate(path, checksums=not args.no_checksums)
     if args.json:
         print(json.dumps({"path": res.path, "ok": res.ok, "violations": res.violations, "unknown": res.unknown,

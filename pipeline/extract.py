@@ -345,14 +345,14 @@ def _group_planes(loops: list[tuple[float, np.ndarray, str]]) -> list[list[tuple
     return planes
 
 
-def _sources(group: list[tuple[float, np.ndarray, str]]) -> list[list[tuple[np.ndarray, str]]]:
-    """The group's loops split by source plane (z within tol.duplicate_point): one slice each."""
-    out: list[list[tuple[np.ndarray, str]]] = []
+def _sources(group: list[tuple[float, np.ndarray, str]]) -> list[tuple[float, list[tuple[np.ndarray, str]]]]:
+    """The group's loops split by source plane (z within tol.duplicate_point): (z, loops) per slice."""
+    out: list[tuple[float, list[tuple[np.ndarray, str]]]] = []
     last = None
     for z, xy, o in group:  # sorted by z
         if last is None or z - last > tol.duplicate_point:
-            out.append([])
-        out[-1].append((xy, o))
+            out.append((z, []))
+        out[-1][1].append((xy, o))
         last = z
     return out
 
@@ -364,13 +364,12 @@ def _plane(spec: StructureSpec, roi_name: str, group: list[tuple[float, np.ndarr
     z = float(np.mean([g[0] for g in group]))
     sources = _sources(group)
     if len(sources) == 1:
-        return Plane(z=z, loops=_nest(sources[0]))
-    zs = [group[0][0]] + [g[0] for a, g in zip(group, group[1:]) if g[0] - a[0] > tol.duplicate_point]
+        return Plane(z=z, loops=_nest(sources[0][1]))
     from shapely.geometry import Polygon
     from shapely.ops import unary_union
 
     shapes = []
-    for src in sources:
+    for _, src in sources:
         nested = _nest(src)
         outers = [Polygon(l.points) for l in nested if not l.hole]
         holes = [Polygon(l.points) for l in nested if l.hole]
@@ -378,14 +377,14 @@ def _plane(spec: StructureSpec, roi_name: str, group: list[tuple[float, np.ndarr
     union = unary_union(shapes)
     polys = list(getattr(union, "geoms", [union]))
     loops = []
-    origin = "; ".join(o for src in sources for _, o in src)
+    origin = "; ".join(o for _, src in sources for _, o in src)
     for poly in polys:
         if poly.is_empty:
             continue
         loops.append((np.asarray(poly.exterior.coords)[:-1], origin))
         loops += [(np.asarray(r.coords)[:-1], origin) for r in poly.interiors]
     issues.repairable(
-        f"ROI '{roi_name}': contour planes at z = {', '.join(f'{v:.3f}' for v in zs)} mm are closer than "
+        f"ROI '{roi_name}': contour planes at z = {', '.join(f'{v:.3f}' for v, _ in sources)} mm are closer than "
         f"{tol.plane_merge} mm: one slice contoured {len(sources)} times; merged into one plane at z = {z:.3f} mm, "
         f"the drawings united ({len(polys)} region(s))",
         hint="delete the duplicate contours in the planning system",

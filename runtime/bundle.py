@@ -31,7 +31,7 @@ import numpy as np
 
 from brachyprep.runtime.errors import BundleFormatError
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "BUNDLE_FILE_NAME", "layout", "sha256_of", "match_entry", "Dims",
+__all__ = ["FORMAT", "FORMAT_VERSION", "BUNDLE_FILE_NAME", "bundle_path", "layout", "sha256_of", "match_entry", "Dims",
            "validate", "Validation", "Bundle", "open_bundle"]
 
 log = logging.getLogger(__name__)
@@ -47,6 +47,12 @@ def layout() -> dict:
 FORMAT = "brachyprep-bundle"
 FORMAT_VERSION = layout()["format_version"]
 BUNDLE_FILE_NAME = layout()["file_name"]
+
+
+def bundle_path(path: str | Path) -> Path:
+    """A bundle file, or a build output folder holding one -> the bundle file's path."""
+    path = Path(path)
+    return path / BUNDLE_FILE_NAME if path.is_dir() else path
 _NUMERIC = {"float64", "float32", "int64", "int32", "uint8", "uint16", "int16", "bool"}
 
 

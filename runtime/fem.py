@@ -12,7 +12,8 @@ import scipy.sparse as sp
 
 from brachyprep.runtime.errors import FemError
 
-__all__ = ["node_dofs", "unit_columns", "lame", "elasticity_matrix", "shape_gradients", "element_stiffness", "assemble_stiffness", "apply_dirichlet"]
+__all__ = ["node_dofs", "unit_columns", "lame", "elasticity_matrix", "shape_gradients", "element_stiffness", "assemble",
+           "assemble_stiffness", "apply_dirichlet"]
 
 
 def node_dofs(nodes: np.ndarray) -> np.ndarray:
@@ -81,16 +82,20 @@ def element_stiffness(points: np.ndarray, tets: np.ndarray, E: np.ndarray, nu: n
     return vol[:, None, None] * np.einsum("kji,kjl,klm->kim", B, C, B)
 
 
-def assemble_stiffness(points: np.ndarray, tets: np.ndarray, E: np.ndarray, nu: np.ndarray) -> sp.csr_matrix:
-    """Global (3n, 3n) symmetric stiffness, CSR, N/mm (A.32)."""
-    Ke = element_stiffness(points, tets, E, nu)
+def assemble(Ke: np.ndarray, tets: np.ndarray, n_points: int) -> sp.csr_matrix:
+    """(3n, 3n) CSR sum of (k, 12, 12) element matrices over the tets' dofs (A.32's "global")."""
     dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(len(tets), 12)
     rows = np.repeat(dofs, 12, axis=1).ravel()
     cols = np.tile(dofs, (1, 12)).ravel()
-    n = 3 * len(points)
-    K = sp.coo_matrix((Ke.ravel(), (rows, cols)), shape=(n, n)).tocsr()
+    n = 3 * n_points
+    K = sp.coo_matrix((np.asarray(Ke).ravel(), (rows, cols)), shape=(n, n)).tocsr()
     K.sum_duplicates()
     return K
+
+
+def assemble_stiffness(points: np.ndarray, tets: np.ndarray, E: np.ndarray, nu: np.ndarray) -> sp.csr_matrix:
+    """Global (3n, 3n) symmetric stiffness, CSR, N/mm (A.32)."""
+    return assemble(element_stiffness(points, tets, E, nu), tets, len(points))
 
 
 def apply_dirichlet(K: sp.csr_matrix, fixed_nodes: np.ndarray) -> sp.csr_matrix:

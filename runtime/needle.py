@@ -274,8 +274,6 @@ class NeedleModel:
 
     def _tangent_lu(self, u_mesh: np.ndarray):
         """LU of the tangent stiffness at u (material + geometric, clamped base)."""
-        import scipy.sparse as sp
-
         m = self._mesh
         g, vol, lam, mu, tets = m["grad"], m["vol"], m["lam"], m["mu"], m["tets"]
         _, Fd, S = self._kinematics(u_mesh)
@@ -286,10 +284,7 @@ class NeedleModel:
         Ke = (lam * np.einsum("kai,kbj->kaibj", Fg, Fg)
               + mu * (np.einsum("kij,kab->kaibj", FFt, gg) + np.einsum("kbi,kaj->kaibj", Fg, Fg))
               + np.einsum("kab,ij->kaibj", gSg, np.eye(3))) * vol[:, None, None, None, None]
-        Ke = Ke.reshape(len(tets), 12, 12)
-        dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(len(tets), 12)
-        n = 3 * len(m["points"])
-        K = sp.coo_matrix((Ke.ravel(), (np.repeat(dofs, 12, axis=1).ravel(), np.tile(dofs, (1, 12)).ravel())), shape=(n, n)).tocsr()
+        K = fem.assemble(Ke.reshape(len(tets), 12, 12), tets, len(m["points"]))
         return spla.splu(fem.apply_dirichlet(K, m["fixed"]).tocsc())
 
     def deflect_newton(self, knot_forces: np.ndarray, u0: np.ndarray | None = None, *, load_steps: int = 1,

@@ -49,6 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
+from brachyprep.runtime import fem
 from brachyprep.runtime.bundle import Bundle, open_bundle
 from brachyprep.runtime.errors import ConfigError, FemError
 from brachyprep.runtime.needle import NeedleModel, needle_diameter
@@ -189,6 +190,8 @@ class Simulator:
             length=float(na["length"]), diameter=needle_diameter(int(na["gauge"])),
             youngs_modulus=float(na["youngs_modulus"]), poissons_ratio=float(na["poissons_ratio"]),
             sections=int(na["sections"]))
+        self._knot_nominal = np.zeros((self.needle.sections + 1, 3))  # the straight needle, needle frame
+        self._knot_nominal[:, 2] = self.needle.knot_z
         self.gain = float(needle_gain)
         self.coupling_iterations = int(coupling_iterations)
         stored = b.kinv_nodes()
@@ -207,10 +210,9 @@ class Simulator:
         """Affine maps of the tets touching a stored node: where the tip can be located (mm^-1)."""
         touch = self._stored[self.tets].any(axis=1)
         self._tube = np.flatnonzero(touch)
-        p = self.points[self.tets[self._tube]]
-        J = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]], axis=2)
-        self._tube_inv = np.linalg.inv(J)
-        self._tube_p0 = p[:, 0]
+        g, _ = fem.shape_gradients(self.points, self.tets[self._tube])
+        self._tube_inv = g[:, 1:].copy()  # rows: the gradients of corners 1-3 (the inverse Jacobian)
+        self._tube_p0 = self.points[self.tets[self._tube, 0]]
         self._tube_pos = np.full(len(self.tets), -1, np.int64)
         self._tube_pos[self._tube] = np.arange(len(self._tube))
         self._node_el = (self.bundle.read("/mesh/node_elements/indptr"), self.bundle.read("/mesh/node_elements/indices"))
@@ -229,7 +231,7 @@ class Simulator:
         b = self.bundle
         self._K = b.K().tocsr()
         self._fixed_dof = np.zeros(self._K.shape[0], bool)
-        self._fixed_dof[(3 * b.read("/fem/fixed_nodes")[:, None] + np.arange(3)).ravel()] = True
+        self._fixed_dof[fem.node_dofs(b.read("/fem/fixed_nodes"))] = True
         self._E_el = b.read("/regions/youngs_modulus").astype(float)[self.region]
         self._nu_el = b.read("/regions/poissons_ratio").astype(float)[self.region]
         self._stored[:] = True  # every column is available from the factorisation
@@ -246,7 +248,7 @@ class Simulator:
     def _exact_columns(self) -> np.ndarray:
         """(3n, 3w) columns of the current K'^-1 at the contact nodes' dofs (cached per contact set)."""
         if self._Xw is None:
-            dofs = (3 * np.array([c.node for c in self.contacts], np.int64)[:, None] + np.arange(3)).ravel()
+            dofs = fem.node_dofs([c.node for c in self.contacts])
             E = np.zeros((self._K.shape[0], len(dofs)))
             E[dofs, np.arange(len(dofs))] = 1.0
             self._Xw = self._factor().solve(E)
@@ -255,8 +257,6 @@ class Simulator:
     def _move_node(self, node: int, target: np.ndarray) -> bool:
         """Remesh (2.25): move ``node``'s nominal position to ``target``, K' = K - sum Ke(P) + sum Ke(P').
         False (and nothing changed) if the node is fixed or a surrounding tet would invert."""
-        from brachyprep.runtime import fem
-
         if self._fixed_dof[3 * node]:
             return False
         ptr, idx = self._node_el
@@ -272,23 +272,17 @@ class Simulator:
         if np.any(vol < tol.degenerate_tet * np.linalg.norm(edges, axis=2).mean(axis=1) ** 3):
             return False
         old = fem.element_stiffness(self.nominal, self.tets[els], self._E_el[els], self._nu_el[els])
-        dofs = (3 * self.tets[els][:, :, None] + np.arange(3)).reshape(len(els), 12)
+        dofs = fem.node_dofs(self.tets[els].ravel()).reshape(len(els), 12)
         dK = new - old
         keep = ~self._fixed_dof[dofs]
         dK *= keep[:, :, None] & keep[:, None, :]  # fixed dofs keep their identity rows and columns
-        import scipy.sparse as sp
-
-        n = self._K.shape[0]
-        D = sp.coo_matrix((dK.ravel(), (np.repeat(dofs, 12, axis=1).ravel(), np.tile(dofs, (1, 12)).ravel())), shape=(n, n))
-        self._K = (self._K + D).tocsr()
+        self._K = (self._K + fem.assemble(dK, self.tets[els], len(self.points))).tocsr()
         self.nominal = trial
         self._lu, self._Xw = None, None
         pos = self._tube_pos[els]
         ok = pos >= 0
-        if ok.any():
-            p = trial[self.tets[els[ok]]]
-            self._tube_inv[pos[ok]] = np.linalg.inv(np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]], axis=2))
-            self._tube_p0[pos[ok]] = p[:, 0]
+        self._tube_inv[pos[ok]] = g[ok, 1:]  # the shape gradients of corners 1-3 are the inverse Jacobian's rows
+        self._tube_p0[pos[ok]] = trial[self.tets[els[ok], 0]]
         return True
 
     def nominal_points(self) -> np.ndarray:
@@ -364,20 +358,19 @@ class Simulator:
         want = [int(v) for v in stored[d <= tol.sim_prefetch_radius] if int(v) not in self._rows]
         if not want:
             return
-        rows = (3 * np.array(sorted(want))[:, None] + np.arange(3)).ravel()
+        rows = fem.node_dofs(sorted(want))
         block = np.asarray(self.bundle.dataset("/fem/kinv/block")[rows, :], dtype=np.float64)
         for k, v in enumerate(sorted(want)):
             self._rows[v] = block[3 * k:3 * k + 3]
 
     def _cols(self, nodes) -> np.ndarray:
-        return (3 * np.array([self._col[int(n)] for n in nodes], dtype=np.int64)[:, None] + np.arange(3)).ravel()
+        return fem.node_dofs([self._col[int(n)] for n in nodes])
 
     def compliance_w(self) -> np.ndarray:
         """(3w, 3w) condensed compliance of the contact nodes, scene frame, mm/N (thesis 2.2)."""
         nodes = [c.node for c in self.contacts]
         if self.remesh == "exact":
-            dofs = (3 * np.array(nodes, np.int64)[:, None] + np.arange(3)).ravel()
-            C = self._exact_columns()[dofs]
+            C = self._exact_columns()[fem.node_dofs(nodes)]
             return 0.5 * (C + C.T)
         cols = self._cols(nodes)
         return np.vstack([self._node_rows(n)[:, cols] for n in nodes])
@@ -389,12 +382,11 @@ class Simulator:
         if not self.contacts:
             return np.zeros((len(nodes), 3))
         f = self._forces_scene().ravel()
+        rows = fem.node_dofs(nodes)
         if self.remesh == "exact":
-            rows = (3 * nodes[:, None] + np.arange(3)).ravel()
             return (self._exact_columns()[rows] @ f).reshape(-1, 3)
         cols = self._cols([c.node for c in self.contacts])
         if len(nodes) > tol.sim_row_read_nodes:
-            rows = (3 * nodes[:, None] + np.arange(3)).ravel()
             ds = self.bundle.dataset("/fem/kinv/block")
             if self._block is None and ds.size * 8 <= tol.sim_block_cache_bytes:
                 self._block = np.asarray(ds[()], dtype=np.float64)  # small enough: read once, keep
@@ -414,25 +406,23 @@ class Simulator:
         moves little per step), before all tets of the tube.
         """
         if near >= 0 and self._tube_pos[near] >= 0:
-            ring = self._ring(near)
-            lam = np.einsum("kij,kj->ki", self._tube_inv[ring], x - self._tube_p0[ring])
-            w = np.concatenate([1 - lam.sum(axis=1, keepdims=True), lam], axis=1)
-            worst = w.min(axis=1)
-            i = int(np.argmax(worst))
-            if worst[i] >= -tol.sim_locate:
-                return int(self._tube[ring[i]]), w[i]
-        lam = np.einsum("kij,kj->ki", self._tube_inv, x - self._tube_p0)
+            e, w = self._best(x, self._ring(near))
+            if e >= 0:
+                return e, w
+        return self._best(x, slice(None))
+
+    def _best(self, x: np.ndarray, among) -> tuple[int, np.ndarray | None]:
+        """Of the tube tets ``among`` (positions), the one whose smallest weight at x is largest, if it holds x."""
+        lam = np.einsum("kij,kj->ki", self._tube_inv[among], x - self._tube_p0[among])
         w = np.concatenate([1 - lam.sum(axis=1, keepdims=True), lam], axis=1)
         worst = w.min(axis=1)
         i = int(np.argmax(worst))
         if worst[i] < -tol.sim_locate:
             return -1, None
-        return int(self._tube[i]), w[i]
+        return int(self._tube[among][i]), w[i]
 
     def _knots(self, base: np.ndarray, R: np.ndarray) -> np.ndarray:
-        nominal = np.zeros((self.needle.sections + 1, 3))
-        nominal[:, 2] = self.needle.knot_z
-        return base + (nominal + self.u_hat) @ R.T
+        return base + (self._knot_nominal + self.u_hat) @ R.T
 
     def _forces_scene(self) -> np.ndarray:
         """(w, 3) forces the needle puts on the contact nodes (scene frame, N)."""
@@ -485,7 +475,7 @@ class Simulator:
             self.tip_region = reg
             events.append(f"element {e} has no stored K^-1 column; not coupled")
             return
-        u_c = self._displacement_of(cand) if self.contacts else np.zeros((len(cand), 3))
+        u_c = self.displacements(cand)
         base_pts = self.nominal if self.remesh == "exact" else self.points
         d = np.linalg.norm(base_pts[cand] + u_c - tip, axis=1)
         k = int(np.argmin(d))
@@ -514,13 +504,6 @@ class Simulator:
     def _contact_displacement(self, j: int) -> np.ndarray:
         c = self.contacts[j]
         return self._last_pos[j] - c.rest if j < len(self._last_pos) else np.zeros(3)
-
-    def _displacement_of(self, nodes: list[int]) -> np.ndarray:
-        if self.remesh == "exact":
-            return self.displacements(nodes)
-        cols = self._cols([c.node for c in self.contacts])
-        f = self._forces_scene().ravel()
-        return np.vstack([self._node_rows(n)[:, cols] @ f for n in nodes]).reshape(-1, 3)
 
     # ------------------------------------------------------------------ the step
     def step(self, base: np.ndarray, rotation: np.ndarray | None = None, *, nodes=None, depth: float = float("nan")) -> StepResult:
