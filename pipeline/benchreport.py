@@ -330,7 +330,6 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
     """Build the variants, measure, write ``out/bench.md``, ``out/bench.json`` and the plots; return the data."""
     mode = "quick" if quick else "full"
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     data: dict = {"machine": _machine(), "mode": mode, "patient": Path(patient).name}
     with tempfile.TemporaryDirectory(prefix="brachyprep-bench-") as td:
         work = Path(td)
@@ -383,6 +382,7 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
 
 
 def _write(out: Path, data: dict) -> None:
+    out.mkdir(parents=True, exist_ok=True)  # only now: a failed run leaves no folder behind
     cull, sizes = data["culling"], data["element_size"]
     _plot(out / "culling.png", [c["mesh_nodes"] for c in cull], [c["hausdorff_mm"] for c in cull],
           [f"{c['threshold_mm']:g} mm" for c in cull], "mesh nodes", "Hausdorff to the contours (mm)", [c["pareto"] for c in cull])

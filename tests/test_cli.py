@@ -215,3 +215,11 @@ def test_pareto_front():
 
     assert pareto([1, 2, 3, 4], [4, 3, 3.5, 1]) == [True, True, False, True]
     assert pareto([1, 1], [2, 2]) == [True, True]
+
+
+def test_bench_on_a_missing_patient_dir_is_one_line_and_leaves_nothing(tmp_path, capsys):
+    out = tmp_path / "bench"
+    assert main(["bench", str(tmp_path / "nope"), "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "does not exist" in err[0]
+    assert not out.exists()
