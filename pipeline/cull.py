@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import heapq
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -42,11 +42,18 @@ class CullConfig:
     threshold: float = 5.0  # mm
     max_deviation: float = 0.5  # mm, method "bounded"
     min_nodes: int = 5
+    per_structure: tuple[tuple[str, float], ...] = ()  # structure -> its own threshold, mm
+
+    def for_structure(self, name: str) -> "CullConfig":
+        t = dict(self.per_structure).get(name)
+        return self if t is None else replace(self, threshold=t, per_structure=())
 
 
 def configure(scene: Scene) -> CullConfig:
     c = scene.get("cull")
-    return CullConfig(method=c["method"], threshold=float(c["threshold"]), max_deviation=float(c["max_deviation"]), min_nodes=int(c["min_nodes"]))
+    own = tuple((n, float(s["cull_threshold"])) for n, s in scene.get("structures").items() if "cull_threshold" in s)
+    return CullConfig(method=c["method"], threshold=float(c["threshold"]), max_deviation=float(c["max_deviation"]),
+                      min_nodes=int(c["min_nodes"]), per_structure=own)
 
 
 def _segments_cross(a: np.ndarray, b: np.ndarray, segs: np.ndarray) -> bool:
@@ -196,12 +203,11 @@ def cull(contours: ContourSet, cfg: CullConfig) -> CullResult:
     """Cull contour nodes closer than the threshold (thesis 3.1.3), reporting the deviation."""
     structures, stats = [], {}
     for s in contours.structures:
-        new, st = _cull_structure(s, cfg)
+        new, st = _cull_structure(s, cfg.for_structure(s.name))
+        st["threshold_mm"] = cfg.for_structure(s.name).threshold
         structures.append(new)
         stats[s.name] = st
         log.info("cull %s: %d -> %d nodes, Hausdorff %.2f mm", s.name, st["nodes_before"], st["nodes_after"], st["hausdorff_max_mm"])
-    from dataclasses import replace
-
     culled = replace(contours, structures=tuple(structures), warnings=(), notices=())
     return CullResult(contours=culled, original=contours, config=cfg, stats=stats)
 

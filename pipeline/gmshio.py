@@ -16,7 +16,7 @@ import numpy as np
 
 from brachyprep.runtime.errors import MeshingError
 
-__all__ = ["session", "remesh_surface", "VolumeSpec", "Corridor", "mesh_regions", "ALGORITHMS_3D"]
+__all__ = ["session", "remesh_surface", "Grading", "box_surface", "VolumeSpec", "Corridor", "mesh_regions", "ALGORITHMS_3D"]
 
 _LOCK = threading.Lock()
 
@@ -120,6 +120,61 @@ def remesh_surface(vertices: np.ndarray, faces: np.ndarray, size: float, feature
 
 
 @dataclass(frozen=True)
+class Grading:
+    """Element size growing with the distance from attractor points (mm): ``near`` up to ``start``
+    from the nearest point, ``far`` beyond ``end``, linear between (gmsh Distance + Threshold fields)."""
+
+    points: np.ndarray  # (p, 3) float64, mm
+    near: float
+    far: float
+    start: float
+    end: float
+
+
+def _grading_field(gmsh, grading: Grading) -> int:
+    tags = [gmsh.model.geo.addPoint(*map(float, p)) for p in grading.points]
+    gmsh.model.geo.synchronize()
+    F = gmsh.model.mesh.field
+    fd = F.add("Distance")
+    F.setNumbers(fd, "PointsList", tags)
+    ft = F.add("Threshold")
+    F.setNumber(ft, "InField", fd)
+    F.setNumber(ft, "SizeMin", grading.near)
+    F.setNumber(ft, "SizeMax", grading.far)
+    F.setNumber(ft, "DistMin", grading.start)
+    F.setNumber(ft, "DistMax", max(grading.end, grading.start + 1e-9))
+    return ft
+
+
+def box_surface(box: np.ndarray, grading: Grading) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulated faces of the axis-aligned box (2, 3) (min/max corner, mm), sized by ``grading``
+    (Frontal-Delaunay 2D); triangles oriented outward."""
+    lo, hi = np.asarray(box, float)
+    with session("box") as gmsh:
+        geo = gmsh.model.geo
+        c = [geo.addPoint(x, y, lo[2]) for x, y in ((lo[0], lo[1]), (hi[0], lo[1]), (hi[0], hi[1]), (lo[0], hi[1]))]
+        bottom = geo.addPlaneSurface([geo.addCurveLoop([geo.addLine(c[i], c[(i + 1) % 4]) for i in range(4)])])
+        ext = geo.extrude([(2, bottom)], 0, 0, float(hi[2] - lo[2]))
+        faces = [bottom] + [t for d, t in ext if d == 2]
+        geo.remove([(d, t) for d, t in ext if d == 3])
+        geo.synchronize()
+        gmsh.model.mesh.field.setAsBackgroundMesh(_grading_field(gmsh, grading))
+        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+        gmsh.option.setNumber("Mesh.Algorithm", 6)
+        try:
+            gmsh.model.mesh.generate(2)
+        except Exception as exc:
+            raise MeshingError(f"gmsh could not mesh the box faces: {exc}") from None
+        pts, _, parts = _collect(gmsh, 2, 2, faces)
+    tris = np.concatenate(parts)
+    p = pts[tris]
+    outward = np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p.mean(axis=1) - 0.5 * (lo + hi)) > 0
+    return pts, np.where(outward[:, None], tris, tris[:, ::-1])
+
+
+@dataclass(frozen=True)
 class Corridor:
     """Finer elements (``size``, mm) within ``reach`` mm of vertical paths (x, y) from z0 to z1, in one volume."""
 
@@ -149,11 +204,13 @@ def mesh_regions(
     optimize: bool = True,
     size_max: float,
     corridor: "Corridor | None" = None,
+    grading: "Grading | None" = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
     """Tetrahedralise regions bounded by closed triangle surfaces, keeping the surface triangles.
 
     Each surface is shared by the regions on its two sides, so the mesh is
-    conforming across interfaces.  ``corridor`` asks for a finer size within a
+    conforming across interfaces.  ``grading`` sizes the first volume (the box) by distance from
+    the structures instead of its constant size.  ``corridor`` asks for a finer size within a
     distance of straight needle paths, inside one region only.  Returns (points (n, 3), tets (k, 4), region
     id per tet (k,) = index into ``volumes``, the triangles of each input surface as meshed).
     """
@@ -168,7 +225,12 @@ def mesh_regions(
         for i, (vol, vt) in enumerate(zip(volumes, vtags)):
             gmsh.model.addPhysicalGroup(3, [vt], i + 1, name=vol.name)
         fields = []
-        for vol, vt in zip(volumes, vtags):
+        for i, (vol, vt) in enumerate(zip(volumes, vtags)):
+            if i == 0 and grading is not None:
+                # The box: graded by distance from the structures (its faces were meshed the same way).
+                # No Restrict needed: inside the structures their own smaller constants win the Min.
+                fields.append(_grading_field(gmsh, grading))
+                continue
             f = gmsh.model.mesh.field.add("Constant")
             gmsh.model.mesh.field.setNumber(f, "VIn", vol.size)
             gmsh.model.mesh.field.setNumber(f, "VOut", size_max)

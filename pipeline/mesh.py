@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from brachyprep.pipeline import gmshio, surfcheck
+from brachyprep.pipeline import gmshio, meshrepair, surfcheck
 from brachyprep.pipeline.dag import register_stage
 from brachyprep.pipeline.scene import Scene
 from brachyprep.pipeline.tile import SurfaceSet
@@ -45,11 +45,14 @@ class MeshConfig:
     materials: tuple[tuple[str, str], ...]  # region name -> material name
     inside: tuple[tuple[str, str], ...]
     box_size: float = 14.0
+    box_far_size: float = 40.0
+    box_grading: tuple[float, float] = (5.0, 30.0)  # mm from the structures: box_size .. box_far_size
     box_inplane: str = "image"
     box_inplane_margin: float = 15.0
     box_axial_margin: float = 10.0
     algorithm: str = "frontal"
     optimize: bool = True
+    repair: bool = True
     fixed_method: str = "prostate_patch"
     patch_radius: float = 8.0
     box_faces: tuple[str, ...] = ("zmin", "zmax", "ymin")
@@ -66,8 +69,10 @@ def configure(scene: Scene) -> MeshConfig:
         surfaces=tuple((n, s.get("surface", m["surface"])) for n, s in st.items()),
         materials=(("box", box["material"]),) + tuple((n, s["material"]) for n, s in st.items()),
         inside=tuple((n, s["inside"]) for n, s in st.items() if s.get("inside")),
-        box_size=float(box["element_size"]), box_inplane=box["inplane"], box_inplane_margin=float(box["inplane_margin"]),
+        box_size=float(box["element_size"]), box_far_size=float(box["far_element_size"]),
+        box_grading=tuple(float(x) for x in box["grading_distance"]), box_inplane=box["inplane"], box_inplane_margin=float(box["inplane_margin"]),
         box_axial_margin=float(box["axial_margin"]), algorithm=m["algorithm"], optimize=bool(m["optimize"]),
+        repair=bool(m["repair"]),
         fixed_method=fx["method"], patch_radius=float(fx["patch_radius"]),
         box_faces=tuple(fx["box_faces"]),
         corridor_size=m["needle_corridor_size"], corridor_reach=float(scene.get("kinv.reach")),
@@ -139,14 +144,19 @@ def box_bounds(surfaces: SurfaceSet, cfg: MeshConfig, warnings: list[str]) -> np
     return np.stack([lo, hi])
 
 
-def _box_surface(box: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    lo, hi = box
-    v = np.array([[x, y, z] for z in (lo[2], hi[2]) for y in (lo[1], hi[1]) for x in (lo[0], hi[0])], float)
-    f = np.array([[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
-                  [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]], np.int64)
-    if surfcheck.volume(v, f) < 0:
-        f = f[:, ::-1].copy()
-    return v, f
+def _remesh_within_volume_tolerance(tiled: tuple[np.ndarray, np.ndarray], size: float, name: str) -> tuple[tuple[np.ndarray, np.ndarray], float]:
+    """Remesh at the element size; where the chords of a small or curved surface lose more volume
+    than ``tol.remesh_volume_change_pct``, remesh finer (``tol.remesh_refine`` per try) until they do not."""
+    v0 = surfcheck.volume(*tiled)
+    new = tiled
+    for _ in range(tol.remesh_tries):
+        new = gmshio.remesh_surface(*tiled, size)
+        change = 100.0 * abs(surfcheck.volume(*new) - v0) / v0
+        if change <= tol.remesh_volume_change_pct:
+            break
+        log.info("mesh: %s remeshed at %.2f mm changes its volume by %.2f%%; refining", name, size, change)
+        size *= tol.remesh_refine
+    return new, size
 
 
 def _surface_deviation(new: tuple[np.ndarray, np.ndarray], old: tuple[np.ndarray, np.ndarray]) -> dict:
@@ -200,7 +210,7 @@ def _corridor(surfaces: SurfaceSet, cfg: MeshConfig, target: str) -> tuple[gmshi
     return corridor, {"holes": sorted(holes), "size_mm": corridor.size, "reach_mm": corridor.reach}
 
 
-@register_stage("mesh", inputs=("tile",), configure=configure, version="1")
+@register_stage("mesh", inputs=("tile",), configure=configure, version="2")
 def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
     """Conforming tetrahedral mesh of the box and every scene structure (gmsh advancing front)."""
     t0 = time.perf_counter()
@@ -218,20 +228,33 @@ def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
                 "surface, which brachyprep does not build yet",
                 hint=f"leave '{b}' out of the scene, or correct the contours so they keep apart",
             )
-    surf_list = [_box_surface(box)]
+    if cfg.box_far_size < cfg.box_size or cfg.box_grading[1] < cfg.box_grading[0]:
+        raise MeshingError(
+            f"box.far_element_size = {cfg.box_far_size:g} mm is below box.element_size = {cfg.box_size:g} mm, "
+            f"or box.grading_distance = {list(cfg.box_grading)} is not increasing",
+            hint="set box.far_element_size >= box.element_size and box.grading_distance = [start, end] with start <= end",
+        )
+    attractors = np.concatenate([s.vertices for s in surfaces.surfaces])
+    grading = gmshio.Grading(points=attractors, near=cfg.box_size, far=cfg.box_far_size,
+                             start=cfg.box_grading[0], end=cfg.box_grading[1])
+    surf_list = [gmshio.box_surface(box, grading)]
     report = {}
-    surf_list[0] = gmshio.remesh_surface(*surf_list[0], cfg.box_size)  # the box is always meshed at its size
     modes = dict(cfg.surfaces)
     for s in surfaces.surfaces:
         tiled = (s.vertices, s.faces)
-        new = gmshio.remesh_surface(*tiled, sizes[s.name]) if modes[s.name] == "remesh" else tiled
+        new, size = tiled, None
+        if modes[s.name] == "remesh":
+            new, size = _remesh_within_volume_tolerance(tiled, sizes[s.name], s.name)
         check = surfcheck.check_surface(*new)
         if not check.ok:
             raise MeshingError(f"structure '{s.name}': the remeshed surface is {'; '.join(check.problems())}",
                                hint=f"set structures.{s.name}.surface = \"keep\"")
         report[s.name] = _surface_deviation(new, tiled)
+        if size is not None:
+            report[s.name]["remesh_size_mm"] = size
         if abs(report[s.name]["volume_change_pct"]) > tol.remesh_volume_change_pct:
-            warnings.append(f"structure '{s.name}': remeshing changed its volume by {report[s.name]['volume_change_pct']:+.2f}%")
+            warnings.append(f"structure '{s.name}': remeshing changed its volume by {report[s.name]['volume_change_pct']:+.2f}% "
+                            f"even at {size:.2f} mm; set structures.{s.name}.surface = \"keep\" to mesh the tiled surface")
         surf_list.append(new)
     volumes = [gmshio.VolumeSpec("box", 0, tuple(1 + i for i, n in enumerate(names) if n not in inside), cfg.box_size)]
     for i, n in enumerate(names):
@@ -240,8 +263,12 @@ def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
     if cfg.corridor_size is not None:
         corridor, corridor_info = _corridor(surfaces, cfg, names[0])
     pts, tets, region, tris = gmshio.mesh_regions(
-        surf_list, volumes, algorithm=cfg.algorithm, optimize=cfg.optimize, size_max=cfg.box_size, corridor=corridor
+        surf_list, volumes, algorithm=cfg.algorithm, optimize=cfg.optimize, size_max=max(cfg.box_size, cfg.box_far_size),
+        corridor=corridor, grading=grading if cfg.box_far_size > cfg.box_size else None,
     )
+    if cfg.repair:
+        pts, tets, region, rep = meshrepair.repair(pts, tets, region, tris[1:], box=box, box_tris=tris[0])
+        report["repair"] = rep.as_dict()
     if corridor_info:
         report["needle_corridor"] = corridor_info
     interfaces = {n: tris[1 + i] for i, n in enumerate(names)}

@@ -60,9 +60,25 @@ class Tolerances:
     fixed_face: float = 1e-6
     #: Remeshing a surface may change its volume by at most this much before a warning (%).
     remesh_volume_change_pct: float = 2.0
+    #: ... and is then remeshed at this factor of the size, at most remesh_tries times in all.
+    remesh_refine: float = 0.75
+    remesh_tries: int = 5
     #: A tet whose |volume| is below this times its mean edge length cubed is degenerate.
     #: (A regular tet has 0.118; a 2-degree sliver about 1e-3.)
     degenerate_tet: float = 1e-8
+    #: Mesh repair aims every tet's dihedral angles into this window (degrees); the issue-5
+    #: targets are 15 / 150, so the aim leaves a margin.
+    repair_min_dihedral: float = 16.0
+    repair_max_dihedral: float = 148.0
+    #: At most this many Steiner nodes are added by the repair (it normally needs a handful).
+    repair_max_nodes: int = 200
+    #: ... and at most this many node moves (free interior nodes, box-face nodes within their face).
+    repair_max_moves: int = 500
+    #: Nelder-Mead stops when the new node moves less than this (mm) or the score changes less
+    #: than repair_angle (degrees); a split must improve the worst angle by more than repair_angle.
+    repair_position: float = 1e-2
+    repair_angle: float = 1e-2
+    repair_iterations: int = 400
     #: Structures closer than this (mm) touch: the mesher would need a shared interface.
     touch_gap: float = 1e-3
     #: Default probe axis below the image's bottom edge when nothing else places it (mm).

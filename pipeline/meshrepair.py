@@ -1,0 +1,237 @@
+"""Local repair of the few poor tetrahedra the mesher leaves: Steiner points on interior edges.
+
+Why by hand: gmsh's optimisers (its own, Netgen's, Relocate3D) only move interior
+nodes and swap faces/edges; none inserts a node.  A tet whose four corners all
+lie on surfaces that are kept as tiled (e.g. two nodes of the 4 mm urethra ring
+and two of the prostate surface 8 mm away) has nothing they may move, so it
+stays a wedge with a 11 degree dihedral however long they run; embedding extra
+points in gmsh crashes its Delaunay mesher.  So this pass does the textbook
+local operation itself: split an interior edge of a poor tet at a new node,
+place that node where the worst dihedral of the tets around it is largest
+(Nelder-Mead over its three coordinates, from the edge midpoint), and keep the
+split only if the worst element around the edge got better.  Surface triangles
+are never touched, so interfaces stay conforming; new nodes are interior to one
+region.
+
+Input/output: points (n, 3) float64 mm; tets (k, 4) int64 (any handedness);
+region (k,) int; surface triangles (t, 3) of every interface and the box.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize
+
+from brachyprep.pipeline import quality
+from brachyprep.runtime.tolerances import tol
+
+__all__ = ["RepairReport", "repair"]
+
+log = logging.getLogger(__name__)
+
+_EDGES = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
+
+
+@dataclass(frozen=True)
+class RepairReport:
+    bad_before: int  # tets outside [min_dihedral, max_dihedral] before
+    bad_after: int
+    nodes_added: int
+    nodes_moved: int
+    min_dihedral_before: float
+    min_dihedral_after: float
+    max_dihedral_before: float
+    max_dihedral_after: float
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def _badness(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """(k,) how far each tet is from the target window, in degrees (<= 0: inside it)."""
+    d = quality.dihedral_angles(points, tets)
+    return np.maximum(tol.repair_min_dihedral - d.min(axis=1), d.max(axis=1) - tol.repair_max_dihedral)
+
+
+#: Faces opposite vertices 0..3, ordered so their normals point outward for a right-handed tet.
+_OUT_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
+#: For each edge of _EDGES, the two faces (opposite the other two vertices) that meet at it.
+_EDGE_FACES = (np.array([2, 1, 1, 0, 0, 0]), np.array([3, 3, 2, 3, 2, 1]))
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.cross for (..., 3) arrays, without its generality's overhead (it dominates tiny inputs)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+def _worst_of(p: np.ndarray) -> float:
+    """Worst-element score of tets given by their corners p (m, 4, 3), mm (larger is better): the
+    smallest margin, in degrees, of any dihedral angle inside the repair window, or -inf if a tet
+    is not right-handed with a non-degenerate volume.  The optimiser calls this thousands of times
+    on a dozen tets, so it avoids quality.metrics' generality (same angles, fewer array passes)."""
+    e = p[:, [1, 2, 3]] - p[:, [0]]
+    vol = np.einsum("mi,mi->m", e[:, 0], _cross(e[:, 1], e[:, 2])) / 6.0
+    L = np.linalg.norm(p[:, [1, 2, 3, 2, 3, 3]] - p[:, [0, 0, 0, 1, 1, 2]], axis=2).mean(axis=1)
+    if np.any(vol <= tol.degenerate_tet * L ** 3):
+        return -np.inf
+    q = p[:, _OUT_FACES]
+    n = _cross(q[:, :, 1] - q[:, :, 0], q[:, :, 2] - q[:, :, 0])
+    n /= np.linalg.norm(n, axis=2, keepdims=True)
+    c = -np.einsum("mki,mki->mk", n[:, _EDGE_FACES[0]], n[:, _EDGE_FACES[1]])
+    lo = np.degrees(np.arccos(min(c.max(), 1.0))) - tol.repair_min_dihedral
+    hi = tol.repair_max_dihedral - np.degrees(np.arccos(max(c.min(), -1.0)))
+    return float(min(lo, hi))
+
+
+def _worst(points: np.ndarray, tets: np.ndarray) -> float:
+    return _worst_of(points[tets])
+
+
+def _orient(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    t = tets.copy()
+    neg = quality.signed_volumes(points, t) < 0
+    t[neg, 2], t[neg, 3] = tets[neg, 3], tets[neg, 2]
+    return t
+
+
+def _split_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: set) -> tuple | None:
+    """Try the interior edges of tet k, longest first; return (new node, star tet indices, children with
+    -1 for the new node) for the first split that improves the worst tet around the edge, else None."""
+    tet = T[k]
+    L = np.linalg.norm(P[tet[[b for _, b in _EDGES]]] - P[tet[[a for a, _ in _EDGES]]], axis=1)
+    for e in np.argsort(-L):
+        a, b = int(tet[_EDGES[e][0]]), int(tet[_EDGES[e][1]])
+        if (min(a, b), max(a, b)) in surf_edges:
+            continue
+        star = np.nonzero(np.any(T == a, axis=1) & np.any(T == b, axis=1))[0]
+        if np.any(R[star] != R[star[0]]):
+            continue  # an edge between regions lies on an interface; never split those
+        old = _worst(P, T[star])
+        ca, cb = T[star].copy(), T[star].copy()
+        ca[ca == a] = -1  # the new node takes a's place in one child and b's in the other
+        cb[cb == b] = -1
+        children = np.concatenate([ca, cb])
+        ids = np.unique(children[children >= 0])
+        local = np.where(children < 0, len(ids), np.searchsorted(ids, children))
+        P_loc = np.vstack([P[ids], np.zeros((1, 3))])
+
+        def score(x, local=local, P_loc=P_loc):
+            P_loc[-1] = x
+            return -_worst_of(P_loc[local])
+
+        x0 = 0.5 * (P[a] + P[b])
+        if not np.isfinite(score(x0)):
+            continue
+        res = minimize(score, x0, method="Nelder-Mead",
+                       options={"xatol": tol.repair_position, "fatol": tol.repair_angle, "maxiter": tol.repair_iterations})
+        if np.isfinite(res.fun) and -res.fun > old + tol.repair_angle:
+            return res.x, star, children
+    return None
+
+
+def _free_axes(P: np.ndarray, fixed: np.ndarray, box: np.ndarray | None, on_box: np.ndarray) -> np.ndarray:
+    """(n, 3) bool: the coordinates each node may move along without changing any surface:
+    none for nodes of kept surfaces, the in-plane ones for box-face nodes, all for interior nodes."""
+    free = np.ones((len(P), 3), bool)
+    free[fixed] = False
+    if box is not None:
+        pinned = (np.abs(P - box[0]) <= tol.fixed_face) | (np.abs(P - box[1]) <= tol.fixed_face)
+        free[on_box] = ~pinned[on_box]
+    return free
+
+
+def _relocate_one(P: np.ndarray, T: np.ndarray, k: int, free: np.ndarray) -> tuple[int, np.ndarray] | None:
+    """Move one corner of tet k along its free coordinates to where the worst tet around it is best;
+    return (node, new position) if that improves on the current worst, else None."""
+    for v in T[k]:
+        axes = np.nonzero(free[v])[0]
+        if not len(axes):
+            continue
+        star = T[np.any(T == v, axis=1)]
+        old = _worst(P, star)
+        x_base = P[v].copy()
+        ids = np.unique(star)
+        local = np.searchsorted(ids, star)
+        P_loc = P[ids].copy()
+        iv = int(np.searchsorted(ids, v))
+
+        def score(y, axes=axes, local=local, P_loc=P_loc, iv=iv):
+            P_loc[iv, axes] = y
+            return -_worst_of(P_loc[local])
+
+        res = minimize(score, x_base[axes], method="Nelder-Mead",
+                       options={"xatol": tol.repair_position, "fatol": tol.repair_angle, "maxiter": tol.repair_iterations})
+        if np.isfinite(res.fun) and -res.fun > old + tol.repair_angle:
+            x = x_base.copy()
+            x[axes] = res.x
+            return int(v), x
+    return None
+
+
+def repair(points: np.ndarray, tets: np.ndarray, region: np.ndarray, surface_tris: list[np.ndarray],
+           *, box: np.ndarray | None = None, box_tris: np.ndarray | None = None,
+           max_nodes: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, RepairReport]:
+    """Improve poor tets (see module docstring) by moving free nodes and splitting interior edges.
+
+    surface_tris : the triangles (t, 3) of every kept surface; their nodes never move.
+    box, box_tris : the box's (2, 3) corners and its face triangles; their nodes slide within
+        their faces only.  Returns (points, tets, region, report); tets come back right-handed.
+    Tets that cannot be improved are left as they are (the quality report and its targets show them).
+    """
+    max_nodes = tol.repair_max_nodes if max_nodes is None else max_nodes
+    P = np.asarray(points, float).copy()
+    T = _orient(P, np.asarray(tets, np.int64))
+    R = np.asarray(region).copy()
+    all_tris = list(surface_tris) + ([box_tris] if box_tris is not None else [])
+    fixed = np.unique(np.concatenate([np.asarray(t).ravel() for t in surface_tris])) if surface_tris else np.zeros(0, np.int64)
+    on_box = np.unique(np.asarray(box_tris).ravel()) if box_tris is not None else np.zeros(0, np.int64)
+    surf_edges = set()
+    for tri in all_tris:
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            e = np.sort(np.asarray(tri)[:, [a, b]], axis=1)
+            surf_edges.update(map(tuple, e.tolist()))
+    bad0 = _badness(P, T)
+    d0 = quality.dihedral_angles(P, T)
+    added = moved = 0
+    hopeless: set[tuple[int, ...]] = set()  # tets (sorted corners) that neither operation improved
+    while added < max_nodes:
+        bad = _badness(P, T)
+        order = np.argsort(-bad)
+        order = [k for k in order[bad[order] > 0] if tuple(sorted(T[k])) not in hopeless]
+        if not order:
+            break
+        k = order[0]
+        if moved < tol.repair_max_moves:
+            free = _free_axes(P, fixed, box, on_box)
+            move = _relocate_one(P, T, k, free)
+            if move is not None:
+                P[move[0]] = move[1]
+                moved += 1
+                continue
+        split = _split_one(P, T, R, k, surf_edges)
+        if split is None:
+            hopeless.add(tuple(sorted(T[k])))
+            continue
+        x, star, children = split
+        P = np.vstack([P, x[None, :]])
+        keep = np.ones(len(T), bool)
+        keep[star] = False
+        T = np.concatenate([T[keep], np.where(children < 0, len(P) - 1, children)])
+        R = np.concatenate([R[keep], np.tile(R[star], 2)])
+        added += 1
+    bad1 = _badness(P, T)
+    d1 = quality.dihedral_angles(P, T)
+    report = RepairReport(
+        bad_before=int((bad0 > 0).sum()), bad_after=int((bad1 > 0).sum()), nodes_added=added, nodes_moved=moved,
+        min_dihedral_before=float(d0.min()), min_dihedral_after=float(d1.min()),
+        max_dihedral_before=float(d0.max()), max_dihedral_after=float(d1.max()),
+    )
+    log.info("mesh repair: %d poor tets -> %d, %d nodes added, %d moves, dihedral %.2f..%.2f -> %.2f..%.2f deg",
+             report.bad_before, report.bad_after, added, moved, report.min_dihedral_before, report.max_dihedral_before,
+             report.min_dihedral_after, report.max_dihedral_after)
+    return P, T, R, report
