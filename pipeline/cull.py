@@ -42,16 +42,17 @@ class CullConfig:
     threshold: float = 5.0  # mm
     max_deviation: float = 0.5  # mm, method "bounded"
     min_nodes: int = 5
-    per_structure: tuple[tuple[str, float], ...] = ()  # structure -> its own threshold, mm
+    per_structure: tuple[tuple[str, tuple[tuple[str, object], ...]], ...] = ()  # structure -> its own keys
 
     def for_structure(self, name: str) -> "CullConfig":
-        t = dict(self.per_structure).get(name)
-        return self if t is None else replace(self, threshold=t, per_structure=())
+        """This configuration with a structure's own ``cull`` keys (structures.NAME.cull) applied."""
+        own = dict(self.per_structure).get(name)
+        return self if not own else replace(self, **dict(own), per_structure=())
 
 
 def configure(scene: Scene) -> CullConfig:
     c = scene.get("cull")
-    own = tuple((n, float(s["cull_threshold"])) for n, s in scene.get("structures").items() if "cull_threshold" in s)
+    own = tuple((n, tuple(sorted(s["cull"].items()))) for n, s in scene.get("structures").items() if s.get("cull"))
     return CullConfig(method=c["method"], threshold=float(c["threshold"]), max_deviation=float(c["max_deviation"]),
                       min_nodes=int(c["min_nodes"]), per_structure=own)
 
@@ -204,7 +205,8 @@ def cull(contours: ContourSet, cfg: CullConfig) -> CullResult:
     structures, stats = [], {}
     for s in contours.structures:
         new, st = _cull_structure(s, cfg.for_structure(s.name))
-        st["threshold_mm"] = cfg.for_structure(s.name).threshold
+        own = cfg.for_structure(s.name)
+        st["method"], st["threshold_mm"] = own.method, own.threshold
         structures.append(new)
         stats[s.name] = st
         log.info("cull %s: %d -> %d nodes, Hausdorff %.2f mm", s.name, st["nodes_before"], st["nodes_after"], st["hausdorff_max_mm"])

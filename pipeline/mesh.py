@@ -45,11 +45,12 @@ class MeshConfig:
     materials: tuple[tuple[str, str], ...]  # region name -> material name
     inside: tuple[tuple[str, str], ...]
     box_size: float = 14.0
-    box_far_size: float = 40.0
+    box_far_size: float = 60.0
     box_grading: tuple[float, float] = (5.0, 30.0)  # mm from the structures: box_size .. box_far_size
     box_inplane: str = "image"
     box_inplane_margin: float = 15.0
     box_axial_margin: float = 10.0
+    box_clearance: float = 7.5  # mm, least distance from any structure to a box face
     algorithm: str = "frontal"
     optimize: bool = True
     repair: bool = True
@@ -71,7 +72,7 @@ def configure(scene: Scene) -> MeshConfig:
         inside=tuple((n, s["inside"]) for n, s in st.items() if s.get("inside")),
         box_size=float(box["element_size"]), box_far_size=float(box["far_element_size"]),
         box_grading=tuple(float(x) for x in box["grading_distance"]), box_inplane=box["inplane"], box_inplane_margin=float(box["inplane_margin"]),
-        box_axial_margin=float(box["axial_margin"]), algorithm=m["algorithm"], optimize=bool(m["optimize"]),
+        box_axial_margin=float(box["axial_margin"]), box_clearance=float(box["min_clearance"]), algorithm=m["algorithm"], optimize=bool(m["optimize"]),
         repair=bool(m["repair"]),
         fixed_method=fx["method"], patch_radius=float(fx["patch_radius"]),
         box_faces=tuple(fx["box_faces"]),
@@ -111,9 +112,11 @@ class MeshResult:
         }
 
 
-def box_bounds(surfaces: SurfaceSet, cfg: MeshConfig, warnings: list[str]) -> np.ndarray:
+def box_bounds(surfaces: SurfaceSet, cfg: MeshConfig, warnings: list[str], grown: dict | None = None) -> np.ndarray:
     """(2, 3) box corners: the image field of view in-plane (or the structures' bounds plus a margin),
-    the contoured planes plus ``box.axial_margin`` along z."""
+    the contoured planes plus ``box.axial_margin`` along z; then grown where a structure comes
+    closer than ``box.min_clearance`` to a face (the rectum lies 5 mm above the bottom edge of a
+    TRUS image: a 5 mm slab meshed at 14 mm has no good tets).  ``grown`` receives face -> mm."""
     zs = np.concatenate([s.z for s in surfaces.contours.structures if s.planes])
     allv = np.concatenate([s.vertices for s in surfaces.surfaces])
     lo = np.array([0.0, 0.0, zs.min() - cfg.box_axial_margin])
@@ -138,25 +141,45 @@ def box_bounds(surfaces: SurfaceSet, cfg: MeshConfig, warnings: list[str]) -> np
                     f"structure '{s.name}' crosses the box along {names[ax]} ({smin[ax]:.1f}..{smax[ax]:.1f} mm, box {lo[ax]:.1f}..{hi[ax]:.1f} mm)",
                     hint="set box.inplane = \"structures\" or enlarge box.axial_margin",
                 )
-            gap = min(smin[ax] - lo[ax], hi[ax] - smax[ax])
-            if gap < tol.min_structure_gap:
-                warnings.append(f"structure '{s.name}' comes within {gap:.2f} mm of the box along {names[ax]}; small elements there")
+    lo0, hi0 = lo.copy(), hi.copy()
+    lo = np.minimum(lo, allv.min(axis=0) - cfg.box_clearance)
+    hi = np.maximum(hi, allv.max(axis=0) + cfg.box_clearance)
+    for ax in range(3):
+        for face, d in ((f"{names[ax]}min", lo0[ax] - lo[ax]), (f"{names[ax]}max", hi[ax] - hi0[ax])):
+            if d > 0:
+                log.info("mesh: box grown by %.2f mm at %s to keep box.min_clearance = %g mm around the structures", d, face, cfg.box_clearance)
+                if grown is not None:
+                    grown[face] = float(d)
     return np.stack([lo, hi])
 
 
-def _remesh_within_volume_tolerance(tiled: tuple[np.ndarray, np.ndarray], size: float, name: str) -> tuple[tuple[np.ndarray, np.ndarray], float]:
-    """Remesh at the element size; where the chords of a small or curved surface lose more volume
-    than ``tol.remesh_volume_change_pct``, remesh finer (``tol.remesh_refine`` per try) until they do not."""
+def _remesh_volume_preserving(tiled: tuple[np.ndarray, np.ndarray], size: float, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Remesh at the element size, then give back the volume the new chords cut off.
+
+    New vertices lie on the tiled facets, so every new triangle spanning a tiled edge cuts a
+    corner: at 7 mm the prostate loses 4%, the 4 mm urethra at 3.5 mm 9%.  Refining to get under
+    2% would take ~1 mm triangles on the urethra (measured); instead each vertex moves by the same
+    distance along its area-weighted normal, delta = (V_tiled - V) / area, repeated
+    ``tol.remesh_volume_iterations`` times (V is linear in delta to first order), which moves the
+    surface by a fraction of a millimetre.
+    """
     v0 = surfcheck.volume(*tiled)
-    new = tiled
-    for _ in range(tol.remesh_tries):
-        new = gmshio.remesh_surface(*tiled, size)
-        change = 100.0 * abs(surfcheck.volume(*new) - v0) / v0
-        if change <= tol.remesh_volume_change_pct:
-            break
-        log.info("mesh: %s remeshed at %.2f mm changes its volume by %.2f%%; refining", name, size, change)
-        size *= tol.remesh_refine
-    return new, size
+    pts, tris = gmshio.remesh_surface(*tiled, size)
+    if surfcheck.volume(pts, tris) < 0:
+        tris = tris[:, ::-1].copy()
+    for _ in range(tol.remesh_volume_iterations):
+        p = pts[tris]
+        fn = 0.5 * np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])  # area-weighted outward normals
+        vn = np.zeros_like(pts)
+        for k in range(3):
+            np.add.at(vn, tris[:, k], fn)
+        vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+        area = float(np.linalg.norm(fn, axis=1).sum())
+        delta = (v0 - surfcheck.volume(pts, tris)) / area
+        pts = pts + delta * vn
+    log.info("mesh: %s remeshed at %.2f mm: volume change %+.3f%% after the normal correction",
+             name, size, 100.0 * (surfcheck.volume(pts, tris) - v0) / v0)
+    return pts, tris
 
 
 def _surface_deviation(new: tuple[np.ndarray, np.ndarray], old: tuple[np.ndarray, np.ndarray]) -> dict:
@@ -217,7 +240,8 @@ def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
     warnings: list[str] = []
     sizes = dict(cfg.sizes)
     inside = dict(cfg.inside)
-    box = box_bounds(surfaces, cfg, warnings)
+    grown: dict[str, float] = {}
+    box = box_bounds(surfaces, cfg, warnings, grown)
     names = [s.name for s in surfaces.surfaces]
     for pair, rep in surfaces.consistency.items():
         if "min_gap_mm" in rep and rep["min_gap_mm"] <= tol.touch_gap:
@@ -242,19 +266,15 @@ def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
     modes = dict(cfg.surfaces)
     for s in surfaces.surfaces:
         tiled = (s.vertices, s.faces)
-        new, size = tiled, None
-        if modes[s.name] == "remesh":
-            new, size = _remesh_within_volume_tolerance(tiled, sizes[s.name], s.name)
+        new = _remesh_volume_preserving(tiled, sizes[s.name], s.name) if modes[s.name] == "remesh" else tiled
         check = surfcheck.check_surface(*new)
         if not check.ok:
             raise MeshingError(f"structure '{s.name}': the remeshed surface is {'; '.join(check.problems())}",
                                hint=f"set structures.{s.name}.surface = \"keep\"")
         report[s.name] = _surface_deviation(new, tiled)
-        if size is not None:
-            report[s.name]["remesh_size_mm"] = size
         if abs(report[s.name]["volume_change_pct"]) > tol.remesh_volume_change_pct:
             warnings.append(f"structure '{s.name}': remeshing changed its volume by {report[s.name]['volume_change_pct']:+.2f}% "
-                            f"even at {size:.2f} mm; set structures.{s.name}.surface = \"keep\" to mesh the tiled surface")
+                            f"after the volume correction; set structures.{s.name}.surface = \"keep\" to mesh the tiled surface")
         surf_list.append(new)
     volumes = [gmshio.VolumeSpec("box", 0, tuple(1 + i for i, n in enumerate(names) if n not in inside), cfg.box_size)]
     for i, n in enumerate(names):
@@ -271,6 +291,8 @@ def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
         report["repair"] = rep.as_dict()
     if corridor_info:
         report["needle_corridor"] = corridor_info
+    if grown:
+        report["box_grown_mm"] = grown
     interfaces = {n: tris[1 + i] for i, n in enumerate(names)}
     fixed = fixed_nodes(pts, interfaces, box, cfg, names[0])
     materials = dict(cfg.materials)

@@ -51,9 +51,12 @@ class RepairReport:
 
 
 def _badness(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """(k,) how far each tet is from the target window, in degrees (<= 0: inside it)."""
+    """(k,) how far each tet is from the target window, in degrees (<= 0: inside it); an aspect
+    ratio above the aim counts tol.repair_aspect_weight degrees per unit."""
     d = quality.dihedral_angles(points, tets)
-    return np.maximum(tol.repair_min_dihedral - d.min(axis=1), d.max(axis=1) - tol.repair_max_dihedral)
+    aspect = quality.edge_lengths(points, tets).max(axis=1) / (2.0 * quality.inradius(points, tets))
+    return np.maximum.reduce([tol.repair_min_dihedral - d.min(axis=1), d.max(axis=1) - tol.repair_max_dihedral,
+                              tol.repair_aspect_weight * (aspect - tol.repair_max_aspect)])
 
 
 #: Faces opposite vertices 0..3, ordered so their normals point outward for a right-handed tet.
@@ -69,23 +72,34 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
-def _worst_of(p: np.ndarray) -> float:
+def _worst_of(p: np.ndarray, parts: bool = False):
     """Worst-element score of tets given by their corners p (m, 4, 3), mm (larger is better): the
-    smallest margin, in degrees, of any dihedral angle inside the repair window, or -inf if a tet
-    is not right-handed with a non-degenerate volume.  The optimiser calls this thousands of times
+    smallest margin, in degrees, of any dihedral angle inside the repair window or of the aspect
+    ratio below its aim (weighted as in _badness), or -inf if a tet is not right-handed with a
+    non-degenerate volume.  The optimiser calls this thousands of times
     on a dozen tets, so it avoids quality.metrics' generality (same angles, fewer array passes)."""
     e = p[:, [1, 2, 3]] - p[:, [0]]
     vol = np.einsum("mi,mi->m", e[:, 0], _cross(e[:, 1], e[:, 2])) / 6.0
-    L = np.linalg.norm(p[:, [1, 2, 3, 2, 3, 3]] - p[:, [0, 0, 0, 1, 1, 2]], axis=2).mean(axis=1)
-    if np.any(vol <= tol.degenerate_tet * L ** 3):
-        return -np.inf
+    L = np.linalg.norm(p[:, [1, 2, 3, 2, 3, 3]] - p[:, [0, 0, 0, 1, 1, 2]], axis=2)
+    if np.any(vol <= tol.degenerate_tet * L.mean(axis=1) ** 3):
+        return (-np.inf,) * 3 if parts else -np.inf
     q = p[:, _OUT_FACES]
     n = _cross(q[:, :, 1] - q[:, :, 0], q[:, :, 2] - q[:, :, 0])
-    n /= np.linalg.norm(n, axis=2, keepdims=True)
+    norm = np.linalg.norm(n, axis=2)
+    aspect = L.max(axis=1) * norm.sum(axis=1) / (12.0 * vol)  # longest edge / (2 * 3V / total face area)
+    n /= norm[..., None]
     c = -np.einsum("mki,mki->mk", n[:, _EDGE_FACES[0]], n[:, _EDGE_FACES[1]])
     lo = np.degrees(np.arccos(min(c.max(), 1.0))) - tol.repair_min_dihedral
     hi = tol.repair_max_dihedral - np.degrees(np.arccos(max(c.min(), -1.0)))
-    return float(min(lo, hi))
+    asp = tol.repair_aspect_weight * (tol.repair_max_aspect - aspect.max())
+    return (float(lo), float(hi), float(asp)) if parts else float(min(lo, hi, asp))
+
+
+def _acceptable(old: tuple, new: tuple) -> bool:
+    """A change is kept if the worst margin improves and no part (min dihedral, max dihedral,
+    aspect ratio) that was already outside its window gets worse, nor leaves it."""
+    return (min(new) > min(old) + tol.repair_angle
+            and all(n >= min(o, 0.0) for o, n in zip(old, new)))
 
 
 def _worst(points: np.ndarray, tets: np.ndarray) -> float:
@@ -111,7 +125,6 @@ def _split_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: 
         star = np.nonzero(np.any(T == a, axis=1) & np.any(T == b, axis=1))[0]
         if np.any(R[star] != R[star[0]]):
             continue  # an edge between regions lies on an interface; never split those
-        old = _worst(P, T[star])
         ca, cb = T[star].copy(), T[star].copy()
         ca[ca == a] = -1  # the new node takes a's place in one child and b's in the other
         cb[cb == b] = -1
@@ -129,8 +142,12 @@ def _split_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: 
             continue
         res = minimize(score, x0, method="Nelder-Mead",
                        options={"xatol": tol.repair_position, "fatol": tol.repair_angle, "maxiter": tol.repair_iterations})
-        if np.isfinite(res.fun) and -res.fun > old + tol.repair_angle:
-            return res.x, star, children
+        if np.isfinite(res.fun):
+            Q = np.vstack([P, res.x[None, :]])
+            c = np.where(children < 0, len(P), children)
+            if (_acceptable(_worst_of(P[T[star]], parts=True), _worst_of(Q[c], parts=True))
+                    and np.sum(_badness(Q, c) > 0) <= np.sum(_badness(P, T[star]) > 0)):
+                return res.x, star, children
     return None
 
 
@@ -153,7 +170,6 @@ def _relocate_one(P: np.ndarray, T: np.ndarray, k: int, free: np.ndarray) -> tup
         if not len(axes):
             continue
         star = T[np.any(T == v, axis=1)]
-        old = _worst(P, star)
         x_base = P[v].copy()
         ids = np.unique(star)
         local = np.searchsorted(ids, star)
@@ -166,10 +182,14 @@ def _relocate_one(P: np.ndarray, T: np.ndarray, k: int, free: np.ndarray) -> tup
 
         res = minimize(score, x_base[axes], method="Nelder-Mead",
                        options={"xatol": tol.repair_position, "fatol": tol.repair_angle, "maxiter": tol.repair_iterations})
-        if np.isfinite(res.fun) and -res.fun > old + tol.repair_angle:
+        if np.isfinite(res.fun):
             x = x_base.copy()
             x[axes] = res.x
-            return int(v), x
+            Q = P.copy()
+            Q[v] = x
+            if (_acceptable(_worst_of(P[star], parts=True), _worst_of(Q[star], parts=True))
+                    and np.sum(_badness(Q, star) > 0) <= np.sum(_badness(P, star) > 0)):
+                return int(v), x
     return None
 
 
@@ -198,31 +218,35 @@ def repair(points: np.ndarray, tets: np.ndarray, region: np.ndarray, surface_tri
     bad0 = _badness(P, T)
     d0 = quality.dihedral_angles(P, T)
     added = moved = 0
-    hopeless: set[tuple[int, ...]] = set()  # tets (sorted corners) that neither operation improved
-    while added < max_nodes:
-        bad = _badness(P, T)
-        order = np.argsort(-bad)
-        order = [k for k in order[bad[order] > 0] if tuple(sorted(T[k])) not in hopeless]
-        if not order:
+    badv = _badness(P, T)
+    hopeless = np.zeros(len(T), bool)  # tets that neither operation improved
+    while True:
+        cand = np.nonzero((badv > 0) & ~hopeless)[0]
+        if not len(cand):
             break
-        k = order[0]
+        k = int(cand[np.argmax(badv[cand])])
         if moved < tol.repair_max_moves:
-            free = _free_axes(P, fixed, box, on_box)
-            move = _relocate_one(P, T, k, free)
+            move = _relocate_one(P, T, k, _free_axes(P, fixed, box, on_box))
             if move is not None:
                 P[move[0]] = move[1]
+                star = np.nonzero(np.any(T == move[0], axis=1))[0]
+                badv[star] = _badness(P, T[star])
+                hopeless[star] = False
                 moved += 1
                 continue
-        split = _split_one(P, T, R, k, surf_edges)
+        split = _split_one(P, T, R, k, surf_edges) if added < max_nodes else None
         if split is None:
-            hopeless.add(tuple(sorted(T[k])))
+            hopeless[k] = True
             continue
         x, star, children = split
         P = np.vstack([P, x[None, :]])
+        children = np.where(children < 0, len(P) - 1, children)
         keep = np.ones(len(T), bool)
         keep[star] = False
-        T = np.concatenate([T[keep], np.where(children < 0, len(P) - 1, children)])
+        T = np.concatenate([T[keep], children])
         R = np.concatenate([R[keep], np.tile(R[star], 2)])
+        badv = np.concatenate([badv[keep], _badness(P, children)])
+        hopeless = np.concatenate([hopeless[keep], np.zeros(len(children), bool)])
         added += 1
     bad1 = _badness(P, T)
     d1 = quality.dihedral_angles(P, T)

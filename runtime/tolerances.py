@@ -60,9 +60,8 @@ class Tolerances:
     fixed_face: float = 1e-6
     #: Remeshing a surface may change its volume by at most this much before a warning (%).
     remesh_volume_change_pct: float = 2.0
-    #: ... and is then remeshed at this factor of the size, at most remesh_tries times in all.
-    remesh_refine: float = 0.75
-    remesh_tries: int = 5
+    #: Normal-offset steps that give a remeshed surface back the volume its chords cut off.
+    remesh_volume_iterations: int = 3
     #: A tet whose |volume| is below this times its mean edge length cubed is degenerate.
     #: (A regular tet has 0.118; a 2-degree sliver about 1e-3.)
     degenerate_tet: float = 1e-8
@@ -70,6 +69,10 @@ class Tolerances:
     #: targets are 15 / 150, so the aim leaves a margin.
     repair_min_dihedral: float = 16.0
     repair_max_dihedral: float = 148.0
+    #: ... and every aspect ratio (longest edge / inscribed-sphere diameter) below this (target 10);
+    #: one unit of aspect ratio weighs as much as repair_aspect_weight degrees of dihedral angle.
+    repair_max_aspect: float = 9.5
+    repair_aspect_weight: float = 2.0
     #: At most this many Steiner nodes are added by the repair (it normally needs a handful).
     repair_max_nodes: int = 200
     #: ... and at most this many node moves (free interior nodes, box-face nodes within their face).
