@@ -7,11 +7,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from brachyprep.pipeline import quality
+from brachyprep.pipeline import meshrepair, quality
 from brachyprep.pipeline.build import build
 from brachyprep.pipeline.mesh import MeshConfig, box_bounds, fixed_nodes
 from brachyprep.pipeline.renumber import bandwidth, node_elements, rcm_order, right_handed
 from brachyprep.runtime.errors import MeshingError
+from brachyprep.runtime.tolerances import tol
 from brachyprep.samples.generate import sample_dir
 
 REGULAR = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], float)
@@ -117,25 +118,119 @@ def sample_build(tmp_path_factory):
     return build(sample_dir(), outdir=tmp_path_factory.mktemp("mesh"))
 
 
-def test_sample_mesh_is_conforming_right_handed_and_beats_the_thesis_quality(sample_build):
+def test_sample_mesh_meets_the_issue_targets(sample_build):
+    """Issue 5's targets at the default sizes (the thesis's GiD mesh: 570 nodes, 9.94 / 159.49
+    degrees, aspect ratio up to 15); the margins are what the mesh must keep, not its exact values."""
     m = sample_build.artifacts["renumber"]
     assert m.region_names == ("box", "prostate", "urethra", "rectum")
     assert all(np.sum(m.region == i) > 50 for i in range(4))
     assert all(c["conforming"] for c in m.conformity.values())
-    assert np.all(quality.signed_volumes(m.points, m.tets) > 0)
+    v = quality.signed_volumes(m.points, m.tets)
+    L = quality.edge_lengths(m.points, m.tets).mean(axis=1)
+    assert np.all(v > tol.degenerate_tet * L ** 3)  # right-handed, none degenerate
     s = quality.summary(m.points, m.tets)
-    # the thesis's GiD mesh: 9.94 / 159.49 degrees, aspect ratio up to 15
-    assert s["dihedral_min_deg"] > 9.94 and s["dihedral_max_deg"] < 150.0
-    assert s["aspect_ratio_max"] < 10.0
-    assert m.bandwidth_after < m.bandwidth_before / 3
+    assert len(m.points) <= 600
+    assert s["dihedral_min_deg"] >= 15.0 and s["dihedral_max_deg"] <= 150.0
+    assert s["aspect_ratio_max"] <= 10.0
+    assert m.bandwidth_after < m.bandwidth_before / 2
     # the tiled prostate surface is kept: its nodes are the culled contour nodes
-    assert sample_build.artifacts["mesh"].surface_report["prostate"]["hausdorff_mm"] == 0.0
+    report = sample_build.artifacts["mesh"].surface_report
+    assert report["prostate"]["hausdorff_mm"] == 0.0 and report["prostate"]["volume_change_pct"] == 0.0
+    # the repair had work to do (gmsh alone leaves wedges at the urethra) and finished it
+    assert report["repair"]["bad_before"] > 0 and report["repair"]["bad_after"] == 0
+
+
+def test_repair_leaves_surfaces_regions_and_volumes_alone(tmp_path):
+    """Without the repair gmsh's mesh has tets outside 16-148 degrees; repairing it removes them
+    while every surface triangle, every region's volume and the conformity stay exactly as they were."""
+    res = build(sample_dir(), outdir=tmp_path, until="mesh", scene_overrides={"mesh": {"repair": False}})
+    m = res.artifacts["mesh"]
+    assert "repair" not in m.surface_report
+    d = quality.dihedral_angles(m.points, m.tets)
+    assert np.sum((d.min(axis=1) < 15.0) | (d.max(axis=1) > 150.0)) > 0
+    box_tris = _box_triangles(m)
+    tris = [t for _, t in m.interfaces]
+    P, T, R, rep = meshrepair.repair(m.points, m.tets, m.region, tris, box=m.box, box_tris=box_tris)
+    assert rep.bad_before > 0 and rep.bad_after == 0 and rep.nodes_added > 0
+    d2 = quality.dihedral_angles(P, T)
+    assert d2.min() >= 15.0 and d2.max() <= 150.0
+    assert np.all(quality.signed_volumes(P, T) > 0)
+    surf = np.unique(np.concatenate([t.ravel() for t in tris]))
+    assert np.array_equal(P[surf], m.points[surf])  # structure surfaces never move
+    on_box = np.unique(box_tris)
+    assert np.all(np.any(np.isclose(P[on_box], m.box[0]) | np.isclose(P[on_box], m.box[1]), axis=1))  # box nodes stay on faces
+    for i in range(len(m.region_names)):
+        v0 = np.abs(quality.signed_volumes(m.points, m.tets[m.region == i])).sum()
+        assert np.abs(quality.signed_volumes(P, T[R == i])).sum() == pytest.approx(v0, rel=1e-9)
+    conf = quality.conformity(T, R, dict(m.interfaces), {n: i + 1 for i, n in enumerate(m.region_names[1:])})
+    assert all(c["conforming"] for c in conf.values())
+    assert np.all(quality.face_owners(T, box_tris)[:, 0] >= 0)  # each box triangle is still a face of a tet
+
+
+def _box_triangles(m):
+    """The box-face triangles of a mesh: tet faces owned by one tet, not on any structure surface."""
+    faces = np.sort(np.concatenate([m.tets[:, f] for f in ([1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2])]), axis=1)
+    uniq, count = np.unique(faces, axis=0, return_counts=True)
+    return uniq[count == 1]
+
+
+def test_fast_repair_angles_match_the_quality_module():
+    rng = np.random.default_rng(1)
+    p = rng.normal(size=(200, 4, 3))
+    flip = np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0])) < 0
+    p[flip, 2], p[flip, 3] = p[flip, 3].copy(), p[flip, 2].copy()
+    pts, tets = p.reshape(-1, 3), np.arange(800).reshape(-1, 4)
+    d = quality.dihedral_angles(pts, tets)
+    aspect = quality.metrics(pts, tets)["aspect_ratio"]
+    for k in range(0, 200, 7):
+        lo, hi, asp = meshrepair._worst_of(p[k:k + 1], parts=True)
+        assert lo == pytest.approx(d[k].min() - tol.repair_min_dihedral, abs=1e-9)
+        assert hi == pytest.approx(tol.repair_max_dihedral - d[k].max(), abs=1e-9)
+        assert asp == pytest.approx(tol.repair_aspect_weight * (tol.repair_max_aspect - aspect[k]), rel=1e-9)
+
+
+def test_box_is_graded_and_grown_for_clearance(sample_build):
+    m = sample_build.artifacts["mesh"]
+    rectum = sample_build.artifacts["tile"].surface("rectum").vertices
+    # the rectum lies 5 mm above the image's bottom edge: the box grows to keep 7.5 mm
+    assert m.box[1, 1] == pytest.approx(rectum[:, 1].max() + 7.5)
+    assert m.surface_report["box_grown_mm"] == {"ymax": pytest.approx(m.box[1, 1] - sample_build.artifacts["extract"].images.geometry.bounds()[1, 1])}
+    tris = _box_triangles(m)
+    e = np.linalg.norm(m.points[tris] - m.points[np.roll(tris, 1, axis=1)], axis=2).max(axis=1)
+    c = m.points[tris].mean(axis=1)
+    allv = np.concatenate([s.vertices for s in sample_build.artifacts["tile"].surfaces])
+    dist = np.min(np.linalg.norm(c[:, None, :] - allv[None, :, :], axis=2), axis=1)
+    near, far = dist < 12.0, dist > 30.0
+    # 14 mm up to 5 mm from the structures, 60 mm beyond 30 mm, linear between: the faces nearest
+    # the rectum (7.5 mm) get about 19 mm, the far ones several times that
+    assert near.sum() >= 5 and far.sum() >= 5
+    assert np.median(e[near]) < 0.6 * np.median(e[far]) and e.max() > 40.0
+
+
+def test_ungraded_box_and_bad_grading_config(tmp_path):
+    res = build(sample_dir(), outdir=tmp_path / "u", until="mesh", scene_overrides={"box": {"far_element_size": 14.0}})
+    m = res.artifacts["mesh"]
+    tris = _box_triangles(m)
+    e = np.linalg.norm(m.points[tris] - m.points[np.roll(tris, 1, axis=1)], axis=2)
+    assert np.percentile(e, 95) < 1.5 * 14.0
+    with pytest.raises(MeshingError, match=r"box.far_element_size = 10 mm is below box.element_size = 14 mm"):
+        build(sample_dir(), outdir=tmp_path / "b", until="mesh", scene_overrides={"box": {"far_element_size": 10.0}})
+
+
+def test_rectum_is_culled_by_its_own_keys(sample_build):
+    st = sample_build.artifacts["cull"].stats
+    assert st["rectum"]["method"] == "bounded" and st["rectum"]["threshold_mm"] == 8.0
+    assert st["rectum"]["hausdorff_max_mm"] <= 1.5 + 1e-9
+    assert st["prostate"]["method"] == "thesis" and st["prostate"]["threshold_mm"] == 5.0
 
 
 def test_sample_box_and_fixed_patch(sample_build):
     m = sample_build.artifacts["renumber"]
     g = sample_build.artifacts["extract"].images.geometry
-    assert np.allclose(m.box[:, :2], g.bounds()[:, :2])
+    fov = g.bounds()[:, :2]
+    assert np.all(m.box[0, :2] <= fov[0] + 1e-9) and np.all(m.box[1, :2] >= fov[1] - 1e-9)  # the image, grown ...
+    grown = m.box[:, :2] - fov
+    assert np.count_nonzero(np.abs(grown) > 1e-9) == 1 and grown[1, 1] > 0  # ... only below it (the rectum)
     assert m.box[0, 2] == pytest.approx(-10.0) and m.box[1, 2] == pytest.approx(65.0)  # planes 0..55 mm +- 10 mm
     fixed = m.points[m.fixed]
     prostate = m.points[np.unique(dict(m.interfaces)["prostate"])]
@@ -191,10 +286,16 @@ def test_too_few_fixed_nodes_is_an_error(sample_build):
         fixed_nodes(mesh.points, dict(mesh.interfaces), mesh.box, cfg, "prostate")
 
 
-def test_remeshed_surfaces_report_their_deviation(tmp_path):
-    scene = tmp_path / "scene.toml"
-    scene.write_text((sample_dir() / "scene.toml").read_text().replace('surface = "keep"', 'surface = "remesh"'))
-    res = build(sample_dir(), scene_file=scene, outdir=tmp_path / "o", until="mesh")
-    rep = res.artifacts["mesh"].surface_report["prostate"]
-    assert 0 < rep["hausdorff_mm"] < 3.5 and rep["volume_change_pct"] < 0
-    assert any("remeshing changed its volume" in w for w in res.artifacts["mesh"].warnings)
+def test_remeshed_surfaces_keep_their_volume_and_report_their_deviation(tmp_path):
+    """Remeshing at the element size cuts corners (4% of the prostate at 7 mm, 9% of the urethra at
+    3.5 mm, measured); the normal-offset correction gives that back to within 2%, as issue 5 asks."""
+    over = {"structures": {n: {"surface": "remesh"} for n in ("prostate", "urethra", "rectum")}}
+    res = build(sample_dir(), outdir=tmp_path / "o", until="mesh", scene_overrides=over)
+    m = res.artifacts["mesh"]
+    for name in ("prostate", "urethra", "rectum"):
+        rep = m.surface_report[name]
+        assert 0 < rep["hausdorff_mm"] < 3.5, name
+        assert abs(rep["volume_change_pct"]) <= 2.0, name
+    assert not any("remeshing changed its volume" in w for w in m.warnings)
+    assert all(quality.conformity(m.tets, m.region, dict(m.interfaces), {"prostate": 1, "urethra": 2, "rectum": 3})[n]["conforming"]
+               for n in ("prostate", "urethra", "rectum"))

@@ -68,7 +68,7 @@ def test_force_rises_at_the_prostate_capsule_then_drops_at_puncture(insertion, b
     punct = float(bundle.read("/regions/puncture_force")[names.index("prostate")])
     d_in, ev = _event_depth(res, "added")
     assert "box (puncture)" in ev and d_in <= SPEED + 1e-9
-    d_cap, _ = _event_depth([r for r in res if r.depth > d_in + 1], "added")
+    d_cap = next(r.depth for r in res if any(e.startswith("added") and "prostate (puncture)" in e for e in r.events))
     d_pun, ev = _event_depth(res, "punctured prostate")
     assert float(ev.split(" at ")[1].split()[0]) >= punct
     depth = np.array([r.depth for r in res])
@@ -102,7 +102,8 @@ def test_rank_one_switches_equal_a_fresh_solve_after_the_insertion(insertion):
 
 def test_displacements_read_only_the_rows_asked_for_and_match_the_block(insertion, bundle):
     sim, _ = insertion
-    nodes = np.array([3, 77, 400, 1000, 1108])
+    n = len(bundle.points)
+    nodes = np.array([3, 77, 400, n // 2, n - 1])
     u = sim.displacements(nodes)
     W = [c.node for c in sim.contacts]
     f = sim._forces_scene().ravel()
