@@ -10,7 +10,9 @@ that object), and a version string.  The graph is the union of those inputs.
 from __future__ import annotations
 
 import hashlib
+import importlib
 import inspect
+import re
 import sys
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -58,13 +60,30 @@ class Stage:
 STAGES: dict[str, Stage] = {}
 
 
+_IMPORT = re.compile(r"(?:from|import)\s+(brachyprep(?:\.\w+)+)")
+
+
 def _module_hash(func: Callable[..., Any]) -> str:
-    module = sys.modules.get(func.__module__)
-    try:
-        source = inspect.getsource(module) if module is not None else ""
-    except (OSError, TypeError):
-        source = ""
-    return hashlib.sha256(source.encode()).hexdigest()[:16]
+    """SHA-256 (16 hex) of the source of the stage's module and of every brachyprep module it imports,
+    transitively (also imports inside functions): a change to a helper module or to the named
+    tolerances invalidates the stages that use them."""
+    seen: dict[str, str] = {}
+    todo = [func.__module__]
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        try:
+            module = sys.modules.get(name) or importlib.import_module(name)
+            source = inspect.getsource(module)
+        except (ImportError, OSError, TypeError):
+            source = ""
+        seen[name] = source
+        todo.extend(m for m in _IMPORT.findall(source) if m not in seen)
+    digest = hashlib.sha256()
+    for name in sorted(seen):
+        digest.update(name.encode() + b"\0" + seen[name].encode() + b"\0")
+    return digest.hexdigest()[:16]
 
 
 def register_stage(

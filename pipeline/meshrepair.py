@@ -41,6 +41,7 @@ class RepairReport:
     bad_after: int
     nodes_added: int
     nodes_moved: int
+    budget_exhausted: bool  # stopped at tol.repair_max_runs with poor tets left untried
     min_dihedral_before: float
     min_dihedral_after: float
     max_dihedral_before: float
@@ -65,34 +66,58 @@ _OUT_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
 _EDGE_FACES = (np.array([2, 1, 1, 0, 0, 0]), np.array([3, 3, 2, 3, 2, 1]))
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """np.cross for (..., 3) arrays, without its generality's overhead (it dominates tiny inputs)."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+#: The six edges as (from, to) corner indices, in _EDGES order; the four outward face normals of
+#: a right-handed tet as cross products of those edges: n_k = E[A_k] x E[B_k] (face opposite k).
+_EA, _EB = np.array([0, 0, 0, 1, 1, 2]), np.array([1, 2, 3, 2, 3, 3])
+_NA, _NB = np.array([3, 2, 0, 1]), np.array([4, 1, 2, 0])
 
 
 def _worst_of(p: np.ndarray, parts: bool = False):
     """Worst-element score of tets given by their corners p (m, 4, 3), mm (larger is better): the
     smallest margin, in degrees, of any dihedral angle inside the repair window or of the aspect
     ratio below its aim (weighted as in _badness), or -inf if a tet is not right-handed with a
-    non-degenerate volume.  The optimiser calls this thousands of times
-    on a dozen tets, so it avoids quality.metrics' generality (same angles, fewer array passes)."""
-    e = p[:, [1, 2, 3]] - p[:, [0]]
-    vol = np.einsum("mi,mi->m", e[:, 0], _cross(e[:, 1], e[:, 2])) / 6.0
-    L = np.linalg.norm(p[:, [1, 2, 3, 2, 3, 3]] - p[:, [0, 0, 0, 1, 1, 2]], axis=2)
-    if np.any(vol <= tol.degenerate_tet * L.mean(axis=1) ** 3):
+    non-degenerate volume.  The optimiser calls this ~10^5 times on a dozen tets, so it works
+    from the six edge vectors in a few array passes (the same angles as pipeline/quality.py; a
+    test compares them)."""
+    E = p[:, _EB] - p[:, _EA]  # (m, 6, 3)
+    a, b = E[:, _NA], E[:, _NB]
+    n = np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                  a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)  # (m, 4, 3) outward, |n| = 2 area
+    vol = -np.einsum("mi,mi->m", E[:, 2], n[:, 3]) / 6.0
+    L = np.sqrt(np.einsum("mei,mei->me", E, E))
+    if np.any(vol <= tol.degenerate_tet * (L.sum(axis=1) / 6.0) ** 3):
         return (-np.inf,) * 3 if parts else -np.inf
-    q = p[:, _OUT_FACES]
-    n = _cross(q[:, :, 1] - q[:, :, 0], q[:, :, 2] - q[:, :, 0])
-    norm = np.linalg.norm(n, axis=2)
-    aspect = L.max(axis=1) * norm.sum(axis=1) / (12.0 * vol)  # longest edge / (2 * 3V / total face area)
-    n /= norm[..., None]
-    c = -np.einsum("mki,mki->mk", n[:, _EDGE_FACES[0]], n[:, _EDGE_FACES[1]])
+    nn = np.sqrt(np.einsum("mki,mki->mk", n, n))
+    aspect = L.max(axis=1) * nn.sum(axis=1) / (12.0 * vol)  # longest edge / (2 * 3V / total face area)
+    c = -np.einsum("mki,mki->mk", n[:, _EDGE_FACES[0]], n[:, _EDGE_FACES[1]]) / (nn[:, _EDGE_FACES[0]] * nn[:, _EDGE_FACES[1]])
     lo = np.degrees(np.arccos(min(c.max(), 1.0))) - tol.repair_min_dihedral
     hi = tol.repair_max_dihedral - np.degrees(np.arccos(max(c.min(), -1.0)))
     asp = tol.repair_aspect_weight * (tol.repair_max_aspect - aspect.max())
     return (float(lo), float(hi), float(asp)) if parts else float(min(lo, hi, asp))
+
+
+class _Budget:
+    """Nelder-Mead runs left (tol.repair_max_runs): bounds the time spent on tets no operation can
+    fix (e.g. wedges in a 1.3 mm gap between two kept surfaces)."""
+
+    def __init__(self, runs: int):
+        self.runs = runs
+
+    def minimize(self, score, x0: np.ndarray, simplex: np.ndarray):
+        if self.runs <= 0:
+            return None
+        self.runs -= 1
+        return minimize(score, x0, method="Nelder-Mead",
+                        options={"xatol": tol.repair_position, "fatol": tol.repair_angle, "maxiter": tol.repair_iterations,
+                                 "initial_simplex": simplex})
+
+
+def _simplex(x0: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Nelder-Mead's starting simplex about x0: steps of tol.repair_simplex x the shortest edge of the
+    tets p (m, 4, 3) being optimised (scipy's default, 5 % of each coordinate, is 5 mm at x = 100 mm and
+    nothing at x = 0)."""
+    h = tol.repair_simplex * float(np.sqrt(np.einsum("mei,mei->me", *(p[:, _EB] - p[:, _EA],) * 2)).min())
+    return np.vstack([x0, x0 + h * np.eye(len(x0))])
 
 
 def _acceptable(old: tuple, new: tuple) -> bool:
@@ -113,12 +138,12 @@ def _orient(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     return t
 
 
-def _split_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: set) -> tuple | None:
+def _split_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: set, budget: _Budget) -> tuple | None:
     """Try the interior edges of tet k, longest first; return (new node, star tet indices, children with
     -1 for the new node) for the first split that improves the worst tet around the edge, else None."""
     tet = T[k]
     L = np.linalg.norm(P[tet[[b for _, b in _EDGES]]] - P[tet[[a for a, _ in _EDGES]]], axis=1)
-    for e in np.argsort(-L):
+    for e in np.argsort(-L)[:tol.repair_edges]:
         a, b = int(tet[_EDGES[e][0]]), int(tet[_EDGES[e][1]])
         if (min(a, b), max(a, b)) in surf_edges:
             continue
@@ -140,9 +165,8 @@ def _split_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: 
         x0 = 0.5 * (P[a] + P[b])
         if not np.isfinite(score(x0)):
             continue
-        res = minimize(score, x0, method="Nelder-Mead",
-                       options={"xatol": tol.repair_position, "fatol": tol.repair_angle, "maxiter": tol.repair_iterations})
-        if np.isfinite(res.fun):
+        res = budget.minimize(score, x0, _simplex(x0, P[T[star]]))
+        if res is not None and np.isfinite(res.fun):
             Q = np.vstack([P, res.x[None, :]])
             c = np.where(children < 0, len(P), children)
             if (_acceptable(_worst_of(P[T[star]], parts=True), _worst_of(Q[c], parts=True))
@@ -162,7 +186,7 @@ def _free_axes(P: np.ndarray, fixed: np.ndarray, box: np.ndarray | None, on_box:
     return free
 
 
-def _relocate_one(P: np.ndarray, T: np.ndarray, k: int, free: np.ndarray) -> tuple[int, np.ndarray] | None:
+def _relocate_one(P: np.ndarray, T: np.ndarray, k: int, free: np.ndarray, budget: _Budget) -> tuple[int, np.ndarray] | None:
     """Move one corner of tet k along its free coordinates to where the worst tet around it is best;
     return (node, new position) if that improves on the current worst, else None."""
     for v in T[k]:
@@ -180,9 +204,8 @@ def _relocate_one(P: np.ndarray, T: np.ndarray, k: int, free: np.ndarray) -> tup
             P_loc[iv, axes] = y
             return -_worst_of(P_loc[local])
 
-        res = minimize(score, x_base[axes], method="Nelder-Mead",
-                       options={"xatol": tol.repair_position, "fatol": tol.repair_angle, "maxiter": tol.repair_iterations})
-        if np.isfinite(res.fun):
+        res = budget.minimize(score, x_base[axes], _simplex(x_base[axes], P[star]))
+        if res is not None and np.isfinite(res.fun):
             x = x_base.copy()
             x[axes] = res.x
             Q = P.copy()
@@ -218,15 +241,16 @@ def repair(points: np.ndarray, tets: np.ndarray, region: np.ndarray, surface_tri
     bad0 = _badness(P, T)
     d0 = quality.dihedral_angles(P, T)
     added = moved = 0
+    budget = _Budget(tol.repair_max_runs)
     badv = _badness(P, T)
     hopeless = np.zeros(len(T), bool)  # tets that neither operation improved
-    while True:
+    while budget.runs > 0:
         cand = np.nonzero((badv > 0) & ~hopeless)[0]
         if not len(cand):
             break
         k = int(cand[np.argmax(badv[cand])])
         if moved < tol.repair_max_moves:
-            move = _relocate_one(P, T, k, _free_axes(P, fixed, box, on_box))
+            move = _relocate_one(P, T, k, _free_axes(P, fixed, box, on_box), budget)
             if move is not None:
                 P[move[0]] = move[1]
                 star = np.nonzero(np.any(T == move[0], axis=1))[0]
@@ -234,7 +258,7 @@ def repair(points: np.ndarray, tets: np.ndarray, region: np.ndarray, surface_tri
                 hopeless[star] = False
                 moved += 1
                 continue
-        split = _split_one(P, T, R, k, surf_edges) if added < max_nodes else None
+        split = _split_one(P, T, R, k, surf_edges, budget) if added < max_nodes else None
         if split is None:
             hopeless[k] = True
             continue
@@ -252,6 +276,7 @@ def repair(points: np.ndarray, tets: np.ndarray, region: np.ndarray, surface_tri
     d1 = quality.dihedral_angles(P, T)
     report = RepairReport(
         bad_before=int((bad0 > 0).sum()), bad_after=int((bad1 > 0).sum()), nodes_added=added, nodes_moved=moved,
+        budget_exhausted=bool(budget.runs <= 0 and np.any((badv > 0) & ~hopeless)),
         min_dihedral_before=float(d0.min()), min_dihedral_after=float(d1.min()),
         max_dihedral_before=float(d0.max()), max_dihedral_after=float(d1.max()),
     )

@@ -79,9 +79,15 @@ class Tolerances:
     repair_max_moves: int = 500
     #: Nelder-Mead stops when the new node moves less than this (mm) or the score changes less
     #: than repair_angle (degrees); a split must improve the worst angle by more than repair_angle.
-    repair_position: float = 1e-2
+    repair_position: float = 2e-2
     repair_angle: float = 1e-2
-    repair_iterations: int = 400
+    repair_iterations: int = 150
+    #: Nelder-Mead's first steps, as a fraction of the shortest edge around the node.
+    repair_simplex: float = 0.25
+    #: A poor tet's interior edges tried for a split, longest first.
+    repair_edges: int = 3
+    #: At most this many node placements are optimised in all (~1 ms each on the sample's stars).
+    repair_max_runs: int = 600
     #: Structures closer than this (mm) touch: the mesher would need a shared interface.
     touch_gap: float = 1e-3
     #: Default probe axis below the image's bottom edge when nothing else places it (mm).
