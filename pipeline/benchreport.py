@@ -8,12 +8,16 @@ Every variant is a real build of the patient directory with scene overrides.  Sw
   and the FEM error: relative L2 of the displacement over the tagged voxels inside the prostate
   under a reference load (0.1 N lateral, a Gaussian force density of 4 mm width about template hole
   D4's path mid-gland, lumped onto the nodes), against the finest mesh of the sweep;
+* **box grading** (far element size 14-90 mm at the default sizes) -> mesh nodes, K^-1 time, step,
+  and the FEM error against the same reference;
+* **meshers** (gmsh Frontal / Delaunay / HXT with and without optimisation and repair, TetGen and
+  fTetWild if installed) on the same tiled surfaces -> quality table, time, issue 5's targets;
 * **TRUS interpolation** (nearest / linear / cubic) -> time per frame and grey error against a float64
   map with linear interpolation;
 * **stability**: hard cases of the FEM and the needle with their condition numbers and errors.
 
 For each sweep the configurations not beaten on both cost and error are marked (the Pareto front).
-The mesher, K^-1 and scaling comparisons are the scripts in ``benchmarks/``.
+Every variant is built in a fresh Python process, so the per-stage peak memory is its own.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import platform
 import os
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +49,11 @@ ELEMENT_SIZES = {"full": [10.0, 7.0, 5.0, 4.0, 3.0, 2.0], "quick": [7.0, 4.0]}
 #: kept at the culled contour nodes, the prostate's own size alone hardly changes the mesh.
 BOX_FACTOR = 2.0
 DEFAULT_SIZE = 7.0  # the sample scene's prostate element size: TRUS is timed on that variant
+#: Box grading: the far element size at the box faces (mm); equal to box.element_size (14) = uniform.
+FAR_SIZES = {"full": [14.0, 28.0, 40.0, 60.0, 90.0], "quick": [14.0, 60.0]}
+#: Meshers compared on the same tiled surfaces (algorithm, gmsh optimisers, brachyprep repair).
+MESHERS = {"full": [(a, o, r) for a in ("frontal", "delaunay", "hxt") for o, r in ((True, True), (True, False), (False, False))],
+           "quick": [("frontal", True, True), ("frontal", True, False)]}
 LOAD_HOLE = "D4"
 LOAD_N = 0.1
 LOAD_SIGMA = 4.0  # mm
@@ -57,12 +67,52 @@ def pareto(cost: list[float], error: list[float]) -> list[bool]:
     return out
 
 
-def _build(patient: Path, work: Path, name: str, overrides: dict):
-    from brachyprep.pipeline.build import build
+@dataclass(frozen=True)
+class _Record:
+    """One stage of a build, as its build.json records it."""
 
+    status: str
+    seconds: float
+    peak_rss_mb: float | None
+    summary: dict
+
+
+@dataclass(frozen=True)
+class _Built:
+    outdir: Path
+    records: dict[str, _Record]
+
+
+#: A variant is built by this program in a fresh interpreter, so each stage's peak resident memory
+#: is its own and not what earlier builds of the sweep left behind.
+_BUILD_PROGRAM = (
+    "import json, sys\n"
+    "from brachyprep.pipeline.build import build\n"
+    "a = json.loads(sys.argv[1])\n"
+    "build(a['patient'], outdir=a['outdir'], scene_file=a['scene'], scene_overrides=a['overrides'])\n"
+)
+
+
+def _build(patient: Path, work: Path, name: str, overrides: dict, scene: Path | None = None) -> tuple[_Built, float]:
+    """Build one variant in a fresh process; (its stage records, wall seconds of the whole build)."""
+    import subprocess
+    import sys
+
+    from brachyprep.runtime.errors import BrachyprepError
+
+    outdir = work / name
+    args = json.dumps({"patient": str(patient), "outdir": str(outdir), "scene": str(scene) if scene else None, "overrides": overrides})
     t0 = time.perf_counter()
-    r = build(patient, outdir=work / name, scene_overrides=overrides)
-    return r, time.perf_counter() - t0
+    proc = subprocess.run([sys.executable, "-c", _BUILD_PROGRAM, args], capture_output=True, text=True)
+    secs = time.perf_counter() - t0
+    if proc.returncode != 0:
+        last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+        raise BrachyprepError(f"bench: building variant '{name}' of {patient} failed: {last}",
+                              hint=f"run brachyprep build {patient} with the same scene to see the error")
+    record = json.loads((outdir / "build.json").read_text())
+    recs = {n: _Record(r["status"], float(r["seconds"]), r.get("peak_rss_mb"), r.get("summary") or {})
+            for n, r in record["stages"].items()}
+    return _Built(outdir, recs), secs
 
 
 def _structure_summary(r, name: str = "prostate") -> dict:
@@ -219,14 +269,14 @@ def _stage_seconds(outdir: Path, stage: str) -> float:
     return float(json.loads((outdir / "build.json").read_text())["stages"][stage]["seconds"])
 
 
-def _kinv_rows(patient: Path, work: Path, default: Path, mode: str) -> list[dict]:
+def _kinv_rows(patient: Path, work: Path, default: Path, mode: str, scene: Path | None) -> list[dict]:
     """K^-1 mode and precision: time, block size, residual, and the error of a simulated insertion's
     displacement field (D4 to 40 mm, rigid needle) against the full float64 inverse."""
     from brachyprep.runtime.bundle import open_bundle
 
     builds = [("needle", "float64", default)]
     for m, dt in KINV_VARIANTS[mode]:
-        r, _ = _build(patient, work, f"kinv-{m}-{dt}", {"kinv": {"mode": m, "dtype": dt}})
+        r, _ = _build(patient, work, f"kinv-{m}-{dt}", {"kinv": {"mode": m, "dtype": dt}}, scene)
         builds.append((m, dt, r.outdir))
     ref_dir = next((d for m, dt, d in builds if (m, dt) == ("full", "float64")), default)
     ref = _insertion_displacements(ref_dir / "bundle.vtkhdf")
@@ -245,13 +295,13 @@ def _kinv_rows(patient: Path, work: Path, default: Path, mode: str) -> list[dict
     return rows
 
 
-def _tag_rows(patient: Path, work: Path, default: Path, mode: str, repeats: int) -> list[dict]:
+def _tag_rows(patient: Path, work: Path, default: Path, mode: str, repeats: int, scene: Path | None) -> list[dict]:
     """Tag stride: tag time, bundle size, and TRUS frame time and grey difference from stride 1."""
     from brachyprep.runtime.bundle import open_bundle
     from brachyprep.runtime.simulate import Simulator
     from brachyprep.runtime.trus import TrusSynthesizer
 
-    dirs = [(1, default)] + [(st, _build(patient, work, f"stride{st}", {"tag": {"stride": st}})[0].outdir)
+    dirs = [(1, default)] + [(st, _build(patient, work, f"stride{st}", {"tag": {"stride": st}}, scene)[0].outdir)
                              for st in TAG_STRIDES[mode]]
     rows, ref = [], None
     for st, d in dirs:
@@ -326,8 +376,108 @@ def _plot(path: Path, x, y, labels, xlabel, ylabel, front) -> None:
     plt.close(fig)
 
 
-def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5) -> dict:
-    """Build the variants, measure, write ``out/bench.md``, ``out/bench.json`` and the plots; return the data."""
+def mesher_rows(surfaces, cfg, variants, repeats: int, others: bool = True) -> list[dict]:
+    """The mesh stage on the same tiled surfaces for each (algorithm, optimise, repair), and TetGen and
+    fTetWild on the same piecewise-linear complex if installed: nodes, tets, median seconds, quality,
+    the fraction of interface triangles kept, and whether issue 5's targets are met."""
+    import dataclasses
+    import statistics
+
+    from brachyprep.pipeline import gmshio, quality
+    from brachyprep.pipeline.mesh import mesh
+    from brachyprep.pipeline.renumber import right_handed
+
+    def timed(fn):
+        ts, res = [], None
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            res = fn()
+            ts.append(time.perf_counter() - t0)
+        return statistics.median(ts), res
+
+    def row(name, t, pts, tets, interfaces):
+        tets, _ = right_handed(pts, tets, degenerate=0.0)
+        q = quality.summary(pts, tets)
+        tris = np.concatenate(interfaces)
+        try:
+            kept = float(np.mean(np.all(quality.face_owners(tets, tris) >= 0, axis=1)))
+        except ValueError:
+            kept = 0.0
+        over10 = sum(r["count"] for r in q["aspect_ratio_table"] if r["range"] in ("10-15", ">15"))
+        ok = (len(pts) <= TARGET["nodes"] and q["dihedral_min_deg"] >= TARGET["dihedral_min_deg"]
+              and q["dihedral_max_deg"] <= TARGET["dihedral_max_deg"] and q["aspect_ratio_max"] <= TARGET["aspect_ratio_max"] and kept == 1.0)
+        return {"mesher": name, "nodes": int(len(pts)), "tets": int(len(tets)), "seconds": float(t),
+                "dihedral_min_deg": q["dihedral_min_deg"], "dihedral_max_deg": q["dihedral_max_deg"],
+                "aspect_ratio_max": q["aspect_ratio_max"], "aspect_over_10": int(over10), "interface_kept": kept, "targets": bool(ok)}
+
+    rows, ref = [], None
+    for algo, opt, rep in variants:
+        c = dataclasses.replace(cfg, algorithm=algo, optimize=opt, repair=rep)
+        t, m = timed(lambda: mesh(surfaces, c))
+        label = f"gmsh {algo}" + ("" if opt else ", no optimisation") + (" + repair" if rep else ", no repair")
+        if (algo, opt, rep) == (cfg.algorithm, cfg.optimize, cfg.repair):
+            label += " (default)"
+        rows.append(row(label, t, m.points, m.tets, [tr for _, tr in m.interfaces]))
+        ref = m if ref is None else ref
+    if not others or ref is None:
+        return rows
+    allv = np.concatenate([s.vertices for s in surfaces.surfaces])
+    box = gmshio.box_surface(ref.box, gmshio.Grading(points=allv, near=cfg.box_size, far=cfg.box_far_size,
+                                                     start=cfg.box_grading[0], end=cfg.box_grading[1]))
+    parts = [box] + [(s.vertices, s.faces) for s in surfaces.surfaces]
+    offsets = np.cumsum([0] + [len(v) for v, _ in parts])
+    V = np.concatenate([v for v, _ in parts])
+    F = np.concatenate([f + o for (_, f), o in zip(parts, offsets)]).astype(np.int32)
+    interfaces = [f + o for (_, f), o in zip(parts[1:], offsets[1:])]
+    sizes = dict(cfg.sizes)
+    try:
+        import tetgen
+
+        seeds = []
+        for rid, name in enumerate(ref.region_names):
+            sel = np.nonzero(ref.region == rid)[0]
+            tet = ref.tets[sel[np.argmax(np.abs(quality.signed_volumes(ref.points, ref.tets[sel])))]]
+            size = cfg.box_size if name == "box" else sizes[name]
+            seeds.append((rid + 1, ref.points[tet].mean(axis=0), size ** 3 / (6 * np.sqrt(2))))
+
+        def run_tetgen():
+            tg = tetgen.TetGen(V.copy(), F.copy())
+            for rid, p, vol in seeds:
+                tg.add_region(rid, p, vol)
+            return tg.tetrahedralize(plc=True, quality=True, minratio=1.5, mindihedral=15.0, regionattrib=True, nobisect=True)
+
+        t, res = timed(run_tetgen)
+        # TetGen numbers its output points so that the input points come first.
+        rows.append(row("TetGen -pq1.5/15 -Y, regions", t, res[0], np.asarray(res[1], np.int64), interfaces))
+    except ImportError:
+        log.info("bench: TetGen not installed (pip install tetgen); left out of the mesher comparison")
+    try:
+        import pytetwild
+
+        t, res = timed(lambda: pytetwild.tetrahedralize(V, F, edge_length_abs=cfg.box_size / 2, quiet=True))
+        rows.append(row(f"fTetWild, {cfg.box_size / 2:g} mm edge", t, res[0], np.asarray(res[1], np.int64), interfaces))
+    except ImportError:
+        log.info("bench: fTetWild not installed (pip install pytetwild); left out of the mesher comparison")
+    return rows
+
+
+#: Issue 5's mesh targets at the default sizes.
+TARGET = {"nodes": 600, "dihedral_min_deg": 15.0, "dihedral_max_deg": 150.0, "aspect_ratio_max": 10.0}
+
+
+def _mesher_comparison(patient: Path, work: Path, mode: str, repeats: int, scene: Path | None) -> list[dict]:
+    from brachyprep.pipeline.build import build, resolve_scene
+    from brachyprep.pipeline.mesh import configure
+
+    r = build(patient, outdir=work / "meshers", scene_file=scene, until="tile")
+    cfg = configure(resolve_scene(Path(patient), scene))
+    return mesher_rows(r.artifacts["tile"], cfg, MESHERS[mode], repeats=min(repeats, 3), others=mode == "full")
+
+
+def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5, scene: Path | None = None) -> dict:
+    """Build the variants, measure, write ``out/bench.md``, ``out/bench.json`` and the plots; return the data.
+
+    scene : a scene file for every variant (default: PATIENT_DIR/scene.toml, or the defaults)."""
     mode = "quick" if quick else "full"
     out = Path(out)
     data: dict = {"machine": _machine(), "mode": mode, "patient": Path(patient).name}
@@ -335,7 +485,7 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
         work = Path(td)
         cull = []
         for th in CULL_THRESHOLDS[mode]:
-            r, secs = _build(patient, work, f"cull{th:g}", {"cull": {"threshold": th}})
+            r, secs = _build(patient, work, f"cull{th:g}", {"cull": {"threshold": th}}, scene)
             s = _structure_summary(r)
             cull.append({"threshold_mm": th, "contour_nodes": r.records["cull"].summary["structures"]["prostate"]["nodes_after"],
                          "hausdorff_mm": s["hausdorff_original_mm"], "volume_error_pct": s["volume_error_pct"],
@@ -346,16 +496,16 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
             c["pareto"] = f
         data["culling"] = cull
         default = work / "cull5"  # the scene's defaults (threshold 5 mm is the default)
-        data["kinv"] = _kinv_rows(patient, work, default, mode)
-        data["tags"] = _tag_rows(patient, work, default, mode, repeats)
+        data["kinv"] = _kinv_rows(patient, work, default, mode, scene)
+        data["tags"] = _tag_rows(patient, work, default, mode, repeats, scene)
         sizes = []
         fields = []
         for h in ELEMENT_SIZES[mode]:
             # the box faces are held (the same boundary for every mesh: the default prostate patch is a
             # node set that changes with the mesh, and its change would swamp the discretisation error)
             r, secs = _build(patient, work, f"size{h:g}", {"structures": {"prostate": {"element_size": h}},
-                                                            "box": {"element_size": BOX_FACTOR * h},
-                                                            "fixed": {"method": "box_faces"}})
+                                                            "box": {"element_size": BOX_FACTOR * h, "far_element_size": BOX_FACTOR * h},
+                                                            "fixed": {"method": "box_faces"}}, scene)
             bundle = r.outdir / "bundle.vtkhdf"
             fields.append(_reference_displacement(bundle))
             sizes.append({"prostate_element_mm": h, "mesh_nodes": r.records["mesh"].summary["nodes"],
@@ -372,10 +522,23 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
             s["pareto"] = f
         data["element_size"] = sizes
         data["growth"] = _growth(sizes)
-        h_trus = DEFAULT_SIZE if DEFAULT_SIZE in ELEMENT_SIZES[mode] else ELEMENT_SIZES[mode][0]
-        data["trus_bundle_element_mm"] = h_trus
-        default_bundle = work / f"size{h_trus:g}" / "bundle.vtkhdf"
-        data["trus"] = _trus_rows(default_bundle, repeats)
+        grading = []
+        for far in FAR_SIZES[mode]:
+            # the default sizes, the box faces held as in the element-size sweep, against the same reference
+            r, secs = _build(patient, work, f"far{far:g}", {"box": {"far_element_size": far}, "fixed": {"method": "box_faces"}}, scene)
+            bundle = r.outdir / "bundle.vtkhdf"
+            fld, _ = _reference_displacement(bundle)
+            m = ref_mask & np.isfinite(fld).all(axis=-1)
+            grading.append({"far_element_mm": far, "mesh_nodes": r.records["mesh"].summary["nodes"],
+                            "kinv_s": r.records["kinv"].seconds, "bundle_mb": bundle.stat().st_size / 1e6,
+                            "step_ms": _step_ms(bundle), "build_s": secs,
+                            "fem_error_rel_l2": float(np.linalg.norm(fld[m] - ref_field[m]) / np.linalg.norm(ref_field[m]))})
+        front = pareto([g["mesh_nodes"] for g in grading], [g["fem_error_rel_l2"] for g in grading])
+        for g, f in zip(grading, front):
+            g["pareto"] = f
+        data["box_grading"] = grading
+        data["meshers"] = _mesher_comparison(patient, work, mode, repeats, scene)
+        data["trus"] = _trus_rows(default / "bundle.vtkhdf", repeats)
     data["stability"] = _stability_rows()
     _write(out, data)
     return data
@@ -389,6 +552,9 @@ def _write(out: Path, data: dict) -> None:
     ss = sizes[:-1]
     _plot(out / "element_size.png", [s["mesh_nodes"] for s in ss], [s["fem_error_rel_l2"] for s in ss],
           [f"{s['prostate_element_mm']:g} mm" for s in ss], "mesh nodes", "FEM displacement error (rel. L2)", [s["pareto"] for s in ss])
+    g = data["box_grading"]
+    _plot(out / "box_grading.png", [r["mesh_nodes"] for r in g], [r["fem_error_rel_l2"] for r in g],
+          [f"{r['far_element_mm']:g} mm" for r in g], "mesh nodes", "FEM displacement error (rel. L2)", [r["pareto"] for r in g])
     m = data["machine"]
     md = [f"# brachyprep bench ({data['mode']}) — {data['patient']}", "",
           f"machine: {m['platform']}, {m['cpus']} cores, python {m['python']}; "
@@ -408,6 +574,22 @@ def _write(out: Path, data: dict) -> None:
                  [[s["prostate_element_mm"], s["mesh_nodes"], s["stage_s"].get("mesh", 0.0), s["stage_s"].get("kinv", 0.0),
                    s["stage_s"].get("tag", 0.0), s["bundle_mb"], s["step_ms"],
                    "reference" if s.get("reference") else s["fem_error_rel_l2"], "*" if s["pareto"] else ""] for s in sizes]), "",
+          "## Box grading (the default sizes; box faces held, against the same reference)", "",
+          "The box's element size grows from box.element_size (14 mm) within 5 mm of the structures to the far size "
+          "at 30 mm and beyond; far = 14 mm is the thesis's uniform box.", "",
+          "![box grading](box_grading.png)", "",
+          _table(["far element mm", "mesh nodes", "K^-1 s", "bundle MB", "step ms", "FEM error", "pareto"],
+                 [[g["far_element_mm"], g["mesh_nodes"], g["kinv_s"], g["bundle_mb"], g["step_ms"], g["fem_error_rel_l2"],
+                   "*" if g["pareto"] else ""] for g in data["box_grading"]]), "",
+          "## Meshers on the same tiled surfaces (the default scene)", "",
+          f"Targets (issue 5): at most {TARGET['nodes']} nodes, dihedral angles within {TARGET['dihedral_min_deg']:g}-"
+          f"{TARGET['dihedral_max_deg']:g} degrees, aspect ratio at most {TARGET['aspect_ratio_max']:g}, every interface "
+          "triangle kept.  Thesis (GiD): 570 nodes, 2801 tets, 9.94 / 159.49 degrees, aspect ratio < 15.", "",
+          _table(["mesher", "nodes", "tets", "s (median)", "min dihedral", "max dihedral", "max aspect", "aspect > 10",
+                  "interface kept", "targets"],
+                 [[r["mesher"], r["nodes"], r["tets"], r["seconds"], r["dihedral_min_deg"], r["dihedral_max_deg"],
+                   r["aspect_ratio_max"], r["aspect_over_10"], r["interface_kept"], "yes" if r["targets"] else "no"]
+                  for r in data["meshers"]]), "",
           "## K^-1 mode and precision (the default scene)", "",
           "Displacement error: relative L2 over all nodes of a simulated insertion (D4 to 40 mm, rigid needle) "
           "against the full float64 inverse.", "",
@@ -415,19 +597,20 @@ def _write(out: Path, data: dict) -> None:
                  [[k["mode"], k["dtype"], k["kinv_s"], k["block_mb"], k["bundle_mb"], k["residual"], k["float32_error"],
                    "reference" if k["reference"] else k["displacement_error"]] for k in data["kinv"]]), "",
           "## Tag stride (the default scene)", "",
-          "The TRUS map stays exact at any stride (the walk corrects the coarser start elements); stride trades tag "
-          "time and bundle size against the margin shortcut, which needs stride 1.", "",
+          "The walk corrects the coarser start elements, so the TRUS map differs from stride 1 by rounding at most; "
+          "stride trades tag time and bundle size against the margin shortcut, which needs stride 1.", "",
           _table(["stride", "tag s", "bundle MB", "TRUS ms per frame", "grey difference from stride 1 (max)"],
                  [[t["stride"], t["tag_s"], t["bundle_mb"], t["trus_ms"], t["grey_difference_max"]] for t in data["tags"]]), "",
           f"## Growth with mesh size ({sizes[0]['mesh_nodes']} to {sizes[-1]['mesh_nodes']} nodes, the element-size sweep)", "",
           "b is fitted to seconds ~ nodes^b; peak memory is the process's resident high-water mark during the stage "
-          "(Linux VmHWM, reset before each stage; it includes what earlier stages left in memory).", "",
+          "(Linux VmHWM, reset before each stage; every variant is built in a fresh process, so it includes only what the "
+          "same build's earlier stages hold).", "",
           _table(["stage", "b", f"s at {sizes[0]['mesh_nodes']}", f"s at {sizes[-1]['mesh_nodes']}",
                   f"peak MiB at {sizes[0]['mesh_nodes']}", f"peak MiB at {sizes[-1]['mesh_nodes']}"],
                  [[k, v["exponent"], v["seconds_small"], v["seconds_large"],
                    "n/a" if v["peak_mb_small"] is None else v["peak_mb_small"],
                    "n/a" if v["peak_mb_large"] is None else v["peak_mb_large"]] for k, v in data["growth"].items()]), "",
-          f"## TRUS interpolation (640 x 480, the needle inserted 40 mm at {LOAD_HOLE}, the {data['trus_bundle_element_mm']:g} mm variant)", "",
+          f"## TRUS interpolation (640 x 480, the needle inserted 40 mm at {LOAD_HOLE}, the default scene)", "",
           _table(["interpolation", "ms per frame", "grey error mean", "grey error p99"],
                  [[t["interpolation"], t["ms"], t["grey_error_mean"], t["grey_error_p99"]] for t in data["trus"]]), "",
           "## Stability", "",
