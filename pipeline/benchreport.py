@@ -522,17 +522,24 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
             s["pareto"] = f
         data["element_size"] = sizes
         data["growth"] = _growth(sizes)
+        # Box grading at the default sizes and the default boundary (the prostate patch: with the surfaces
+        # kept it is the same node set in every build here), against a uniformly fine mesh of the same surfaces.
+        h_ref = ELEMENT_SIZES[mode][-1]
+        r, _ = _build(patient, work, "far-reference", {"structures": {"prostate": {"element_size": h_ref}},
+                                                       "box": {"element_size": BOX_FACTOR * h_ref, "far_element_size": BOX_FACTOR * h_ref}}, scene)
+        g_field, g_mask = _reference_displacement(r.outdir / "bundle.vtkhdf")
+        data["box_grading_reference"] = {"prostate_element_mm": h_ref, "box_element_mm": BOX_FACTOR * h_ref,
+                                         "mesh_nodes": r.records["mesh"].summary["nodes"]}
         grading = []
         for far in FAR_SIZES[mode]:
-            # the default sizes, the box faces held as in the element-size sweep, against the same reference
-            r, secs = _build(patient, work, f"far{far:g}", {"box": {"far_element_size": far}, "fixed": {"method": "box_faces"}}, scene)
+            r, secs = _build(patient, work, f"far{far:g}", {"box": {"far_element_size": far}}, scene)
             bundle = r.outdir / "bundle.vtkhdf"
             fld, _ = _reference_displacement(bundle)
-            m = ref_mask & np.isfinite(fld).all(axis=-1)
+            m = g_mask & np.isfinite(fld).all(axis=-1)
             grading.append({"far_element_mm": far, "mesh_nodes": r.records["mesh"].summary["nodes"],
                             "kinv_s": r.records["kinv"].seconds, "bundle_mb": bundle.stat().st_size / 1e6,
                             "step_ms": _step_ms(bundle), "build_s": secs,
-                            "fem_error_rel_l2": float(np.linalg.norm(fld[m] - ref_field[m]) / np.linalg.norm(ref_field[m]))})
+                            "fem_error_rel_l2": float(np.linalg.norm(fld[m] - g_field[m]) / np.linalg.norm(g_field[m]))})
         front = pareto([g["mesh_nodes"] for g in grading], [g["fem_error_rel_l2"] for g in grading])
         for g, f in zip(grading, front):
             g["pareto"] = f
@@ -574,9 +581,12 @@ def _write(out: Path, data: dict) -> None:
                  [[s["prostate_element_mm"], s["mesh_nodes"], s["stage_s"].get("mesh", 0.0), s["stage_s"].get("kinv", 0.0),
                    s["stage_s"].get("tag", 0.0), s["bundle_mb"], s["step_ms"],
                    "reference" if s.get("reference") else s["fem_error_rel_l2"], "*" if s["pareto"] else ""] for s in sizes]), "",
-          "## Box grading (the default sizes; box faces held, against the same reference)", "",
+          "## Box grading (the default sizes and boundary)", "",
           "The box's element size grows from box.element_size (14 mm) within 5 mm of the structures to the far size "
-          "at 30 mm and beyond; far = 14 mm is the thesis's uniform box.", "",
+          "at 30 mm and beyond; far = 14 mm is the thesis's uniform box.  FEM error as above, with the default "
+          "prostate patch held (the same node set in all these builds: the surfaces are kept), against a uniform mesh "
+          f"of prostate {data['box_grading_reference']['prostate_element_mm']:g} mm / box "
+          f"{data['box_grading_reference']['box_element_mm']:g} mm ({data['box_grading_reference']['mesh_nodes']} nodes).", "",
           "![box grading](box_grading.png)", "",
           _table(["far element mm", "mesh nodes", "K^-1 s", "bundle MB", "step ms", "FEM error", "pareto"],
                  [[g["far_element_mm"], g["mesh_nodes"], g["kinv_s"], g["bundle_mb"], g["step_ms"], g["fem_error_rel_l2"],

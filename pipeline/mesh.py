@@ -45,7 +45,7 @@ class MeshConfig:
     materials: tuple[tuple[str, str], ...]  # region name -> material name
     inside: tuple[tuple[str, str], ...]
     box_size: float = 14.0
-    box_far_size: float = 60.0
+    box_far_size: float = 40.0
     box_grading: tuple[float, float] = (5.0, 30.0)  # mm from the structures: box_size .. box_far_size
     box_inplane: str = "image"
     box_inplane_margin: float = 15.0

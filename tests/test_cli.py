@@ -206,8 +206,18 @@ def test_bench_quick_writes_the_report_with_real_numbers(tmp_path, capsys):
     # growth exponents are timings: only their presence is checked here (the numbers live in the report)
     assert set(data["growth"]) >= {"mesh", "kinv"} and np.isfinite(data["growth"]["kinv"]["exponent"])
     assert data["growth"]["kinv"]["peak_mb_large"] > 50  # MiB, measured per stage on Linux
+    # the box grading: the uniform 14 mm box against the default 60 mm far size, same reference as the sizes
+    uniform, graded = data["box_grading"]
+    assert (uniform["far_element_mm"], graded["far_element_mm"]) == (14.0, 60.0)
+    assert graded["mesh_nodes"] < 0.7 * uniform["mesh_nodes"] and graded["fem_error_rel_l2"] > uniform["fem_error_rel_l2"] > 0
+    assert uniform["pareto"] and graded["pareto"]
+    # the mesher comparison: the default meets issue 5's targets, the same mesh without the repair does not
+    default, bare = data["meshers"]
+    assert default["mesher"].endswith("(default)") and default["targets"] and default["nodes"] <= 600
+    assert not bare["targets"] and bare["dihedral_min_deg"] < 15.0 and bare["interface_kept"] == 1.0
     md = (out / "bench.md").read_text()
     assert "## Culling threshold" in md and "## Stability" in md and (out / "element_size.png").stat().st_size > 1000
+    assert "## Box grading" in md and "## Meshers" in md and (out / "box_grading.png").stat().st_size > 1000
 
 
 def test_pareto_front():

@@ -118,9 +118,10 @@ def sample_build(tmp_path_factory):
     return build(sample_dir(), outdir=tmp_path_factory.mktemp("mesh"))
 
 
-def test_sample_mesh_meets_the_issue_targets(sample_build):
-    """Issue 5's targets at the default sizes (the thesis's GiD mesh: 570 nodes, 9.94 / 159.49
-    degrees, aspect ratio up to 15); the margins are what the mesh must keep, not its exact values."""
+def test_sample_mesh_meets_the_quality_targets(sample_build):
+    """Issue 5's quality targets at the default sizes (the thesis's GiD mesh: 570 nodes, 9.94 / 159.49
+    degrees, aspect ratio up to 15); the margins are what the mesh must keep, not its exact values.
+    The node budget is the next test: the default box grading (40 mm far) keeps accuracy instead."""
     m = sample_build.artifacts["renumber"]
     assert m.region_names == ("box", "prostate", "urethra", "rectum")
     assert all(np.sum(m.region == i) > 50 for i in range(4))
@@ -129,7 +130,7 @@ def test_sample_mesh_meets_the_issue_targets(sample_build):
     L = quality.edge_lengths(m.points, m.tets).mean(axis=1)
     assert np.all(v > tol.degenerate_tet * L ** 3)  # right-handed, none degenerate
     s = quality.summary(m.points, m.tets)
-    assert len(m.points) <= 600
+    assert len(m.points) <= 700  # measured 679; the uniform 14 mm box of the thesis gives 1026
     assert s["dihedral_min_deg"] >= 15.0 and s["dihedral_max_deg"] <= 150.0
     assert s["aspect_ratio_max"] <= 10.0
     assert m.bandwidth_after < m.bandwidth_before / 2
@@ -138,6 +139,17 @@ def test_sample_mesh_meets_the_issue_targets(sample_build):
     assert report["prostate"]["hausdorff_mm"] == 0.0 and report["prostate"]["volume_change_pct"] == 0.0
     # the repair had work to do (gmsh alone leaves wedges at the urethra) and finished it
     assert report["repair"]["bad_before"] > 0 and report["repair"]["bad_after"] == 0
+
+
+def test_the_600_node_budget_with_the_coarser_box(tmp_path):
+    """box.far_element_size = 60 mm meets every issue-5 target, the node budget included (at a
+    displacement-error cost the bench's box-grading sweep reports)."""
+    res = build(sample_dir(), outdir=tmp_path, until="renumber", scene_overrides={"box": {"far_element_size": 60.0}})
+    m = res.artifacts["renumber"]
+    s = quality.summary(m.points, m.tets)
+    assert len(m.points) <= 600
+    assert s["dihedral_min_deg"] >= 15.0 and s["dihedral_max_deg"] <= 150.0 and s["aspect_ratio_max"] <= 10.0
+    assert all(c["conforming"] for c in m.conformity.values())
 
 
 def test_repair_leaves_surfaces_regions_and_volumes_alone(tmp_path):
@@ -201,10 +213,10 @@ def test_box_is_graded_and_grown_for_clearance(sample_build):
     allv = np.concatenate([s.vertices for s in sample_build.artifacts["tile"].surfaces])
     dist = np.min(np.linalg.norm(c[:, None, :] - allv[None, :, :], axis=2), axis=1)
     near, far = dist < 12.0, dist > 30.0
-    # 14 mm up to 5 mm from the structures, 60 mm beyond 30 mm, linear between: the faces nearest
-    # the rectum (7.5 mm) get about 19 mm, the far ones several times that
+    # 14 mm up to 5 mm from the structures, 40 mm beyond 30 mm, linear between: the faces nearest
+    # the rectum (7.5 mm) get about 17 mm, the far ones twice that
     assert near.sum() >= 5 and far.sum() >= 5
-    assert np.median(e[near]) < 0.6 * np.median(e[far]) and e.max() > 40.0
+    assert np.median(e[near]) < 0.7 * np.median(e[far]) and e.max() > 35.0
 
 
 def test_ungraded_box_and_bad_grading_config(tmp_path):
