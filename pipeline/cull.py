@@ -12,7 +12,8 @@ Two methods (scene ``cull.method``):
 
 Both never go below ``min_nodes`` per loop and refuse a removal whose new edge
 would cross an edge of any loop on the plane (no self-intersections, holes stay
-inside).  Written by hand because no library in the stack implements this
+inside).  A structure may set its own method, threshold and max_deviation
+(``structures.NAME.cull``, merged onto the ``cull`` section).  Written by hand because no library in the stack implements this
 specific rule (shapely's simplify is Douglas-Peucker, an error bound with no
 spacing criterion); a heap of edge lengths with lazy invalidation makes it
 O(n log n) per loop plus the O(n) crossing test per removal.

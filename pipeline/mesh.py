@@ -6,16 +6,25 @@ is one interface shared by the region inside and the region around it, so the
 mesh is conforming: each interface triangle is a face of exactly one tet on
 each side.  A structure ``inside`` another is a hole of its container's region.
 
+The box is the image's field of view (or the structures' bounds plus a margin)
+and the contoured planes plus ``box.axial_margin``, grown to keep
+``box.min_clearance`` around every structure.  Its element size is graded from
+``box.element_size`` near the structures to ``box.far_element_size`` at the
+faces (gmsh Distance -> Threshold fields, for the faces and the volume alike).
+
 Each structure's surface is kept as tiled (``surface = "keep"``, the default:
 its nodes are the culled contour nodes, as in the thesis) or remeshed to its
-element size (``"remesh"``, gmsh Frontal-Delaunay 2D); either way
-the vertex-sampled Hausdorff distance and volume change against the tiled
-surface are reported.  The volume is meshed by gmsh's advancing front
+element size (``"remesh"``, gmsh Frontal-Delaunay 2D, then offset along its
+normals to give back the volume the chords cut off); either way the
+vertex-sampled Hausdorff distance and volume change against the tiled surface
+are reported.  The volume is meshed by gmsh's advancing front
 (``mesh.algorithm = "frontal"``, Mesh.Algorithm3D = 4; ``"delaunay"`` and
 ``"hxt"`` selectable) with gmsh's and Netgen's optimisers, sized per region by
-constant size fields.  Fixed (Dirichlet) nodes: the thesis's patch of nodes on
-the first structure's surface (the prostate by default) around its most
-anterior point in the apical third, or the nodes on chosen box faces.
+constant size fields, then the few tets they cannot fix are repaired
+(:mod:`brachyprep.pipeline.meshrepair`).  Fixed (Dirichlet) nodes: the thesis's
+patch of nodes on the first structure's surface (the prostate by default)
+around its most anterior point in the apical third, or the nodes on chosen box
+faces.
 """
 
 from __future__ import annotations
