@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import os
 import platform
-import statistics
-import time
 from importlib import metadata
-from typing import Callable, Sequence
+from typing import Sequence
+
+from brachyprep.pipeline.benchreport import median_time  # noqa: F401 - re-exported for the scripts
 
 __all__ = ["machine_info", "median_time", "table"]
 
@@ -27,16 +27,6 @@ def machine_info() -> str:
             pass
     return (f"machine: {platform.platform()}, {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}, "
             f"BLAS: {blas}\nversions: {', '.join(versions)}")
-
-
-def median_time(fn: Callable[[], object], repeats: int = 5) -> tuple[float, object]:
-    """Median wall time (s) of ``repeats`` calls, and the last result."""
-    times, out = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
 
 
 def table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> str:

@@ -35,7 +35,7 @@ import numpy as np
 
 from brachyprep.pipeline.fsutil import atomic_write_text
 
-__all__ = ["run_bench", "pareto"]
+__all__ = ["run_bench", "pareto", "median_time", "mesher_rows"]
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +57,18 @@ MESHERS = {"full": [(a, o, r) for a in ("frontal", "delaunay", "hxt") for o, r i
 LOAD_HOLE = "D4"
 LOAD_N = 0.1
 LOAD_SIGMA = 4.0  # mm
+
+
+def median_time(fn, repeats: int = 5) -> tuple[float, object]:
+    """Median wall time (s) of ``repeats`` calls of ``fn``, and its last result (benchmarks/ use it too)."""
+    import statistics
+
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out
 
 
 def pareto(cost: list[float], error: list[float]) -> list[bool]:
@@ -381,19 +393,13 @@ def mesher_rows(surfaces, cfg, variants, repeats: int, others: bool = True) -> l
     fTetWild on the same piecewise-linear complex if installed: nodes, tets, median seconds, quality,
     the fraction of interface triangles kept, and whether issue 5's targets are met."""
     import dataclasses
-    import statistics
 
     from brachyprep.pipeline import gmshio, quality
     from brachyprep.pipeline.mesh import mesh
     from brachyprep.pipeline.renumber import right_handed
 
     def timed(fn):
-        ts, res = [], None
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            res = fn()
-            ts.append(time.perf_counter() - t0)
-        return statistics.median(ts), res
+        return median_time(fn, repeats)
 
     def row(name, t, pts, tets, interfaces):
         tets, _ = right_handed(pts, tets, degenerate=0.0)

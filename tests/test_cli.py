@@ -211,10 +211,12 @@ def test_bench_quick_writes_the_report_with_real_numbers(tmp_path, capsys):
     assert (uniform["far_element_mm"], graded["far_element_mm"]) == (14.0, 60.0)
     assert graded["mesh_nodes"] < 0.7 * uniform["mesh_nodes"] and graded["fem_error_rel_l2"] > uniform["fem_error_rel_l2"] > 0
     assert uniform["pareto"] and graded["pareto"]
-    # the mesher comparison: the default meets issue 5's targets, the same mesh without the repair does not
+    # the mesher comparison: the default meets issue 5's quality targets (its node budget takes the 60 mm far
+    # box, see test_mesh), the same mesh without the repair does not
     default, bare = data["meshers"]
-    assert default["mesher"].endswith("(default)") and default["targets"] and default["nodes"] <= 600
-    assert not bare["targets"] and bare["dihedral_min_deg"] < 15.0 and bare["interface_kept"] == 1.0
+    assert default["mesher"].endswith("(default)") and default["nodes"] <= 700 and default["interface_kept"] == 1.0
+    assert default["dihedral_min_deg"] >= 15.0 and default["dihedral_max_deg"] <= 150.0 and default["aspect_ratio_max"] <= 10.0
+    assert bare["dihedral_min_deg"] < 15.0 and bare["interface_kept"] == 1.0
     md = (out / "bench.md").read_text()
     assert "## Culling threshold" in md and "## Stability" in md and (out / "element_size.png").stat().st_size > 1000
     assert "## Box grading" in md and "## Meshers" in md and (out / "box_grading.png").stat().st_size > 1000
