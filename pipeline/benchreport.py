@@ -157,8 +157,44 @@ def _reference_displacement(bundle_path: Path):
         f = np.zeros((len(pts), 3))
         f[:, 0] = LOAD_N * dens / dens.sum()  # lateral (x)
         u = spla.splu(b.K().tocsc()).solve(f.ravel()).reshape(-1, 3)
-        field, sub_el = _voxel_field(u, tets, b.read("/tags/element"), b.dataset("/tags/weights"))
-        return field, np.where(sub_el >= 0, b.region[np.maximum(sub_el, 0)] == pro, False)
+        if "/tags/element" in b:
+            field, sub_el = _voxel_field(u, tets, b.read("/tags/element"), b.dataset("/tags/weights"))
+            return field, np.where(sub_el >= 0, b.region[np.maximum(sub_el, 0)] == pro, False)
+        # No image series (an RTSTRUCT-only patient): the same field on a fixed grid over the prostate.
+        field, el = _grid_field(u, pts, tets, pts[np.unique(tets[b.region == pro])])
+        return field, np.where(el >= 0, b.region[np.maximum(el, 0)] == pro, False)
+
+
+#: Spacing of the sample grid used instead of voxels when a patient has no image series (mm).
+GRID_SPACING = 2.0
+
+
+def _grid_field(u, pts, tets, target):
+    """u at the points of a GRID_SPACING grid over the bounding box of ``target`` (whole-millimetre
+    corners, so every mesh of the same surfaces samples the same points), NaN outside the mesh, and
+    the containing tet of each point (VTK's cell locator, via pyvista; barycentric weights here)."""
+    import pyvista as pv
+
+    lo = np.floor(target.min(axis=0))
+    hi = np.ceil(target.max(axis=0))
+    axes = [np.arange(a, b + 1e-9, GRID_SPACING) for a, b in zip(lo, hi)]
+    q = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    el = np.asarray(pv.UnstructuredGrid({pv.CellType.TETRA: tets}, pts).find_containing_cell(q), np.int64)
+    out = np.full((len(q), 3), np.nan)
+    ok = el >= 0
+    c = pts[tets[el[ok]]]
+    A = np.transpose(c[:, 1:] - c[:, :1], (0, 2, 1))
+    lam = np.linalg.solve(A, (q[ok] - c[:, 0])[..., None])[..., 0]
+    w = np.concatenate([1 - lam.sum(axis=1, keepdims=True), lam], axis=1)
+    out[ok] = np.einsum("ki,kij->kj", w, u[tets[el[ok]]])
+    return out, el
+
+
+def _has_images(bundle_path: Path) -> bool:
+    from brachyprep.runtime.bundle import open_bundle
+
+    with open_bundle(bundle_path) as b:
+        return "/tags/element" in b
 
 
 def _voxel_field(u, tets, el, wt, step: int = 4):
@@ -503,7 +539,9 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
         data["culling"] = cull
         default = work / "cull5"  # the scene's defaults (threshold 5 mm is the default)
         data["kinv"] = _kinv_rows(patient, work, default, mode, scene)
-        data["tags"] = _tag_rows(patient, work, default, mode, repeats, scene)
+        images = _has_images(default / "bundle.vtkhdf")
+        data["images"] = images
+        data["tags"] = _tag_rows(patient, work, default, mode, repeats, scene) if images else []
         sizes = []
         fields = []
         for h in ELEMENT_SIZES[mode]:
@@ -551,7 +589,7 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
             g["pareto"] = f
         data["box_grading"] = grading
         data["meshers"] = _mesher_comparison(patient, work, mode, repeats, scene)
-        data["trus"] = _trus_rows(default / "bundle.vtkhdf", repeats)
+        data["trus"] = _trus_rows(default / "bundle.vtkhdf", repeats) if images else []
     data["stability"] = _stability_rows()
     _write(out, data)
     return data
@@ -578,7 +616,11 @@ def _write(out: Path, data: dict) -> None:
                  [[c["threshold_mm"], c["contour_nodes"], c["hausdorff_mm"], c["volume_error_pct"], c["mesh_nodes"], c["kinv_s"],
                    c["build_s"], "*" if c["pareto"] else ""] for c in cull]), "",
           f"## Element size (prostate h, box {BOX_FACTOR:g} h)", "",
-          f"FEM error: relative L2 of the displacement over the tagged voxels inside the prostate (every 4th pixel) "
+          ("FEM error: relative L2 of the displacement over the tagged voxels inside the prostate (every 4th pixel) "
+           if data.get("images", True) else
+           f"FEM error (no image series: sampled on a {GRID_SPACING:g} mm grid over the prostate instead of voxels): "
+           "relative L2 of the displacement inside the prostate ")
+          + 
           f"under a {LOAD_N} N lateral load (Gaussian density, {LOAD_SIGMA:g} mm wide) on hole {LOAD_HOLE}'s path mid-gland, "
           "against the finest mesh (the last row).  These builds hold the box faces zmin, zmax, ymin (the same boundary "
           "for every mesh; the default prostate patch is a node set that changes with the mesh).", "",
@@ -612,7 +654,7 @@ def _write(out: Path, data: dict) -> None:
           _table(["mode", "dtype", "K^-1 s", "block MB", "bundle MB", "residual", "float32 error", "displacement error"],
                  [[k["mode"], k["dtype"], k["kinv_s"], k["block_mb"], k["bundle_mb"], k["residual"], k["float32_error"],
                    "reference" if k["reference"] else k["displacement_error"]] for k in data["kinv"]]), "",
-          "## Tag stride (the default scene)", "",
+          "## Tag stride (the default scene)" + ("" if data.get("images", True) else ": skipped, no image series"), "",
           "The walk corrects the coarser start elements, so the TRUS map differs from stride 1 by rounding at most; "
           "stride trades tag time and bundle size against the margin shortcut, which needs stride 1.", "",
           _table(["stride", "tag s", "bundle MB", "TRUS ms per frame", "grey difference from stride 1 (max)"],
@@ -626,7 +668,8 @@ def _write(out: Path, data: dict) -> None:
                  [[k, v["exponent"], v["seconds_small"], v["seconds_large"],
                    "n/a" if v["peak_mb_small"] is None else v["peak_mb_small"],
                    "n/a" if v["peak_mb_large"] is None else v["peak_mb_large"]] for k, v in data["growth"].items()]), "",
-          f"## TRUS interpolation (640 x 480, the needle inserted 40 mm at {LOAD_HOLE}, the default scene)", "",
+          f"## TRUS interpolation (the needle inserted 40 mm at {LOAD_HOLE}, the default scene)"
+          + ("" if data.get("images", True) else ": skipped, no image series"), "",
           _table(["interpolation", "ms per frame", "grey error mean", "grey error p99"],
                  [[t["interpolation"], t["ms"], t["grey_error_mean"], t["grey_error_p99"]] for t in data["trus"]]), "",
           "## Stability", "",

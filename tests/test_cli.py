@@ -229,6 +229,28 @@ def test_pareto_front():
     assert pareto([1, 1], [2, 2]) == [True, True]
 
 
+def test_grid_field_interpolates_a_linear_field_exactly():
+    """Without an image series the bench samples the FEM field on a 2 mm grid: barycentric
+    interpolation in VTK-located tets must reproduce a linear field to rounding, and mark points
+    outside the mesh."""
+    import scipy.spatial
+
+    from brachyprep.pipeline.benchreport import _grid_field
+
+    rng = np.random.default_rng(3)
+    pts = np.vstack([np.stack(np.meshgrid(*[[0.0, 10.0]] * 3, indexing="ij"), -1).reshape(-1, 3), rng.uniform(1, 9, (40, 3))])
+    tets = scipy.spatial.Delaunay(pts).simplices.astype(np.int64)
+    A = np.array([[0.1, -0.2, 0.3], [0.05, 0.0, -0.1], [0.2, 0.1, 0.0]])
+    u = pts @ A.T + [1.0, 2.0, 3.0]
+    target = np.array([[1.0, 1.0, 1.0], [12.0, 9.0, 9.0]])  # the grid runs past the cube along x
+    field, el = _grid_field(u, pts, tets, target)
+    grid = np.stack(np.meshgrid(np.arange(1, 12.1, 2.0), np.arange(1, 9.1, 2.0), np.arange(1, 9.1, 2.0), indexing="ij"), -1).reshape(-1, 3)
+    inside = grid[:, 0] <= 10.0
+    assert np.array_equal(el >= 0, inside)
+    assert np.allclose(field[inside], grid[inside] @ A.T + [1.0, 2.0, 3.0], atol=1e-12)
+    assert np.all(np.isnan(field[~inside]))
+
+
 def test_bench_on_a_missing_patient_dir_is_one_line_and_leaves_nothing(tmp_path, capsys):
     out = tmp_path / "bench"
     assert main(["bench", str(tmp_path / "nope"), "-o", str(out)]) == 2
