@@ -253,8 +253,9 @@ def _trus_rows(bundle_path: Path, repeats: int) -> list[dict]:
         return rows
 
 
-def _stability_rows() -> list[dict]:
-    """FEM and needle hard cases on small meshes: condition numbers, residuals and errors."""
+def _stability_rows(bundle_path: Path | None = None) -> list[dict]:
+    """FEM and needle hard cases on small meshes: condition numbers, residuals and errors; with a
+    bundle, also 10,000 boundary-condition switches on its compliance along the D4 path."""
     from brachyprep.runtime import fem
     from brachyprep.runtime.needle import NeedleModel, needle_diameter
 
@@ -291,6 +292,27 @@ def _stability_rows() -> list[dict]:
         case(f"Poisson's ratio {nu}", np.full(len(tets), 0.06), np.full(len(tets), nu))
     for ratio in (1e2, 1e4, 1e6):
         case(f"stiffness ratio {ratio:.0e}", np.where(inner, 0.06 * ratio, 0.06), np.full(len(tets), 0.45))
+    # An element with a small dihedral angle: two tets on an equilateral base, one with its apex at the
+    # height that gives `angle` at the base edges (tests/test_kinv.py has the same case).
+    from brachyprep.pipeline.kinv import solve_columns
+    from brachyprep.pipeline.renumber import right_handed
+
+    for angle in (5.0, 2.0):
+        base = np.array([[0, 0, 0], [2, 0, 0], [1, np.sqrt(3), 0]], float)
+        c = base.mean(axis=0)
+        pts = np.vstack([base, [c[0], c[1], c[1] * np.tan(np.radians(angle))], [c[0], c[1], -1.6]])
+        tt, _ = right_handed(pts, np.array([[0, 1, 2, 3], [0, 1, 2, 4]]))
+        K = fem.apply_dirichlet(fem.assemble_stiffness(pts, tt, np.full(2, 0.06), np.full(2, 0.45)), np.array([0, 1, 2]))
+        X, _ = solve_columns(K, np.array([3, 4]))
+        E = np.zeros_like(X)
+        E[[9, 10, 11, 12, 13, 14], np.arange(6)] = 1
+        R = K @ X - E
+        rows.append({"case": f"element with a {angle:g} degree dihedral", "condition": float(np.linalg.cond(K.toarray())),
+                     "residual": float(np.linalg.norm(R) / np.linalg.norm(E)),
+                     "backward_error": float(np.linalg.norm(R) / (abs(K).max() * np.linalg.norm(X))),
+                     "finite": bool(np.all(np.isfinite(X)))})
+    if bundle_path is not None:
+        rows.append(_switch_row(bundle_path))
     for E in (50000.0, 250000.0):
         for nu in (0.2, 0.45):
             nd = NeedleModel.build(length=100.0, diameter=needle_diameter(18), youngs_modulus=E, poissons_ratio=nu, sections=20)
@@ -301,6 +323,28 @@ def _stability_rows() -> list[dict]:
             rows.append({"case": f"needle E {E / 1000:g} GPa, nu {nu}", "condition": float(np.linalg.cond(nd.C)),
                          "residual": abs(u[0] / eb - 1), "backward_error": abs(u[1] / u[0]), "finite": bool(np.all(np.isfinite(u)))})
     return rows
+
+
+def _switch_row(bundle_path: Path, switches: int = 10_000) -> dict:
+    """10,000 random boundary-condition switches (rank-one updates, thesis App. B) on the compliance of
+    the 12 K^-1 nodes nearest the D4 path: the drift of the working matrix from a fresh one."""
+    from brachyprep.runtime.bundle import open_bundle
+    from brachyprep.runtime.simulate import Simulator
+    from brachyprep.runtime.working import WorkingSystem, working_matrix
+
+    with open_bundle(bundle_path) as b:
+        xy = Simulator(b, needle="rigid").hole_xy(LOAD_HOLE)
+        nodes = b.kinv_nodes()
+        pick = nodes[np.argsort(np.linalg.norm(b.points[nodes, :2] - xy, axis=1))[:12]]
+        C = b.compliance(pick, pick)
+    C = 0.5 * (C + C.T)
+    w = WorkingSystem(C)
+    for i in np.random.default_rng(7).integers(0, len(C), switches):
+        w.switch(int(i))
+    fresh = working_matrix(C, w.force_known)
+    drift = float(np.linalg.norm(w.KW - fresh) / np.linalg.norm(fresh))
+    return {"case": f"{switches:,} boundary-condition switches", "condition": float(np.linalg.cond(C)),
+            "residual": drift, "backward_error": drift / float(np.linalg.cond(fresh)), "finite": bool(np.all(np.isfinite(w.KW)))}
 
 
 def _insertion_displacements(bundle_path: Path) -> np.ndarray:
@@ -590,7 +634,7 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
         data["box_grading"] = grading
         data["meshers"] = _mesher_comparison(patient, work, mode, repeats, scene)
         data["trus"] = _trus_rows(default / "bundle.vtkhdf", repeats) if images else []
-    data["stability"] = _stability_rows()
+        data["stability"] = _stability_rows(default / "bundle.vtkhdf")
     _write(out, data)
     return data
 
@@ -674,7 +718,9 @@ def _write(out: Path, data: dict) -> None:
                  [[t["interpolation"], t["ms"], t["grey_error_mean"], t["grey_error_p99"]] for t in data["trus"]]), "",
           "## Stability", "",
           "FEM rows: a 5 x 5 x 9-node block, 2 mm tets, base fixed: condition number of K, relative residual "
-          "||K X - I|| / sqrt(n) and backward error of the inverse.  Needle rows: condition number of the knot "
+          "||K X - I|| / sqrt(n) and backward error of the inverse.  Small-dihedral rows: two tets, the solve's relative "
+          "residual.  Switch row: condition number of the compliance C (12 nodes along the D4 path), relative drift of "
+          "the updated working matrix from a fresh one (residual column) and that drift over cond (backward-error column).  Needle rows: condition number of the knot "
           "compliance, Euler-Bernoulli error of the tip deflection (residual column) and orthogonal coupling "
           "(backward-error column).", "",
           _table(["case", "condition", "residual / EB error", "backward error / coupling", "finite"],

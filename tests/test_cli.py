@@ -197,7 +197,7 @@ def test_bench_quick_writes_the_report_with_real_numbers(tmp_path, capsys):
     assert sizes[-1]["reference"] and sizes[0]["mesh_nodes"] < sizes[-1]["mesh_nodes"]
     assert 0.0 < sizes[0]["fem_error_rel_l2"] < 0.2 and sizes[-1]["fem_error_rel_l2"] == 0.0
     assert {t["interpolation"] for t in data["trus"]} == {"nearest", "linear", "cubic"}
-    assert all(r["finite"] for r in data["stability"]) and len(data["stability"]) == 11
+    assert all(r["finite"] for r in data["stability"]) and len(data["stability"]) == 14
     k64, k32 = data["kinv"]
     assert (k64["dtype"], k32["dtype"]) == ("float64", "float32") and k32["block_mb"] < 0.6 * k64["block_mb"]
     assert 0 < k32["displacement_error"] < 1e-5  # float32 K^-1 moves the simulated tissue by < 1e-5 relative
