@@ -347,6 +347,71 @@ def _switch_row(bundle_path: Path, switches: int = 10_000) -> dict:
             "residual": drift, "backward_error": drift / float(np.linalg.cond(fresh)), "finite": bool(np.all(np.isfinite(w.KW)))}
 
 
+def _geometry_rows(work: Path) -> list[dict]:
+    """The contour and meshing hard cases of tests/test_stability.py, built end to end on small
+    synthetic patients (samples/synthetic.py): outcome, mesh size and quality, and the case's own
+    error measure."""
+    from brachyprep.pipeline import quality
+    from brachyprep.pipeline.build import build
+    from brachyprep.runtime.errors import BrachyprepError
+    from brachyprep.samples.generate import sample_dir
+    from brachyprep.samples.synthetic import circle, make_patient
+
+    zs = (0.0, 5.0, 10.0, 15.0, 20.0)
+    sample_scene = (sample_dir() / "scene.toml").read_text()
+    cases = [
+        ("contour planes 0.01 mm apart", {"prostate": {**{z: [circle(40, 40, 15)] for z in zs}, 10.01: [circle(40, 40, 14.5)]}}, None),
+        ("2 mm urethra meshed at 7 mm", {"prostate": {z: [circle(40, 40, 15)] for z in zs}, "urethra": {z: [circle(40, 40, 1.0, 12)] for z in zs}},
+         sample_scene.replace("element_size = 3.5\n", "element_size = 7.0\n")),
+        ("structures 0.5 mm apart", {"prostate": {z: [circle(40, 40, 15)] for z in zs}, "rectum": {z: [circle(40, 61.5, 6)] for z in zs}}, None),
+        ("one ROI as two lobes 0.5 mm apart", {"prostate": {z: [circle(30, 40, 9.75), circle(50, 40, 9.75)] for z in zs}}, None),
+    ]
+    rows = []
+    for i, (name, rois, scene_text) in enumerate(cases):
+        root = make_patient(work / f"geometry{i}" / "patient", rois)
+        scene = None
+        if scene_text is not None:
+            scene = work / f"geometry{i}" / "scene.toml"
+            scene.write_text(scene_text)
+        row = {"case": name}
+        try:
+            r = build(root, outdir=work / f"geometry{i}" / "out", scene_file=scene, until="renumber")
+        except BrachyprepError as exc:
+            rows.append({**row, "outcome": f"error: {exc}"})
+            continue
+        m = r.artifacts["renumber"]
+        q = quality.summary(m.points, m.tets)
+        row.update(outcome="built", nodes=int(len(m.points)), dihedral_min_deg=q["dihedral_min_deg"], dihedral_max_deg=q["dihedral_max_deg"],
+                   conforming=all(c["conforming"] for c in m.conformity.values()))
+        if i == 0:
+            s = r.artifacts["extract"].structures[0]
+            merged = [p for p in s.planes if abs(p.z - 10.005) < 1e-9]
+            row["measure"] = "merged plane's area / a single drawing's - 1"
+            row["error"] = float(merged[0].area / s.planes[0].area - 1) if merged else float("nan")
+        elif i == 1:
+            ure = m.tets[m.region == list(m.region_names).index("urethra")]
+            surf = r.artifacts["tile"].surface("urethra")
+            v = float(np.abs(quality.signed_volumes(m.points, ure)).sum())
+            row["measure"] = "meshed urethra volume / tiled - 1"
+            row["error"] = v / abs(surf_volume(surf.vertices, surf.faces)) - 1
+        elif i == 2:
+            cons = r.records["tile"].summary["consistency"]["prostate / rectum"]
+            shared = set(m.tets[m.region == 1].ravel().tolist()) & set(m.tets[m.region == 2].ravel().tolist())
+            row["measure"] = f"overlap {cons['overlap_mm3']:g} mm^3, gap {cons['min_gap_mm']:.2f} mm; nodes shared"
+            row["error"] = float(len(shared))
+        else:
+            row["measure"] = "bodies tiled (2 expected) - 2"
+            row["error"] = float(r.records["tile"].summary["structures"]["prostate"]["bodies"] - 2)
+        rows.append(row)
+    return rows
+
+
+def surf_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Signed volume (mm^3) enclosed by a closed triangle surface."""
+    p = vertices[faces]
+    return float(np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6.0)
+
+
 def _insertion_displacements(bundle_path: Path) -> np.ndarray:
     from brachyprep.runtime.bundle import open_bundle
     from brachyprep.runtime.simulate import Simulator
@@ -635,6 +700,7 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
         data["meshers"] = _mesher_comparison(patient, work, mode, repeats, scene)
         data["trus"] = _trus_rows(default / "bundle.vtkhdf", repeats) if images else []
         data["stability"] = _stability_rows(default / "bundle.vtkhdf")
+        data["geometry_stability"] = _geometry_rows(work)
     _write(out, data)
     return data
 
@@ -724,6 +790,11 @@ def _write(out: Path, data: dict) -> None:
           "compliance, Euler-Bernoulli error of the tip deflection (residual column) and orthogonal coupling "
           "(backward-error column).", "",
           _table(["case", "condition", "residual / EB error", "backward error / coupling", "finite"],
-                 [[r["case"], r["condition"], r["residual"], r["backward_error"], r["finite"]] for r in data["stability"]]), ""]
+                 [[r["case"], r["condition"], r["residual"], r["backward_error"], r["finite"]] for r in data["stability"]]), "",
+          "Contour and meshing cases (small synthetic patients, built to renumbering): each builds, or fails with a "
+          "one-line error; the error column is the case's own measure.", "",
+          _table(["case", "outcome", "nodes", "min dihedral", "max dihedral", "conforming", "measure", "error"],
+                 [[r["case"], r["outcome"], r.get("nodes", ""), r.get("dihedral_min_deg", ""), r.get("dihedral_max_deg", ""),
+                   r.get("conforming", ""), r.get("measure", ""), r.get("error", "")] for r in data["geometry_stability"]]), ""]
     atomic_write_text(out / "bench.md", "\n".join(md))
     atomic_write_text(out / "bench.json", json.dumps(data, indent=1, default=float))

@@ -217,6 +217,11 @@ def test_bench_quick_writes_the_report_with_real_numbers(tmp_path, capsys):
     assert default["mesher"].endswith("(default)") and default["nodes"] <= 700 and default["interface_kept"] == 1.0
     assert default["dihedral_min_deg"] >= 15.0 and default["dihedral_max_deg"] <= 150.0 and default["aspect_ratio_max"] <= 10.0
     assert bare["dihedral_min_deg"] < 15.0 and bare["interface_kept"] == 1.0
+    geo = {r["case"]: r for r in data["geometry_stability"]}
+    assert len(geo) == 4 and all(r["outcome"] == "built" and r["conforming"] for r in geo.values())
+    assert abs(geo["contour planes 0.01 mm apart"]["error"]) < 1e-9  # united, not holed
+    assert abs(geo["2 mm urethra meshed at 7 mm"]["error"]) < 0.02  # keeps its tiled volume
+    assert geo["structures 0.5 mm apart"]["error"] == 0.0 and geo["one ROI as two lobes 0.5 mm apart"]["error"] == 0.0
     md = (out / "bench.md").read_text()
     assert "## Culling threshold" in md and "## Stability" in md and (out / "element_size.png").stat().st_size > 1000
     assert "## Box grading" in md and "## Meshers" in md and (out / "box_grading.png").stat().st_size > 1000
