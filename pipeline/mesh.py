@@ -63,6 +63,7 @@ class MeshConfig:
     algorithm: str = "frontal"
     optimize: bool = True
     repair: bool = True
+    fallback: str = "delaunay"  # algorithm tried when the repair leaves poor tets; "none": never
     fixed_method: str = "prostate_patch"
     patch_radius: float = 8.0
     box_faces: tuple[str, ...] = ("zmin", "zmax", "ymin")
@@ -82,7 +83,7 @@ def configure(scene: Scene) -> MeshConfig:
         box_size=float(box["element_size"]), box_far_size=float(box["far_element_size"]),
         box_grading=tuple(float(x) for x in box["grading_distance"]), box_inplane=box["inplane"], box_inplane_margin=float(box["inplane_margin"]),
         box_axial_margin=float(box["axial_margin"]), box_clearance=float(box["min_clearance"]), algorithm=m["algorithm"], optimize=bool(m["optimize"]),
-        repair=bool(m["repair"]),
+        repair=bool(m["repair"]), fallback=m["fallback"],
         fixed_method=fx["method"], patch_radius=float(fx["patch_radius"]),
         box_faces=tuple(fx["box_faces"]),
         corridor_size=m["needle_corridor_size"], corridor_reach=float(scene.get("kinv.reach")),
@@ -242,7 +243,7 @@ def _corridor(surfaces: SurfaceSet, cfg: MeshConfig, target: str) -> tuple[gmshi
     return corridor, {"holes": sorted(holes), "size_mm": corridor.size, "reach_mm": corridor.reach}
 
 
-@register_stage("mesh", inputs=("tile",), configure=configure, version="2")
+@register_stage("mesh", inputs=("tile",), configure=configure, version="3")
 def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
     """Conforming tetrahedral mesh of the box and every scene structure (gmsh advancing front)."""
     t0 = time.perf_counter()
@@ -291,13 +292,32 @@ def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
     corridor, corridor_info = (None, {})
     if cfg.corridor_size is not None:
         corridor, corridor_info = _corridor(surfaces, cfg, names[0])
-    pts, tets, region, tris = gmshio.mesh_regions(
-        surf_list, volumes, algorithm=cfg.algorithm, optimize=cfg.optimize, size_max=max(cfg.box_size, cfg.box_far_size),
-        corridor=corridor, grading=grading if cfg.box_far_size > cfg.box_size else None,
-    )
-    if cfg.repair:
-        pts, tets, region, rep = meshrepair.repair(pts, tets, region, tris[1:], box=box, box_tris=tris[0])
+    def volume_mesh(algorithm: str):
+        out = gmshio.mesh_regions(
+            surf_list, volumes, algorithm=algorithm, optimize=cfg.optimize, size_max=max(cfg.box_size, cfg.box_far_size),
+            corridor=corridor, grading=grading if cfg.box_far_size > cfg.box_size else None,
+        )
+        if not cfg.repair:
+            return out, None
+        p, t, r, rep = meshrepair.repair(out[0], out[1], out[2], out[3][1:], box=box, box_tris=out[3][0])
+        return (p, t, r, out[3]), rep
+
+    (pts, tets, region, tris), rep = volume_mesh(cfg.algorithm)
+    if rep is not None:
         report["repair"] = rep.as_dict()
+        if rep.bad_after and cfg.fallback not in ("none", cfg.algorithm):
+            # The advancing front leaves a small region nearly empty of nodes (the prostate alone: 14 interior
+            # nodes), and tets spanning it between four surface nodes are beyond local repair; the same
+            # surfaces meshed by the fallback algorithm are kept instead when that is better.
+            alt, alt_rep = volume_mesh(cfg.fallback)
+            better = (alt_rep.bad_after, -alt_rep.min_dihedral_after) < (rep.bad_after, -rep.min_dihedral_after)
+            report["fallback"] = {"algorithm": cfg.fallback, "poor_tets": alt_rep.bad_after, "kept": bool(better),
+                                  "poor_tets_of_" + cfg.algorithm: rep.bad_after}
+            log.info("mesh: %s left %d poor tets after the repair; %s leaves %d: keeping %s", cfg.algorithm, rep.bad_after,
+                     cfg.fallback, alt_rep.bad_after, cfg.fallback if better else cfg.algorithm)
+            if better:
+                (pts, tets, region, tris), rep = alt, alt_rep
+                report["repair"] = rep.as_dict()
     if corridor_info:
         report["needle_corridor"] = corridor_info
     if grown:

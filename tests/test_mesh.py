@@ -152,6 +152,25 @@ def test_the_600_node_budget_with_the_coarser_box(tmp_path):
     assert all(c["conforming"] for c in m.conformity.values())
 
 
+def test_the_prostate_alone_falls_back_to_delaunay_and_meets_the_targets(tmp_path):
+    """The thesis's own case.  The advancing front leaves the 42 mm gland nearly empty of nodes, with
+    tets spanning it between four capsule nodes that the repair cannot fix (measured: 12 left, 11.2 deg);
+    the Delaunay mesh of the same surfaces, repaired, is kept instead and meets every target."""
+    over = {"structures": {"urethra": {"aliases": ["absent-1"]}, "rectum": {"aliases": ["absent-2"]}}}
+    res = build(sample_dir(), outdir=tmp_path, until="renumber", scene_overrides=over)
+    fb = res.artifacts["mesh"].surface_report["fallback"]
+    assert fb["algorithm"] == "delaunay" and fb["kept"] and fb["poor_tets_of_frontal"] > 0 and fb["poor_tets"] == 0
+    m = res.artifacts["renumber"]
+    s = quality.summary(m.points, m.tets)
+    assert m.region_names == ("box", "prostate")
+    assert len(m.points) <= 570  # the thesis's count for this case
+    assert s["dihedral_min_deg"] >= 15.0 and s["dihedral_max_deg"] <= 150.0 and s["aspect_ratio_max"] <= 10.0
+    assert all(c["conforming"] for c in m.conformity.values())
+    none = build(sample_dir(), outdir=tmp_path / "none", until="mesh", scene_overrides={**over, "mesh": {"fallback": "none"}})
+    assert "fallback" not in none.artifacts["mesh"].surface_report
+    assert none.artifacts["mesh"].surface_report["repair"]["bad_after"] > 0
+
+
 def test_repair_leaves_surfaces_regions_and_volumes_alone(tmp_path):
     """Without the repair gmsh's mesh has tets outside 16-148 degrees; repairing it removes them
     while every surface triangle, every region's volume and the conformity stay exactly as they were."""
