@@ -46,7 +46,7 @@ def main(argv=None) -> int:
                 [[r["mesher"], r["nodes"], r["tets"], r["seconds"], base / r["seconds"], r["dihedral_min_deg"], r["dihedral_max_deg"],
                   r["aspect_ratio_max"], r["aspect_over_10"], r["interface_kept"], "yes" if r["targets"] else "no"] for r in rows]))
     print("thesis (GiD, advancing front): 570 nodes, 2801 tets, dihedral 9.94 / 159.49 deg, aspect ratio < 15")
-    d = next(r for r in rows if r["mesher"].endswith("(default)"))
+    d = next(r for r in rows if "(default)" in r["mesher"])
     print(f"brachyprep default against the thesis: {d['nodes']} / 570 nodes ({d['nodes'] / 570:.2f}x), "
           f"min dihedral {d['dihedral_min_deg']:.2f} vs 9.94 deg ({d['dihedral_min_deg'] - 9.94:+.2f}), "
           f"max dihedral {d['dihedral_max_deg']:.2f} vs 159.49 deg ({d['dihedral_max_deg'] - 159.49:+.2f}), "

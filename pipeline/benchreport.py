@@ -563,11 +563,13 @@ def mesher_rows(surfaces, cfg, variants, repeats: int, others: bool = True) -> l
 
     rows, ref = [], None
     for algo, opt, rep in variants:
-        c = dataclasses.replace(cfg, algorithm=algo, optimize=opt, repair=rep)
+        default = (algo, opt, rep) == (cfg.algorithm, cfg.optimize, cfg.repair)
+        # each algorithm on its own: no fallback to another one, except in the default row
+        c = dataclasses.replace(cfg, algorithm=algo, optimize=opt, repair=rep, fallback=cfg.fallback if default else "none")
         t, m = timed(lambda: mesh(surfaces, c))
         label = f"gmsh {algo}" + ("" if opt else ", no optimisation") + (" + repair" if rep else ", no repair")
-        if (algo, opt, rep) == (cfg.algorithm, cfg.optimize, cfg.repair):
-            label += " (default)"
+        if default:
+            label += " (default)" + (" [kept the fallback's mesh]" if m.surface_report.get("fallback", {}).get("kept") else "")
         rows.append(row(label, t, m.points, m.tets, [tr for _, tr in m.interfaces]))
         ref = m if ref is None else ref
     if not others or ref is None:

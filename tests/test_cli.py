@@ -214,7 +214,7 @@ def test_bench_quick_writes_the_report_with_real_numbers(tmp_path, capsys):
     # the mesher comparison: the default meets issue 5's quality targets (its node budget takes the 60 mm far
     # box, see test_mesh), the same mesh without the repair does not
     default, bare = data["meshers"]
-    assert default["mesher"].endswith("(default)") and default["nodes"] <= 700 and default["interface_kept"] == 1.0
+    assert "(default)" in default["mesher"] and default["nodes"] <= 700 and default["interface_kept"] == 1.0
     assert default["dihedral_min_deg"] >= 15.0 and default["dihedral_max_deg"] <= 150.0 and default["aspect_ratio_max"] <= 10.0
     assert bare["dihedral_min_deg"] < 15.0 and bare["interface_kept"] == 1.0
     geo = {r["case"]: r for r in data["geometry_stability"]}
