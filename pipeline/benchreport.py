@@ -172,21 +172,17 @@ GRID_SPACING = 2.0
 def _grid_field(u, pts, tets, target):
     """u at the points of a GRID_SPACING grid over the bounding box of ``target`` (whole-millimetre
     corners, so every mesh of the same surfaces samples the same points), NaN outside the mesh, and
-    the containing tet of each point (VTK's cell locator, via pyvista; barycentric weights here)."""
-    import pyvista as pv
+    the containing tet of each point (the tag stage's locate and barycentric weights)."""
+    from brachyprep.pipeline.tag import barycentric, locate
 
     lo = np.floor(target.min(axis=0))
     hi = np.ceil(target.max(axis=0))
     axes = [np.arange(a, b + 1e-9, GRID_SPACING) for a, b in zip(lo, hi)]
     q = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    el = np.asarray(pv.UnstructuredGrid({pv.CellType.TETRA: tets}, pts).find_containing_cell(q), np.int64)
+    el = locate(pts, tets, q)
     out = np.full((len(q), 3), np.nan)
     ok = el >= 0
-    c = pts[tets[el[ok]]]
-    A = np.transpose(c[:, 1:] - c[:, :1], (0, 2, 1))
-    lam = np.linalg.solve(A, (q[ok] - c[:, 0])[..., None])[..., 0]
-    w = np.concatenate([1 - lam.sum(axis=1, keepdims=True), lam], axis=1)
-    out[ok] = np.einsum("ki,kij->kj", w, u[tets[el[ok]]])
+    out[ok] = np.einsum("ki,kij->kj", barycentric(pts, tets, el[ok], q[ok]), u[tets[el[ok]]])
     return out, el
 
 
@@ -351,7 +347,7 @@ def _geometry_rows(work: Path) -> list[dict]:
     """The contour and meshing hard cases of tests/test_stability.py, built end to end on small
     synthetic patients (samples/synthetic.py): outcome, mesh size and quality, and the case's own
     error measure."""
-    from brachyprep.pipeline import quality
+    from brachyprep.pipeline import quality, surfcheck
     from brachyprep.pipeline.build import build
     from brachyprep.runtime.errors import BrachyprepError
     from brachyprep.samples.generate import sample_dir
@@ -393,7 +389,7 @@ def _geometry_rows(work: Path) -> list[dict]:
             surf = r.artifacts["tile"].surface("urethra")
             v = float(np.abs(quality.signed_volumes(m.points, ure)).sum())
             row["measure"] = "meshed urethra volume / tiled - 1"
-            row["error"] = v / abs(surf_volume(surf.vertices, surf.faces)) - 1
+            row["error"] = v / abs(surfcheck.volume(surf.vertices, surf.faces)) - 1
         elif i == 2:
             cons = r.records["tile"].summary["consistency"]["prostate / rectum"]
             shared = set(m.tets[m.region == 1].ravel().tolist()) & set(m.tets[m.region == 2].ravel().tolist())
@@ -404,12 +400,6 @@ def _geometry_rows(work: Path) -> list[dict]:
             row["error"] = float(r.records["tile"].summary["structures"]["prostate"]["bodies"] - 2)
         rows.append(row)
     return rows
-
-
-def surf_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Signed volume (mm^3) enclosed by a closed triangle surface."""
-    p = vertices[faces]
-    return float(np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6.0)
 
 
 def _insertion_displacements(bundle_path: Path) -> np.ndarray:
@@ -543,9 +533,6 @@ def mesher_rows(surfaces, cfg, variants, repeats: int, others: bool = True) -> l
     from brachyprep.pipeline.mesh import mesh
     from brachyprep.pipeline.renumber import right_handed
 
-    def timed(fn):
-        return median_time(fn, repeats)
-
     def row(name, t, pts, tets, interfaces):
         tets, _ = right_handed(pts, tets, degenerate=0.0)
         q = quality.summary(pts, tets)
@@ -566,7 +553,7 @@ def mesher_rows(surfaces, cfg, variants, repeats: int, others: bool = True) -> l
         default = (algo, opt, rep) == (cfg.algorithm, cfg.optimize, cfg.repair)
         # each algorithm on its own: no fallback to another one, except in the default row
         c = dataclasses.replace(cfg, algorithm=algo, optimize=opt, repair=rep, fallback=cfg.fallback if default else "none")
-        t, m = timed(lambda: mesh(surfaces, c))
+        t, m = median_time(lambda: mesh(surfaces, c), repeats)
         label = f"gmsh {algo}" + ("" if opt else ", no optimisation") + (" + repair" if rep else ", no repair")
         if default:
             label += " (default)" + (" [kept the fallback's mesh]" if m.surface_report.get("fallback", {}).get("kept") else "")
@@ -599,7 +586,7 @@ def mesher_rows(surfaces, cfg, variants, repeats: int, others: bool = True) -> l
                 tg.add_region(rid, p, vol)
             return tg.tetrahedralize(plc=True, quality=True, minratio=1.5, mindihedral=15.0, regionattrib=True, nobisect=True)
 
-        t, res = timed(run_tetgen)
+        t, res = median_time(run_tetgen, repeats)
         # TetGen numbers its output points so that the input points come first.
         rows.append(row("TetGen -pq1.5/15 -Y, regions", t, res[0], np.asarray(res[1], np.int64), interfaces))
     except ImportError:
@@ -607,7 +594,7 @@ def mesher_rows(surfaces, cfg, variants, repeats: int, others: bool = True) -> l
     try:
         import pytetwild
 
-        t, res = timed(lambda: pytetwild.tetrahedralize(V, F, edge_length_abs=cfg.box_size / 2, quiet=True))
+        t, res = median_time(lambda: pytetwild.tetrahedralize(V, F, edge_length_abs=cfg.box_size / 2, quiet=True), repeats)
         rows.append(row(f"fTetWild, {cfg.box_size / 2:g} mm edge", t, res[0], np.asarray(res[1], np.int64), interfaces))
     except ImportError:
         log.info("bench: fTetWild not installed (pip install pytetwild); left out of the mesher comparison")

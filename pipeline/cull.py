@@ -205,8 +205,8 @@ def cull(contours: ContourSet, cfg: CullConfig) -> CullResult:
     """Cull contour nodes closer than the threshold (thesis 3.1.3), reporting the deviation."""
     structures, stats = [], {}
     for s in contours.structures:
-        new, st = _cull_structure(s, cfg.for_structure(s.name))
         own = cfg.for_structure(s.name)
+        new, st = _cull_structure(s, own)
         st["method"], st["threshold_mm"] = own.method, own.threshold
         structures.append(new)
         stats[s.name] = st

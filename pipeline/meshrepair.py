@@ -23,7 +23,6 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import minimize
 
 from brachyprep.pipeline import quality
 from brachyprep.runtime.tolerances import tol
@@ -60,15 +59,13 @@ def _badness(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
                               tol.repair_aspect_weight * (aspect - tol.repair_max_aspect)])
 
 
-#: Faces opposite vertices 0..3, ordered so their normals point outward for a right-handed tet.
-_OUT_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
 #: For each edge of _EDGES, the two faces (opposite the other two vertices) that meet at it.
 _EDGE_FACES = (np.array([2, 1, 1, 0, 0, 0]), np.array([3, 3, 2, 3, 2, 1]))
 
 
-#: The six edges as (from, to) corner indices, in _EDGES order; the four outward face normals of
-#: a right-handed tet as cross products of those edges: n_k = E[A_k] x E[B_k] (face opposite k).
-_EA, _EB = np.array([0, 0, 0, 1, 1, 2]), np.array([1, 2, 3, 2, 3, 3])
+#: The six edges' (from, to) corners as index arrays; the four outward face normals of a
+#: right-handed tet as cross products of those edges: n_k = E[A_k] x E[B_k] (face opposite k).
+_EA, _EB = np.array(_EDGES).T
 _NA, _NB = np.array([3, 2, 0, 1]), np.array([4, 1, 2, 0])
 
 
@@ -104,6 +101,8 @@ class _Budget:
         self.runs = runs
 
     def minimize(self, score, x0: np.ndarray, simplex: np.ndarray):
+        from scipy.optimize import minimize  # here, not at import: it costs 0.4 s of every CLI start-up
+
         if self.runs <= 0:
             return None
         self.runs -= 1
@@ -127,22 +126,11 @@ def _acceptable(old: tuple, new: tuple) -> bool:
             and all(n >= min(o, 0.0) for o, n in zip(old, new)))
 
 
-def _worst(points: np.ndarray, tets: np.ndarray) -> float:
-    return _worst_of(points[tets])
-
-
-def _orient(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    t = tets.copy()
-    neg = quality.signed_volumes(points, t) < 0
-    t[neg, 2], t[neg, 3] = tets[neg, 3], tets[neg, 2]
-    return t
-
-
 def _split_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: set, budget: _Budget) -> tuple | None:
     """Try the interior edges of tet k, longest first; return (new node, star tet indices, children with
     -1 for the new node) for the first split that improves the worst tet around the edge, else None."""
     tet = T[k]
-    L = np.linalg.norm(P[tet[[b for _, b in _EDGES]]] - P[tet[[a for a, _ in _EDGES]]], axis=1)
+    L = np.linalg.norm(P[tet[_EB]] - P[tet[_EA]], axis=1)
     for e in np.argsort(-L)[:tol.repair_edges]:
         a, b = int(tet[_EDGES[e][0]]), int(tet[_EDGES[e][1]])
         if (min(a, b), max(a, b)) in surf_edges:
@@ -228,7 +216,9 @@ def repair(points: np.ndarray, tets: np.ndarray, region: np.ndarray, surface_tri
     """
     max_nodes = tol.repair_max_nodes if max_nodes is None else max_nodes
     P = np.asarray(points, float).copy()
-    T = _orient(P, np.asarray(tets, np.int64))
+    from brachyprep.pipeline.renumber import right_handed  # here: renumber imports the mesh stage, which imports us
+
+    T, _ = right_handed(P, tets, degenerate=0.0)  # degenerate tets are renumber's error, not ours
     R = np.asarray(region).copy()
     all_tris = list(surface_tris) + ([box_tris] if box_tris is not None else [])
     fixed = np.unique(np.concatenate([np.asarray(t).ravel() for t in surface_tris])) if surface_tris else np.zeros(0, np.int64)

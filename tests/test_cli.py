@@ -243,7 +243,9 @@ def test_grid_field_interpolates_a_linear_field_exactly():
 
     rng = np.random.default_rng(3)
     pts = np.vstack([np.stack(np.meshgrid(*[[0.0, 10.0]] * 3, indexing="ij"), -1).reshape(-1, 3), rng.uniform(1, 9, (40, 3))])
-    tets = scipy.spatial.Delaunay(pts).simplices.astype(np.int64)
+    from brachyprep.pipeline.renumber import right_handed
+
+    tets, _ = right_handed(pts, scipy.spatial.Delaunay(pts).simplices)  # as in every bundle
     A = np.array([[0.1, -0.2, 0.3], [0.05, 0.0, -0.1], [0.2, 0.1, 0.0]])
     u = pts @ A.T + [1.0, 2.0, 3.0]
     target = np.array([[1.0, 1.0, 1.0], [12.0, 9.0, 9.0]])  # the grid runs past the cube along x
