@@ -97,11 +97,18 @@ class _Built:
 
 #: A variant is built by this program in a fresh interpreter, so each stage's peak resident memory
 #: is its own and not what earlier builds of the sweep left behind.
+#: A bad-input error goes back as one tagged stderr line, so the bench can report it as the build would.
+_ERROR_TAG = "brachyprep-bench-error: "
 _BUILD_PROGRAM = (
     "import json, sys\n"
     "from brachyprep.pipeline.build import build\n"
+    "from brachyprep.runtime.errors import BrachyprepError\n"
     "a = json.loads(sys.argv[1])\n"
-    "build(a['patient'], outdir=a['outdir'], scene_file=a['scene'], scene_overrides=a['overrides'])\n"
+    "try:\n"
+    "    build(a['patient'], outdir=a['outdir'], scene_file=a['scene'], scene_overrides=a['overrides'])\n"
+    "except BrachyprepError as exc:\n"
+    f"    print({_ERROR_TAG!r} + json.dumps(str(exc)), file=sys.stderr)\n"
+    "    sys.exit(2)\n"
 )
 
 
@@ -118,9 +125,13 @@ def _build(patient: Path, work: Path, name: str, overrides: dict, scene: Path | 
     proc = subprocess.run([sys.executable, "-c", _BUILD_PROGRAM, args], capture_output=True, text=True)
     secs = time.perf_counter() - t0
     if proc.returncode != 0:
-        last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
-        raise BrachyprepError(f"bench: building variant '{name}' of {patient} failed: {last}",
-                              hint=f"run brachyprep build {patient} with the same scene to see the error")
+        lines = proc.stderr.strip().splitlines() or ["(no output)"]
+        tagged = [ln[len(_ERROR_TAG):] for ln in lines if ln.startswith(_ERROR_TAG)]
+        if tagged:  # bad input: the build's own message, which names the fix
+            raise BrachyprepError(f"bench: variant '{name}': {json.loads(tagged[-1])}")
+        # anything else is an internal failure (exit 1, as the build itself would give), not bad input
+        raise RuntimeError(f"bench: building variant '{name}' of {patient} failed: {lines[-1]} "
+                           f"(run brachyprep build {patient} with the same scene and --debug to see it)")
     record = json.loads((outdir / "build.json").read_text())
     recs = {n: _Record(r["status"], float(r["seconds"]), r.get("peak_rss_mb"), r.get("summary") or {})
             for n, r in record["stages"].items()}
