@@ -6,8 +6,10 @@ Every variant is a real build of the patient directory with scene overrides.  Sw
   original contours, volume error, mesh nodes, K^-1 time;
 * **element size** (prostate h, box 2 h) -> mesh nodes, build time per stage, bundle size, one simulation step,
   and the FEM error: relative L2 of the displacement over the tagged voxels inside the prostate
-  under a reference load (0.1 N lateral, a Gaussian force density of 4 mm width about template hole
-  D4's path mid-gland, lumped onto the nodes), against the finest mesh of the sweep;
+  under each of 27 reference loads (0.1 N along x, y or z, a Gaussian force density of 4 mm width
+  about template hole C3's, D4's or E5's path at 30, 50 and 70 % of the gland's length, lumped onto
+  the nodes), against the finest mesh of the sweep; the median and the largest are reported (one
+  load alone ranks meshes a few nodes apart by where their nodes happen to fall);
 * **box grading** (far element size 14-90 mm at the default sizes) -> mesh nodes, K^-1 time, step,
   and the FEM error against the same reference;
 * **meshers** (gmsh Frontal / Delaunay / HXT with and without optimisation and repair, TetGen and
@@ -50,11 +52,15 @@ ELEMENT_SIZES = {"full": [10.0, 7.0, 5.0, 4.0, 3.0, 2.0], "quick": [7.0, 4.0]}
 BOX_FACTOR = 2.0
 DEFAULT_SIZE = 7.0  # the sample scene's prostate element size: TRUS is timed on that variant
 #: Box grading: the far element size at the box faces (mm); equal to box.element_size (14) = uniform.
-FAR_SIZES = {"full": [14.0, 28.0, 40.0, 60.0, 90.0], "quick": [14.0, 60.0]}
+FAR_SIZES = {"full": [14.0, 28.0, 40.0, 50.0, 60.0, 90.0], "quick": [14.0, 60.0]}
 #: Meshers compared on the same tiled surfaces (algorithm, gmsh optimisers, brachyprep repair).
 MESHERS = {"full": [(a, o, r) for a in ("frontal", "delaunay", "hxt") for o, r in ((True, True), (True, False), (False, False))],
            "quick": [("frontal", True, True), ("frontal", True, False)]}
-LOAD_HOLE = "D4"
+LOAD_HOLE = "D4"  # the insertion timed by the step and TRUS rows
+#: The FEM error's reference loads: a Gaussian force density about each hole's path at each depth
+#: (fraction of the prostate's extent along z), along each axis.
+LOAD_HOLES = ("C3", "D4", "E5")
+LOAD_DEPTHS = (0.3, 0.5, 0.7)
 LOAD_N = 0.1
 LOAD_SIGMA = 4.0  # mm
 
@@ -142,8 +148,9 @@ def _structure_summary(r, name: str = "prostate") -> dict:
     return r.records["tile"].summary["structures"][name]
 
 
-def _reference_displacement(bundle_path: Path):
-    """The displacement (mm) under the reference load at every 4th tagged voxel, and which of them lie in the prostate."""
+def _load_fields(bundle_path: Path):
+    """The displacement (mm) under each reference load (LOAD_HOLES x LOAD_DEPTHS x the three axes) at
+    every 4th tagged voxel, (loads, ..., 3), and which of those voxels lie in the prostate."""
     import scipy.sparse.linalg as spla
 
     from brachyprep.runtime.bundle import open_bundle
@@ -151,12 +158,9 @@ def _reference_displacement(bundle_path: Path):
 
     with open_bundle(bundle_path) as b:
         sim = Simulator(b, needle="rigid")
-        xy = sim.hole_xy(LOAD_HOLE)
         pts, tets = b.points, b.tets
-        names = b.region_names
-        pro = names.index("prostate")
+        pro = b.region_names.index("prostate")
         zs = pts[np.unique(tets[b.region == pro])][:, 2]
-        p = np.array([xy[0], xy[1], 0.5 * (zs.min() + zs.max())])
         # A smooth load: a point force makes a singular field whose discretisation error depends on where
         # the nodes happen to fall, not on h.  So the force density is a Gaussian of width LOAD_SIGMA about
         # the point, lumped onto the nodes by their share of the tet volumes, and scaled to LOAD_N in total.
@@ -164,16 +168,34 @@ def _reference_displacement(bundle_path: Path):
         vol = np.abs(np.einsum("ij,ij->i", np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]), q[:, 3] - q[:, 0])) / 6
         lumped = np.zeros(len(pts))
         np.add.at(lumped, tets, np.repeat(vol[:, None] / 4, 4, axis=1))
-        dens = lumped * np.exp(-np.sum((pts - p) ** 2, axis=1) / (2 * LOAD_SIGMA ** 2))
-        f = np.zeros((len(pts), 3))
-        f[:, 0] = LOAD_N * dens / dens.sum()  # lateral (x)
-        u = spla.splu(b.K().tocsc()).solve(f.ravel()).reshape(-1, 3)
+        lu = spla.splu(b.K().tocsc())
+        us = []
+        for hole in LOAD_HOLES:
+            xy = sim.hole_xy(hole)
+            for depth in LOAD_DEPTHS:
+                p = np.array([xy[0], xy[1], zs.min() + depth * (zs.max() - zs.min())])
+                dens = lumped * np.exp(-np.sum((pts - p) ** 2, axis=1) / (2 * LOAD_SIGMA ** 2))
+                for axis in range(3):
+                    f = np.zeros((len(pts), 3))
+                    f[:, axis] = LOAD_N * dens / dens.sum()
+                    us.append(lu.solve(f.ravel()).reshape(-1, 3))
         if "/tags/element" in b:
-            field, sub_el = _voxel_field(u, tets, b.read("/tags/element"), b.dataset("/tags/weights"))
-            return field, np.where(sub_el >= 0, b.region[np.maximum(sub_el, 0)] == pro, False)
-        # No image series (an RTSTRUCT-only patient): the same field on a fixed grid over the prostate.
-        field, el = _grid_field(u, pts, tets, pts[np.unique(tets[b.region == pro])])
-        return field, np.where(el >= 0, b.region[np.maximum(el, 0)] == pro, False)
+            el, wt = b.read("/tags/element"), b.dataset("/tags/weights")
+            fields = [_voxel_field(u, tets, el, wt) for u in us]
+        else:  # no image series (an RTSTRUCT-only patient): the same fields on a fixed grid over the prostate
+            target = pts[np.unique(tets[b.region == pro])]
+            fields = [_grid_field(u, pts, tets, target) for u in us]
+        sub_el = fields[0][1]
+        return np.stack([f for f, _ in fields]), np.where(sub_el >= 0, b.region[np.maximum(sub_el, 0)] == pro, False)
+
+
+def _fem_error(fields: np.ndarray, reference: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+    """(median, largest) over the loads of the relative L2 displacement error on the masked points
+    that both meshes cover."""
+    m = mask & np.isfinite(fields).all(axis=(0, -1))
+    err = np.linalg.norm((fields[:, m] - reference[:, m]).reshape(len(fields), -1), axis=1) \
+        / np.linalg.norm(reference[:, m].reshape(len(fields), -1), axis=1)
+    return float(np.median(err)), float(err.max())
 
 
 #: Spacing of the sample grid used instead of voxels when a patient has no image series (mm).
@@ -660,15 +682,14 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
                                                             "box": {"element_size": BOX_FACTOR * h, "far_element_size": BOX_FACTOR * h},
                                                             "fixed": {"method": "box_faces"}}, scene)
             bundle = r.outdir / "bundle.vtkhdf"
-            fields.append(_reference_displacement(bundle))
+            fields.append(_load_fields(bundle))
             sizes.append({"prostate_element_mm": h, "mesh_nodes": r.records["mesh"].summary["nodes"],
                           "stage_s": {n: rec.seconds for n, rec in r.records.items()},
                           "stage_peak_mb": {n: rec.peak_rss_mb for n, rec in r.records.items()},
                           "bundle_mb": bundle.stat().st_size / 1e6, "step_ms": _step_ms(bundle), "build_s": secs})
         ref_field, ref_mask = fields[-1]
         for row, (fld, _) in zip(sizes, fields):
-            m = ref_mask & np.isfinite(fld).all(axis=-1)
-            row["fem_error_rel_l2"] = float(np.linalg.norm(fld[m] - ref_field[m]) / np.linalg.norm(ref_field[m]))
+            row["fem_error_rel_l2"], row["fem_error_max"] = _fem_error(fld, ref_field, ref_mask)
         sizes[-1]["reference"] = True
         front = pareto([s["mesh_nodes"] for s in sizes[:-1]], [s["fem_error_rel_l2"] for s in sizes[:-1]]) + [False]
         for s, f in zip(sizes, front):
@@ -680,19 +701,19 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
         h_ref = ELEMENT_SIZES[mode][-1]
         r, _ = _build(patient, work, "far-reference", {"structures": {"prostate": {"element_size": h_ref}},
                                                        "box": {"element_size": BOX_FACTOR * h_ref, "far_element_size": BOX_FACTOR * h_ref}}, scene)
-        g_field, g_mask = _reference_displacement(r.outdir / "bundle.vtkhdf")
+        g_field, g_mask = _load_fields(r.outdir / "bundle.vtkhdf")
         data["box_grading_reference"] = {"prostate_element_mm": h_ref, "box_element_mm": BOX_FACTOR * h_ref,
                                          "mesh_nodes": r.records["mesh"].summary["nodes"]}
         grading = []
         for far in FAR_SIZES[mode]:
             r, secs = _build(patient, work, f"far{far:g}", {"box": {"far_element_size": far}}, scene)
             bundle = r.outdir / "bundle.vtkhdf"
-            fld, _ = _reference_displacement(bundle)
-            m = g_mask & np.isfinite(fld).all(axis=-1)
+            fld, _ = _load_fields(bundle)
+            err, err_max = _fem_error(fld, g_field, g_mask)
             grading.append({"far_element_mm": far, "mesh_nodes": r.records["mesh"].summary["nodes"],
                             "kinv_s": r.records["kinv"].seconds, "bundle_mb": bundle.stat().st_size / 1e6,
                             "step_ms": _step_ms(bundle), "build_s": secs,
-                            "fem_error_rel_l2": float(np.linalg.norm(fld[m] - g_field[m]) / np.linalg.norm(g_field[m]))})
+                            "fem_error_rel_l2": err, "fem_error_max": err_max})
         front = pareto([g["mesh_nodes"] for g in grading], [g["fem_error_rel_l2"] for g in grading])
         for g, f in zip(grading, front):
             g["pareto"] = f
@@ -712,10 +733,10 @@ def _write(out: Path, data: dict) -> None:
           [f"{c['threshold_mm']:g} mm" for c in cull], "mesh nodes", "Hausdorff to the contours (mm)", [c["pareto"] for c in cull])
     ss = sizes[:-1]
     _plot(out / "element_size.png", [s["mesh_nodes"] for s in ss], [s["fem_error_rel_l2"] for s in ss],
-          [f"{s['prostate_element_mm']:g} mm" for s in ss], "mesh nodes", "FEM displacement error (rel. L2)", [s["pareto"] for s in ss])
+          [f"{s['prostate_element_mm']:g} mm" for s in ss], "mesh nodes", "FEM displacement error (rel. L2, median of the loads)", [s["pareto"] for s in ss])
     g = data["box_grading"]
     _plot(out / "box_grading.png", [r["mesh_nodes"] for r in g], [r["fem_error_rel_l2"] for r in g],
-          [f"{r['far_element_mm']:g} mm" for r in g], "mesh nodes", "FEM displacement error (rel. L2)", [r["pareto"] for r in g])
+          [f"{r['far_element_mm']:g} mm" for r in g], "mesh nodes", "FEM displacement error (rel. L2, median of the loads)", [r["pareto"] for r in g])
     m = data["machine"]
     md = [f"# brachyprep bench ({data['mode']}) — {data['patient']}", "",
           f"machine: {m['platform']}, {m['cpus']} cores, python {m['python']}; "
@@ -731,14 +752,18 @@ def _write(out: Path, data: dict) -> None:
            f"FEM error (no image series: sampled on a {GRID_SPACING:g} mm grid over the prostate instead of voxels): "
            "relative L2 of the displacement inside the prostate ")
           + 
-          f"under a {LOAD_N} N lateral load (Gaussian density, {LOAD_SIGMA:g} mm wide) on hole {LOAD_HOLE}'s path mid-gland, "
-          "against the finest mesh (the last row).  These builds hold the box faces zmin, zmax, ymin (the same boundary "
+          f"under {3 * len(LOAD_HOLES) * len(LOAD_DEPTHS)} loads of {LOAD_N} N each (along x, y and z; Gaussian density, "
+          f"{LOAD_SIGMA:g} mm wide, about hole {', '.join(LOAD_HOLES)}'s path at "
+          f"{', '.join(f'{100 * d:g}' for d in LOAD_DEPTHS)} % of the gland's length), against the finest mesh (the last row): the median and "
+          "the largest over the loads.  These builds hold the box faces zmin, zmax, ymin (the same boundary "
           "for every mesh; the default prostate patch is a node set that changes with the mesh).", "",
           "![element size](element_size.png)", "",
-          _table(["prostate element mm", "mesh nodes", "mesh s", "K^-1 s", "tag s", "bundle MB", "step ms", "FEM error", "pareto"],
+          _table(["prostate element mm", "mesh nodes", "mesh s", "K^-1 s", "tag s", "bundle MB", "step ms", "FEM error (median)",
+                  "FEM error (max)", "pareto"],
                  [[s["prostate_element_mm"], s["mesh_nodes"], s["stage_s"].get("mesh", 0.0), s["stage_s"].get("kinv", 0.0),
                    s["stage_s"].get("tag", 0.0), s["bundle_mb"], s["step_ms"],
-                   "reference" if s.get("reference") else s["fem_error_rel_l2"], "*" if s["pareto"] else ""] for s in sizes]), "",
+                   "reference" if s.get("reference") else s["fem_error_rel_l2"], "" if s.get("reference") else s["fem_error_max"],
+                   "*" if s["pareto"] else ""] for s in sizes]), "",
           "## Box grading (the default sizes and boundary)", "",
           "The box's element size grows from box.element_size (14 mm) within 5 mm of the structures to the far size "
           "at 30 mm and beyond; far = 14 mm is the thesis's uniform box.  FEM error as above, with the default "
@@ -746,9 +771,9 @@ def _write(out: Path, data: dict) -> None:
           f"of prostate {data['box_grading_reference']['prostate_element_mm']:g} mm / box "
           f"{data['box_grading_reference']['box_element_mm']:g} mm ({data['box_grading_reference']['mesh_nodes']} nodes).", "",
           "![box grading](box_grading.png)", "",
-          _table(["far element mm", "mesh nodes", "K^-1 s", "bundle MB", "step ms", "FEM error", "pareto"],
+          _table(["far element mm", "mesh nodes", "K^-1 s", "bundle MB", "step ms", "FEM error (median)", "FEM error (max)", "pareto"],
                  [[g["far_element_mm"], g["mesh_nodes"], g["kinv_s"], g["bundle_mb"], g["step_ms"], g["fem_error_rel_l2"],
-                   "*" if g["pareto"] else ""] for g in data["box_grading"]]), "",
+                   g["fem_error_max"], "*" if g["pareto"] else ""] for g in data["box_grading"]]), "",
           "## Meshers on the same tiled surfaces (the default scene)", "",
           f"Targets (issue 5): at most {TARGET['nodes']} nodes, dihedral angles within {TARGET['dihedral_min_deg']:g}-"
           f"{TARGET['dihedral_max_deg']:g} degrees, aspect ratio at most {TARGET['aspect_ratio_max']:g}, every interface "

@@ -262,12 +262,6 @@ def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
                 "surface, which brachyprep does not build yet",
                 hint=f"leave '{b}' out of the scene, or correct the contours so they keep apart",
             )
-    if cfg.box_far_size < cfg.box_size or cfg.box_grading[1] < cfg.box_grading[0]:
-        raise MeshingError(
-            f"box.far_element_size = {cfg.box_far_size:g} mm is below box.element_size = {cfg.box_size:g} mm, "
-            f"or box.grading_distance = {list(cfg.box_grading)} is not increasing",
-            hint="set box.far_element_size >= box.element_size and box.grading_distance = [start, end] with start <= end",
-        )
     attractors = np.concatenate([s.vertices for s in surfaces.surfaces])
     grading = gmshio.Grading(points=attractors, near=cfg.box_size, far=cfg.box_far_size,
                              start=cfg.box_grading[0], end=cfg.box_grading[1])

@@ -210,9 +210,22 @@ def _check_references(data: Mapping[str, Any], source: str) -> None:
             raise ConfigError(
                 f"{source}: structures.{sname}.inside: '{inside}' is not a scene structure; structures: {', '.join(sorted(structures))}"
             )
-    box_mat = data["box"]["material"]
+    box = data["box"]
+    box_mat = box["material"]
     if box_mat not in materials:
         raise ConfigError(f"{source}: box.material: '{box_mat}' is not a defined material; defined: {', '.join(names)}")
+    if box["far_element_size"] < box["element_size"]:
+        raise ConfigError(
+            f"{source}: box.far_element_size = {box['far_element_size']:g} mm is below box.element_size = "
+            f"{box['element_size']:g} mm (the box's size grows from element_size near the structures to far_element_size)",
+            hint=f"set box.far_element_size >= {box['element_size']:g} (equal: a uniform box)",
+        )
+    start, end = box["grading_distance"]
+    if end < start:
+        raise ConfigError(
+            f"{source}: box.grading_distance = [{start:g}, {end:g}] is not increasing",
+            hint="give [start, end] in mm with start <= end",
+        )
     tmpl = data["template"]
     if tmpl["center_column"] not in tmpl["columns"]:
         raise ConfigError(

@@ -195,6 +195,7 @@ def test_bench_quick_writes_the_report_with_real_numbers(tmp_path, capsys):
     assert cull[0]["contour_nodes"] > cull[1]["contour_nodes"] and cull[0]["hausdorff_mm"] < cull[1]["hausdorff_mm"]
     assert sizes[-1]["reference"] and sizes[0]["mesh_nodes"] < sizes[-1]["mesh_nodes"]
     assert 0.0 < sizes[0]["fem_error_rel_l2"] < 0.2 and sizes[-1]["fem_error_rel_l2"] == 0.0
+    assert sizes[0]["fem_error_max"] > sizes[0]["fem_error_rel_l2"]  # the worst of the 27 loads above their median
     assert {t["interpolation"] for t in data["trus"]} == {"nearest", "linear", "cubic"}
     assert all(r["finite"] for r in data["stability"]) and len(data["stability"]) == 14
     k64, k32 = data["kinv"]
@@ -205,7 +206,7 @@ def test_bench_quick_writes_the_report_with_real_numbers(tmp_path, capsys):
     # growth exponents are timings: only their presence is checked here (the numbers live in the report)
     assert set(data["growth"]) >= {"mesh", "kinv"} and np.isfinite(data["growth"]["kinv"]["exponent"])
     assert data["growth"]["kinv"]["peak_mb_large"] > 50  # MiB, measured per stage on Linux
-    # the box grading: the uniform 14 mm box against the default 60 mm far size, same reference as the sizes
+    # the box grading: the uniform 14 mm box against a 60 mm far size (--quick's two rows)
     uniform, graded = data["box_grading"]
     assert (uniform["far_element_mm"], graded["far_element_mm"]) == (14.0, 60.0)
     assert graded["mesh_nodes"] < 0.7 * uniform["mesh_nodes"] and graded["fem_error_rel_l2"] > uniform["fem_error_rel_l2"] > 0

@@ -11,7 +11,7 @@ from brachyprep.pipeline import meshrepair, quality
 from brachyprep.pipeline.build import build
 from brachyprep.pipeline.mesh import MeshConfig, box_bounds, fixed_nodes
 from brachyprep.pipeline.renumber import bandwidth, node_elements, rcm_order, right_handed
-from brachyprep.runtime.errors import MeshingError
+from brachyprep.runtime.errors import ConfigError, MeshingError
 from brachyprep.runtime.tolerances import tol
 from brachyprep.samples.generate import sample_dir
 
@@ -244,8 +244,12 @@ def test_ungraded_box_and_bad_grading_config(tmp_path):
     tris = _box_triangles(m)
     e = np.linalg.norm(m.points[tris] - m.points[np.roll(tris, 1, axis=1)], axis=2)
     assert np.percentile(e, 95) < 1.5 * 14.0
-    with pytest.raises(MeshingError, match=r"box.far_element_size = 10 mm is below box.element_size = 14 mm"):
+    # refused by the scene check, before any stage runs (nothing written)
+    with pytest.raises(ConfigError, match=r"box.far_element_size = 10 mm is below box.element_size = 14 mm"):
         build(sample_dir(), outdir=tmp_path / "b", until="mesh", scene_overrides={"box": {"far_element_size": 10.0}})
+    assert not (tmp_path / "b").exists()
+    with pytest.raises(ConfigError, match=r"box.grading_distance = \[30, 5\] is not increasing"):
+        build(sample_dir(), outdir=tmp_path / "g", scene_overrides={"box": {"grading_distance": [30.0, 5.0]}})
 
 
 def test_rectum_is_culled_by_its_own_keys(sample_build):
