@@ -627,7 +627,17 @@ def mesher_rows(surfaces, cfg, variants, repeats: int, others: bool = True) -> l
     try:
         import pytetwild
 
-        t, res = median_time(lambda: pytetwild.tetrahedralize(V, F, edge_length_abs=cfg.box_size / 2, quiet=True), repeats)
+        def run_ftetwild():
+            # fTetWild writes __tracked_surface.stl into the working directory: give it a scratch one
+            with tempfile.TemporaryDirectory(prefix="brachyprep-ftetwild-") as scratch:
+                here = os.getcwd()
+                os.chdir(scratch)
+                try:
+                    return pytetwild.tetrahedralize(V, F, edge_length_abs=cfg.box_size / 2, quiet=True)
+                finally:
+                    os.chdir(here)
+
+        t, res = median_time(run_ftetwild, repeats)
         rows.append(row(f"fTetWild, {cfg.box_size / 2:g} mm edge", t, res[0], np.asarray(res[1], np.int64), interfaces))
     except ImportError:
         log.info("bench: fTetWild not installed (pip install pytetwild); left out of the mesher comparison")
