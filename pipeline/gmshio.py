@@ -102,8 +102,11 @@ def remesh_surface(vertices: np.ndarray, faces: np.ndarray, size: float, feature
     """Remesh a closed triangle surface to a target edge length (mm) with gmsh (Frontal-Delaunay 2D)."""
     with session("remesh") as gmsh:
         _add_discrete_surface(gmsh, vertices, faces)
-        gmsh.model.mesh.classifySurfaces(np.radians(feature_angle), True, True, np.pi)
-        gmsh.model.mesh.createGeometry()
+        try:
+            gmsh.model.mesh.classifySurfaces(np.radians(feature_angle), True, True, np.pi)
+            gmsh.model.mesh.createGeometry()
+        except Exception as exc:  # gmsh raises plain Exception, e.g. for a patch that is not a disk
+            raise MeshingError(f"gmsh could not parametrise the surface for remeshing ({exc})") from None
         gmsh.model.geo.synchronize()
         gmsh.option.setNumber("Mesh.MeshSizeMin", 0.5 * size)
         gmsh.option.setNumber("Mesh.MeshSizeMax", size)

@@ -174,7 +174,11 @@ def _remesh_volume_preserving(tiled: tuple[np.ndarray, np.ndarray], size: float,
     surface by a fraction of a millimetre.
     """
     v0 = surfcheck.volume(*tiled)
-    pts, tris = gmshio.remesh_surface(*tiled, size)
+    try:
+        pts, tris = gmshio.remesh_surface(*tiled, size)
+    except MeshingError as exc:
+        raise MeshingError(f"structure '{name}': surface = \"remesh\": {exc.message}",
+                           hint=f"set structures.{name}.surface = \"keep\" (the tiled triangles)") from None
     if surfcheck.volume(pts, tris) < 0:
         tris = tris[:, ::-1].copy()
     for _ in range(tol.remesh_volume_iterations):
@@ -312,6 +316,17 @@ def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
             if better:
                 (pts, tets, region, tris), rep = alt, alt_rep
                 report["repair"] = rep.as_dict()
+    if rep is not None and rep.bad_after:
+        tried = report.get("fallback", {}).get("algorithm")
+        warnings.append(
+            f"{rep.bad_after} tets are still outside the repair window ({tol.repair_min_dihedral:g}-"
+            f"{tol.repair_max_dihedral:g} deg dihedral, aspect {tol.repair_max_aspect:g}) after the repair"
+            + (f" and the {tried} fallback" if tried else "")
+            + f": dihedral {rep.min_dihedral_after:.1f}-{rep.max_dihedral_after:.1f} deg. They lie along kept surfaces whose "
+            "contour nodes are too far apart for the space around them (a nearby structure or box face); lower "
+            "cull.threshold (the Eclipse phantom, PTV and rectum 1.3 mm apart, meets every target at 2 mm) and check "
+            "quality.html before simulating"
+        )
     if corridor_info:
         report["needle_corridor"] = corridor_info
     if grown:

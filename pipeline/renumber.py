@@ -61,6 +61,8 @@ class TetMesh:
     bandwidth_after: int
     conformity: dict
     warnings: tuple[str, ...] = ()
+    #: the mesh stage's warnings, carried for the quality report (not re-reported as this stage's own)
+    mesh_warnings: tuple[str, ...] = ()
 
     def summary(self) -> dict:
         return {"nodes": int(len(self.points)), "tets": int(len(self.tets)), "flipped": self.flipped,
@@ -145,4 +147,5 @@ def renumber(m: MeshResult, cfg: RenumberConfig) -> TetMesh:
         points=points, tets=tets, region=m.region, region_names=m.region_names, region_materials=m.region_materials,
         fixed=np.sort(inv[m.fixed]), interfaces=interfaces, box=m.box, node_elements=node_elements(n, tets),
         perm=perm, flipped=flipped, bandwidth_before=before, bandwidth_after=after, conformity=conf,
+        mesh_warnings=tuple(m.warnings),
     )

@@ -235,5 +235,5 @@ def _outputs(r: QualityReport) -> dict[str, bytes]:
 def report(m: TetMesh, cfg: ReportConfig) -> QualityReport:
     """Mesh quality report (JSON + HTML with plots and a 3D rendering)."""
     data, page = build_report(m.points, m.tets, m.region, list(m.region_names), dict(m.interfaces), m.box,
-                              list(m.warnings), cfg.render)
+                              list(m.mesh_warnings) + list(m.warnings), cfg.render)
     return QualityReport(data=data, html=page, npz=mesh_npz(m))

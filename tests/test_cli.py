@@ -141,6 +141,9 @@ def test_build_the_eclipse_phantom_end_to_end_and_refuse_touching_structures(tmp
     quality = json.loads((tmp_path / "o" / "quality.json").read_text())
     assert quality["overall"]["inverted"] == 0 and all(c["conforming"] for c in quality["conformity"].values())
     assert any("no image series" in w for w in out["warnings"])
+    # culled at the thesis's 5 mm, the clinical surfaces leave poor tets: said in the build's own output and in the report
+    poor = [w for w in out["warnings"] if "tets are still outside the repair window" in w]
+    assert len(poor) == 1 and "lower cull.threshold" in poor[0] and poor[0].removeprefix("mesh: ") in quality["warnings"]
     scene.write_text(scene.read_text() + '[structures.bladder]\naliases = ["Bladder"]\nmaterial = "tissue"\nrequired = false\n')
     assert main(["build", str(testdata("eclipse_prostate_phantom")), "--scene", str(scene), "-o", str(tmp_path / "o2")]) == 2
     line = _one_line(capsys.readouterr().err)

@@ -14,6 +14,7 @@ from brachyprep.pipeline.renumber import bandwidth, node_elements, rcm_order, ri
 from brachyprep.runtime.errors import ConfigError, MeshingError
 from brachyprep.runtime.tolerances import tol
 from brachyprep.samples.generate import sample_dir
+from helpers import testdata
 
 REGULAR = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], float)
 CORNER = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
@@ -334,3 +335,31 @@ def test_remeshed_surfaces_keep_their_volume_and_report_their_deviation(tmp_path
     assert not any("remeshing changed its volume" in w for w in m.warnings)
     assert all(quality.conformity(m.tets, m.region, dict(m.interfaces), {"prostate": 1, "urethra": 2, "rectum": 3})[n]["conforming"]
                for n in ("prostate", "urethra", "rectum"))
+
+
+def test_a_surface_gmsh_cannot_parametrise_is_one_line_naming_the_structure(tmp_path):
+    """The Eclipse phantom's tiled rectum is not a union of disks at gmsh's 40 degree feature angle:
+    its remeshing fails inside gmsh (measured: 'Wrong topology of boundary mesh for parametrization').
+    That is a MeshingError naming the structure and the way out, not an internal failure."""
+    scene = tmp_path / "scene.toml"
+    scene.write_text('[structures.prostate]\naliases = ["PTV"]\n[structures.rectum]\naliases = ["Rectum"]\n'
+                     'required = false\nsurface = "remesh"\n')
+    with pytest.raises(MeshingError, match=r"structure 'rectum': surface = \"remesh\": gmsh could not parametrise") as exc:
+        build(testdata("eclipse_prostate_phantom"), scene_file=scene, outdir=tmp_path / "o", until="mesh")
+    assert exc.value.hint == 'set structures.rectum.surface = "keep" (the tiled triangles)'
+
+
+def test_the_eclipse_phantom_culled_at_2_mm_meets_every_quality_target(tmp_path):
+    """Clinical contours (PTV and rectum 1.3 mm apart).  At the thesis's 5 mm culling 51 tets stay poor,
+    mostly between a kept surface and its neighbour or a box face (measured: 10 span the gap); at 2 mm the
+    surfaces have the nodes the space needs, and the repaired mesh meets every issue-5 quality target."""
+    scene = tmp_path / "scene.toml"
+    scene.write_text('[structures.prostate]\naliases = ["PTV"]\n[structures.rectum]\naliases = ["Rectum"]\n'
+                     'required = false\n[cull]\nthreshold = 2.0\n')
+    res = build(testdata("eclipse_prostate_phantom"), scene_file=scene, outdir=tmp_path / "o", until="renumber")
+    m = res.artifacts["renumber"]
+    s = quality.summary(m.points, m.tets)
+    assert s["dihedral_min_deg"] >= 15.0 and s["dihedral_max_deg"] <= 150.0 and s["aspect_ratio_max"] <= 10.0
+    assert s["inverted"] == 0 and all(c["conforming"] for c in m.conformity.values())
+    assert not any("repair window" in w for w in res.artifacts["mesh"].warnings)
+    assert 2000 < len(m.points) < 4000  # measured 3056: the price of the finer contours
