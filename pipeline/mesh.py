@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from brachyprep.pipeline import gmshio, meshrepair, surfcheck
+from brachyprep.pipeline import gmshio, meshrepair, quality, surfcheck
 from brachyprep.pipeline.dag import register_stage
 from brachyprep.pipeline.scene import Scene
 from brachyprep.pipeline.tile import SurfaceSet
@@ -318,14 +318,15 @@ def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
                 report["repair"] = rep.as_dict()
     if rep is not None and rep.bad_after:
         tried = report.get("fallback", {}).get("algorithm")
+        aspect = float(quality.metrics(pts, tets)["aspect_ratio"].max())
         warnings.append(
-            f"{rep.bad_after} tets are still outside the repair window ({tol.repair_min_dihedral:g}-"
-            f"{tol.repair_max_dihedral:g} deg dihedral, aspect {tol.repair_max_aspect:g}) after the repair"
-            + (f" and the {tried} fallback" if tried else "")
-            + f": dihedral {rep.min_dihedral_after:.1f}-{rep.max_dihedral_after:.1f} deg. They lie along kept surfaces whose "
-            "contour nodes are too far apart for the space around them (a nearby structure or box face); lower "
-            "cull.threshold (the Eclipse phantom, PTV and rectum 1.3 mm apart, meets every target at 2 mm) and check "
-            "quality.html before simulating"
+            f"{rep.bad_after} tet{'s are' if rep.bad_after > 1 else ' is'} still outside the repair window "
+            f"({tol.repair_min_dihedral:g}-{tol.repair_max_dihedral:g} deg dihedral, aspect ratio {tol.repair_max_aspect:g}) "
+            "after the repair" + (f" and the {tried} fallback" if tried else "")
+            + f": dihedral {rep.min_dihedral_after:.1f}-{rep.max_dihedral_after:.1f} deg, aspect ratio up to {aspect:.1f}. "
+            "Such tets lie along kept surfaces whose contour nodes are too far apart for the space around them (a nearby "
+            "structure or box face); lower cull.threshold (the Eclipse phantom, PTV and rectum 1.3 mm apart, meets every "
+            "target at 2 mm) and check quality.html before simulating"
         )
     if corridor_info:
         report["needle_corridor"] = corridor_info
@@ -333,6 +334,13 @@ def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
         report["box_grown_mm"] = grown
     interfaces = {n: tris[1 + i] for i, n in enumerate(names)}
     fixed = fixed_nodes(pts, interfaces, box, cfg, names[0])
+    if cfg.fixed_method != "box_faces" and len(fixed) < tol.fixed_patch_min_nodes:
+        warnings.append(
+            f"fixed.method = {cfg.fixed_method}: only {len(fixed)} surface nodes of '{names[0]}' lie within "
+            f"fixed.patch_radius = {cfg.patch_radius:g} mm, a near-point support: the tissue's compliance then depends "
+            "on the mesh around those nodes (the sample culled at 6 mm instead of 5 has 3 instead of 4, and its "
+            "displacements are about 4 times larger); enlarge fixed.patch_radius or use fixed.method = \"box_faces\""
+        )
     materials = dict(cfg.materials)
     region_names = ("box",) + tuple(names)
     seconds = time.perf_counter() - t0

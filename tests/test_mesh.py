@@ -363,3 +363,19 @@ def test_the_eclipse_phantom_culled_at_2_mm_meets_every_quality_target(tmp_path)
     assert s["inverted"] == 0 and all(c["conforming"] for c in m.conformity.values())
     assert not any("repair window" in w for w in res.artifacts["mesh"].warnings)
     assert 2000 < len(m.points) < 4000  # measured 3056: the price of the finer contours
+
+
+def test_a_three_node_patch_and_left_poor_tets_are_warned(tmp_path):
+    """Culled at 6 mm the sample's prostate patch holds 3 nodes (at 5 mm: 4), a near-point support whose
+    compliance depends on the mesh (measured: displacements 3.9 times the default's, median of the bench's
+    27 loads), and one tet keeps an aspect ratio over the repair's aim: both are warnings naming the fix."""
+    res = build(sample_dir(), outdir=tmp_path / "c6", until="mesh", scene_overrides={"cull": {"threshold": 6.0}})
+    m = res.artifacts["mesh"]
+    assert len(m.fixed) == 3
+    [patch] = [w for w in m.warnings if "near-point support" in w]
+    assert "only 3 surface nodes of 'prostate'" in patch and "enlarge fixed.patch_radius" in patch
+    [poor] = [w for w in m.warnings if "repair window" in w]
+    assert poor.startswith("1 tet is still outside") and "aspect ratio up to 10.5" in poor and "lower cull.threshold" in poor
+    res = build(sample_dir(), outdir=tmp_path / "c6r", until="mesh",
+                scene_overrides={"cull": {"threshold": 6.0}, "fixed": {"patch_radius": 10.0}})
+    assert len(res.artifacts["mesh"].fixed) >= 4 and not any("near-point" in w for w in res.artifacts["mesh"].warnings)
