@@ -672,7 +672,8 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
             s = _structure_summary(r)
             cull.append({"threshold_mm": th, "contour_nodes": r.records["cull"].summary["structures"]["prostate"]["nodes_after"],
                          "hausdorff_mm": s["hausdorff_original_mm"], "volume_error_pct": s["volume_error_pct"],
-                         "mesh_nodes": r.records["mesh"].summary["nodes"], "kinv_s": r.records["kinv"].seconds,
+                         "mesh_nodes": r.records["mesh"].summary["nodes"], "fixed_nodes": r.records["mesh"].summary["fixed_nodes"],
+                         "kinv_s": r.records["kinv"].seconds,
                          "build_s": secs})
         front = pareto([c["mesh_nodes"] for c in cull], [c["hausdorff_mm"] for c in cull])
         for c, f in zip(cull, front):
@@ -753,9 +754,12 @@ def _write(out: Path, data: dict) -> None:
           + ", ".join(f"{k} {v}" for k, v in m.items() if k not in ("platform", "cpus", "python")), "",
           "`*` / pareto = not beaten on both cost and error by another configuration of the sweep.", "",
           "## Culling threshold", "", "![culling](culling.png)", "",
-          _table(["threshold mm", "contour nodes", "Hausdorff to contours mm", "volume error %", "mesh nodes", "K^-1 s", "build s", "pareto"],
-                 [[c["threshold_mm"], c["contour_nodes"], c["hausdorff_mm"], c["volume_error_pct"], c["mesh_nodes"], c["kinv_s"],
-                   c["build_s"], "*" if c["pareto"] else ""] for c in cull]), "",
+          "Fixed nodes: the default boundary's prostate patch, which the culling changes (a patch of 3 is a "
+          "near-point support, and the build warns).", "",
+          _table(["threshold mm", "contour nodes", "Hausdorff to contours mm", "volume error %", "mesh nodes", "fixed nodes",
+                  "K^-1 s", "build s", "pareto"],
+                 [[c["threshold_mm"], c["contour_nodes"], c["hausdorff_mm"], c["volume_error_pct"], c["mesh_nodes"],
+                   c["fixed_nodes"], c["kinv_s"], c["build_s"], "*" if c["pareto"] else ""] for c in cull]), "",
           f"## Element size (prostate h, box {BOX_FACTOR:g} h)", "",
           ("FEM error: relative L2 of the displacement over the tagged voxels inside the prostate (every 4th pixel) "
            if data.get("images", True) else

@@ -196,6 +196,7 @@ def test_bench_quick_writes_the_report_with_real_numbers(tmp_path, capsys):
     cull, sizes = data["culling"], data["element_size"]
     assert [c["threshold_mm"] for c in cull] == [3.0, 5.0]
     assert cull[0]["contour_nodes"] > cull[1]["contour_nodes"] and cull[0]["hausdorff_mm"] < cull[1]["hausdorff_mm"]
+    assert (cull[0]["fixed_nodes"], cull[1]["fixed_nodes"]) == (8, 4)  # the prostate patch at 3 and 5 mm
     assert sizes[-1]["reference"] and sizes[0]["mesh_nodes"] < sizes[-1]["mesh_nodes"]
     assert 0.0 < sizes[0]["fem_error_rel_l2"] < 0.2 and sizes[-1]["fem_error_rel_l2"] == 0.0
     assert sizes[0]["fem_error_max"] > sizes[0]["fem_error_rel_l2"]  # the worst of the 27 loads above their median
