@@ -179,14 +179,12 @@ def _load_fields(bundle_path: Path):
                     f = np.zeros((len(pts), 3))
                     f[:, axis] = LOAD_N * dens / dens.sum()
                     us.append(lu.solve(f.ravel()).reshape(-1, 3))
+        us = np.stack(us)
         if "/tags/element" in b:
-            el, wt = b.read("/tags/element"), b.dataset("/tags/weights")
-            fields = [_voxel_field(u, tets, el, wt) for u in us]
+            fields, sub_el = _voxel_field(us, tets, b.read("/tags/element"), b.dataset("/tags/weights"))
         else:  # no image series (an RTSTRUCT-only patient): the same fields on a fixed grid over the prostate
-            target = pts[np.unique(tets[b.region == pro])]
-            fields = [_grid_field(u, pts, tets, target) for u in us]
-        sub_el = fields[0][1]
-        return np.stack([f for f, _ in fields]), np.where(sub_el >= 0, b.region[np.maximum(sub_el, 0)] == pro, False)
+            fields, sub_el = _grid_field(us, pts, tets, pts[np.unique(tets[b.region == pro])])
+        return fields, np.where(sub_el >= 0, b.region[np.maximum(sub_el, 0)] == pro, False)
 
 
 def _fem_error(fields: np.ndarray, reference: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
@@ -202,10 +200,11 @@ def _fem_error(fields: np.ndarray, reference: np.ndarray, mask: np.ndarray) -> t
 GRID_SPACING = 2.0
 
 
-def _grid_field(u, pts, tets, target):
-    """u at the points of a GRID_SPACING grid over the bounding box of ``target`` (whole-millimetre
-    corners, so every mesh of the same surfaces samples the same points), NaN outside the mesh, and
-    the containing tet of each point (the tag stage's locate and barycentric weights)."""
+def _grid_field(us, pts, tets, target):
+    """Each displacement field of ``us`` (loads, n, 3) at the points of a GRID_SPACING grid over the
+    bounding box of ``target`` (whole-millimetre corners, so every mesh of the same surfaces samples the
+    same points), (loads, q, 3), NaN outside the mesh, and the containing tet of each point (the tag
+    stage's locate and barycentric weights, found once for all the loads)."""
     from brachyprep.pipeline.tag import barycentric, locate
 
     lo = np.floor(target.min(axis=0))
@@ -213,10 +212,17 @@ def _grid_field(u, pts, tets, target):
     axes = [np.arange(a, b + 1e-9, GRID_SPACING) for a, b in zip(lo, hi)]
     q = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     el = locate(pts, tets, q)
-    out = np.full((len(q), 3), np.nan)
     ok = el >= 0
-    out[ok] = np.einsum("ki,kij->kj", barycentric(pts, tets, el[ok], q[ok]), u[tets[el[ok]]])
-    return out, el
+    return _interpolate(us, tets[el[ok]], barycentric(pts, tets, el[ok], q[ok]), ok), el
+
+
+def _interpolate(us, corners, weights, where):
+    """(loads,) + where.shape + (3,): each field of ``us`` (loads, n, 3) interpolated with ``weights``
+    (k, 4) at its ``corners`` (k, 4) node indices where ``where`` is set (k of them), NaN elsewhere."""
+    out = np.full((len(us),) + where.shape + (3,), np.nan)
+    for field, u in zip(out, us):
+        field[where] = np.einsum("ki,kij->kj", weights, u[corners])
+    return out
 
 
 def _has_images(bundle_path: Path) -> bool:
@@ -226,14 +232,13 @@ def _has_images(bundle_path: Path) -> bool:
         return "/tags/element" in b
 
 
-def _voxel_field(u, tets, el, wt, step: int = 4):
-    """u at every step-th tagged voxel (s, r, c, 3), NaN outside the mesh, and the voxel elements."""
+def _voxel_field(us, tets, el, wt, step: int = 4):
+    """Each field of ``us`` (loads, n, 3) at every step-th tagged voxel (loads, s, r, c, 3), NaN
+    outside the mesh, and the voxel elements (the tags are read once for all the loads)."""
     sub_el = np.asarray(el[:, ::step, ::step], np.int64)
     sub_w = np.asarray(wt[:, ::step, ::step, :], float)
-    out = np.full(sub_el.shape + (3,), np.nan)
     inside = sub_el >= 0
-    out[inside] = np.einsum("ki,kij->kj", sub_w[inside], u[tets[sub_el[inside]]])
-    return out, sub_el
+    return _interpolate(us, tets[sub_el[inside]], sub_w[inside], inside), sub_el
 
 
 def _step_ms(bundle_path: Path, steps: int = 200) -> float:

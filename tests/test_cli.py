@@ -254,7 +254,7 @@ def test_grid_field_interpolates_a_linear_field_exactly():
     A = np.array([[0.1, -0.2, 0.3], [0.05, 0.0, -0.1], [0.2, 0.1, 0.0]])
     u = pts @ A.T + [1.0, 2.0, 3.0]
     target = np.array([[1.0, 1.0, 1.0], [12.0, 9.0, 9.0]])  # the grid runs past the cube along x
-    field, el = _grid_field(u, pts, tets, target)
+    [field], el = _grid_field(u[None], pts, tets, target)  # one load
     grid = np.stack(np.meshgrid(np.arange(1, 12.1, 2.0), np.arange(1, 9.1, 2.0), np.arange(1, 9.1, 2.0), indexing="ij"), -1).reshape(-1, 3)
     inside = grid[:, 0] <= 10.0
     assert np.array_equal(el >= 0, inside)
