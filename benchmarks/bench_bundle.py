@@ -11,23 +11,20 @@ times per compression setting from the same artifacts (median time).  gzip
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from _common import machine_info, median_time, table  # noqa: E402
+from brachyprep.benchmarks.common import machine_info, median_time, table
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
-    from brachyprep.pipeline.build import build
-    from brachyprep.pipeline.bundle import write_bundle
-    from brachyprep.pipeline.scene import load_scene
+    from brachyprep.pipeline.engine.build import build
+    from brachyprep.pipeline.engine.scene import load_scene
+    from brachyprep.pipeline.stages.bundle import write_bundle
     from brachyprep.runtime.bundle import open_bundle, validate
     from brachyprep.samples.generate import sample_dir
 

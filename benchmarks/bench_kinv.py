@@ -15,18 +15,15 @@ import json
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from _common import machine_info, table  # noqa: E402
+from brachyprep.benchmarks.common import machine_info, table
 
 CHILD = textwrap.dedent('''
     import json, resource, sys, time, itertools
     import numpy as np
     from brachyprep.runtime import fem
-    from brachyprep.pipeline.kinv import dense_inverse, solve_columns
-    from brachyprep.pipeline.renumber import right_handed, rcm_order
+    from brachyprep.pipeline.stages.kinv import dense_inverse, solve_columns
+    from brachyprep.pipeline.stages.renumber import right_handed, rcm_order
     n_target, method = int(sys.argv[1]), sys.argv[2]
     k = round(n_target ** (1 / 3))
     nx, ny, nz = k, k, max(2, round(n_target / (k * k)))

@@ -10,24 +10,20 @@ faces graded from 14 mm near the structures to 60 mm (the default scene).  "inte
 the fraction of the structures' interface triangles that are faces of the volume mesh (fTetWild
 does not keep its input surface, only an envelope of it).  Times are medians of --repeats runs on
 the 2-core machine; the baseline in the same run is gmsh Delaunay with repair.  The rows are made
-by :func:`brachyprep.pipeline.benchreport.mesher_rows`, which ``brachyprep bench`` also reports.
+by :func:`brachyprep.benchmarks.report.mesher_rows`, which ``brachyprep bench`` also reports.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from _common import machine_info, table  # noqa: E402
-
-from brachyprep.pipeline.benchreport import MESHERS, mesher_rows  # noqa: E402
-from brachyprep.pipeline.build import build  # noqa: E402
-from brachyprep.pipeline.mesh import configure  # noqa: E402
-from brachyprep.pipeline.scene import load_scene  # noqa: E402
+from brachyprep.benchmarks.common import machine_info, table
+from brachyprep.benchmarks.report import MESHERS, mesher_rows  # noqa: E402
+from brachyprep.pipeline.engine.build import build  # noqa: E402
+from brachyprep.pipeline.engine.scene import load_scene  # noqa: E402
+from brachyprep.pipeline.stages.mesh import configure  # noqa: E402
 from brachyprep.samples.generate import sample_dir  # noqa: E402
 
 

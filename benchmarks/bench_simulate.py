@@ -20,23 +20,20 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from _common import machine_info, table  # noqa: E402
+from brachyprep.benchmarks.common import machine_info, table
 
 #: (label, prostate element size, box element size) in mm; None keeps the sample's scene.
 MESHES = [("default", None, None), ("fine", 4.0, 7.0), ("finer", 4.0, 6.3)]
 
 
 def _bundle(tmp: Path, label: str, prostate: float | None, box: float | None) -> Path:
-    from brachyprep.pipeline.build import build
+    from brachyprep.pipeline.engine.build import build
     from brachyprep.samples.generate import sample_dir
 
     scene = None

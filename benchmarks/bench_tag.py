@@ -13,15 +13,12 @@ which the two methods pick a different (face-sharing) element.
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from _common import machine_info, median_time, table  # noqa: E402
+from brachyprep.benchmarks.common import machine_info, median_time, table
 
 
 def main(argv=None) -> int:
@@ -29,8 +26,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--strides", default="1,2,4")
     args = ap.parse_args(argv)
-    from brachyprep.pipeline.build import build
-    from brachyprep.pipeline.tag import TagConfig, tag
+    from brachyprep.pipeline.engine.build import build
+    from brachyprep.pipeline.stages.tag import TagConfig, tag
     from brachyprep.samples.generate import sample_dir
 
     r = build(sample_dir(), outdir=Path(tempfile.mkdtemp()), until="renumber")

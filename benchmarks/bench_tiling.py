@@ -13,18 +13,16 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from _common import machine_info, median_time, table  # noqa: E402
-
-from brachyprep.pipeline.cull import CullConfig, cull  # noqa: E402
-from brachyprep.pipeline.dicomio import PatientDir  # noqa: E402
-from brachyprep.pipeline.extract import configure as extract_cfg, extract  # noqa: E402
-from brachyprep.pipeline.scene import scene_from_mapping  # noqa: E402
-from brachyprep.pipeline.tile import configure as tile_cfg, tile  # noqa: E402
+from brachyprep.benchmarks.common import machine_info, median_time, table
+from brachyprep.pipeline.adapters.dicomio import PatientDir  # noqa: E402
+from brachyprep.pipeline.engine.scene import scene_from_mapping  # noqa: E402
+from brachyprep.pipeline.stages.cull import CullConfig, cull  # noqa: E402
+from brachyprep.pipeline.stages.extract import configure as extract_cfg  # noqa: E402
+from brachyprep.pipeline.stages.extract import extract
+from brachyprep.pipeline.stages.tile import configure as tile_cfg  # noqa: E402
+from brachyprep.pipeline.stages.tile import tile
 from brachyprep.samples.generate import sample_dir  # noqa: E402
 
 

@@ -15,23 +15,20 @@ and 99th-percentile absolute grey-level difference from the reference image.
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from _common import machine_info, table  # noqa: E402
+from brachyprep.benchmarks.common import machine_info, table
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=15)
     args = ap.parse_args(argv)
-    from brachyprep.pipeline.build import build
+    from brachyprep.pipeline.engine.build import build
     from brachyprep.runtime.bundle import open_bundle
     from brachyprep.runtime.simulate import Simulator
     from brachyprep.runtime.trus import TrusSynthesizer

@@ -13,15 +13,11 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from _common import machine_info, median_time, table  # noqa: E402
+from brachyprep.benchmarks.common import machine_info, median_time, table
 
 
 def main(argv=None) -> int:

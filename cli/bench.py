@@ -1,5 +1,5 @@
 """``brachyprep bench [PATIENT_DIR] -o OUT [--quick]``: cost against error over scene variants (see
-:mod:`brachyprep.pipeline.benchreport`)."""
+:mod:`brachyprep.benchmarks.report`)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from brachyprep.pipeline.benchreport import run_bench
+    from brachyprep.benchmarks.report import run_bench
     from brachyprep.samples.generate import sample_dir
 
     patient = args.patient_dir or sample_dir()

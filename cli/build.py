@@ -7,8 +7,8 @@ import json
 import sys
 from pathlib import Path
 
-from brachyprep.pipeline.build import DEFAULT_OUT_ROOT, build
-from brachyprep.pipeline.runner import RunnerHooks, StageRecord
+from brachyprep.pipeline.engine.build import DEFAULT_OUT_ROOT, build
+from brachyprep.pipeline.engine.runner import RunnerHooks, StageRecord
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from brachyprep.pipeline.build import resolve_scene
+from brachyprep.pipeline.engine.build import resolve_scene
 from brachyprep.pipeline.inspection import inspect_patient
 
 

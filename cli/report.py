@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from brachyprep.pipeline.report import regenerate
+from brachyprep.pipeline.stages.report import regenerate
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

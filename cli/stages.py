@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from brachyprep.pipeline import dag
-from brachyprep.pipeline.build import load_stages
+from brachyprep.pipeline.engine import dag
+from brachyprep.pipeline.engine.build import load_stages
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -2,9 +2,9 @@
 
 DICOM-RT extraction -> culling -> tiling -> meshing -> renumbering ->
 {K^-1, voxel tagging} -> bundle.  Stages are pure functions over frozen
-dataclasses; :mod:`brachyprep.pipeline.runner` owns I/O, ordering, caching.
+dataclasses; :mod:`brachyprep.pipeline.engine.runner` owns I/O, ordering, caching.
 """
 
-from brachyprep.pipeline.scene import Scene, load_scene, scene_from_mapping
+from brachyprep.pipeline.engine.scene import Scene, load_scene, scene_from_mapping
 
 __all__ = ["Scene", "load_scene", "scene_from_mapping"]

@@ -11,10 +11,10 @@ import re
 from dataclasses import replace
 from pathlib import Path
 
-from brachyprep.pipeline.cull import node_count_table
-from brachyprep.pipeline.dicomio import PatientDir
-from brachyprep.pipeline.extract import StructureSpec, configure, extract
-from brachyprep.pipeline.scene import Scene, normalise_name
+from brachyprep.pipeline.adapters.dicomio import PatientDir
+from brachyprep.pipeline.engine.scene import Scene, normalise_name
+from brachyprep.pipeline.stages.cull import node_count_table
+from brachyprep.pipeline.stages.extract import StructureSpec, configure, extract
 
 __all__ = ["inspect_patient"]
 

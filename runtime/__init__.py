@@ -6,8 +6,16 @@ every part of brachyprep shares: the error hierarchy and the named tolerances.
 """
 
 from brachyprep.runtime.errors import (
-    BrachyprepError, BundleFormatError, CacheError, ConfigError, ContourError,
-    DicomInputError, FemError, InternalError, MeshingError, SurfaceError,
+    BrachyprepError,
+    BundleFormatError,
+    CacheError,
+    ConfigError,
+    ContourError,
+    DicomInputError,
+    FemError,
+    InternalError,
+    MeshingError,
+    SurfaceError,
 )
 from brachyprep.runtime.tolerances import tol
 

@@ -2,7 +2,7 @@
 
 The layout lives in ``schemas/bundle.schema.json`` (the single source of truth):
 groups, datasets with dtypes and symbolic shapes (``["3n", "3c"]``), attributes,
-units and frames.  The writer (:mod:`brachyprep.pipeline.bundle`) checks every
+units and frames.  The writer (:mod:`brachyprep.pipeline.stages.bundle`) checks every
 dataset it writes against it; :func:`validate` checks a file against it and
 against the invariants the runtime relies on; :class:`Bundle` reads a file
 lazily (K^-1 is never read whole unless asked for).

@@ -3,8 +3,9 @@
 One call of :meth:`Simulator.step` is one iteration of the thesis's loop (Fig. 5.2): locate the
 needle from its base pose and last deflection; add a contact node if the tip entered a new element;
 service every contact node's stick/slip automaton (Alg. 5.3) with the rank-one boundary-condition
-switch; solve the condensed working system; project the contact forces onto the needle knots
-(2.32); integrate them into the base force and torque (2.33-2.34); deflect the needle (damped, 2.7).
+switch; solve the condensed working system together with the needle's deflection (implicit coupling,
+or the thesis's damped update, 2.7); project the contact forces onto the needle knots (2.32);
+integrate them into the base force and torque (2.33-2.34).
 
 Frames and units: everything is in the scene frame (mm, N) unless a name says otherwise.  The
 needle frame has its base at the origin and the shaft along +z; ``rotation`` maps needle-frame
@@ -33,17 +34,24 @@ Choices where the thesis leaves room (see README, *Simulation*):
   frame turned by more than ``tol.frame_update`` (O(r^3) with r <= 60 dofs: tens of microseconds),
   instead of the thesis's incremental rotation, which accumulates rounding; between rebuilds
   stick/slip changes are rank-one sweeps.
-* **Needle coupling**: the tissue forces of this step deflect the needle for the next step, with the
-  damping gain ``needle_gain`` (the thesis's velocity gain, u_i = u_{i-1} + k (u* - u_{i-1}));
-  ``coupling_iterations`` > 1 repeats the solve within a step, and the step reports the change of the
-  needle deflection in its last iteration (``coupling_change``, mm) so convergence is visible.
+* **Needle coupling** (:mod:`brachyprep.runtime.coupling`): by default ("implicit") the needle
+  deflection and the tissue forces are solved together, exactly, for the step's stick/slip states.
+  ``coupling="damped"`` is the thesis's scheme: the tissue forces of this step deflect the needle for
+  the next step, with the damping gain ``needle_gain`` (the thesis's velocity gain,
+  u_i = u_{i-1} + k (u* - u_{i-1})); ``coupling_iterations`` > 1 repeats the solve within a step, and
+  the step reports the change of the needle deflection in its last iteration (``coupling_change``, mm)
+  so convergence is visible.
+
+The code is split along these seams: this module steps (poses, locating, the loop of Fig. 5.2);
+:mod:`brachyprep.runtime.contact` holds the contact set and its stick/slip automaton,
+:mod:`brachyprep.runtime.coupling` the needle-tissue coupling, :mod:`brachyprep.runtime.remesh` the
+exact remeshing option.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -51,8 +59,11 @@ import numpy as np
 
 from brachyprep.runtime import fem
 from brachyprep.runtime.bundle import Bundle, open_bundle
-from brachyprep.runtime.errors import ConfigError, FemError
+from brachyprep.runtime.contact import Contact, _ContactSet, _cross
+from brachyprep.runtime.coupling import _NeedleCoupling
+from brachyprep.runtime.errors import ConfigError
 from brachyprep.runtime.needle import NeedleModel, needle_diameter
+from brachyprep.runtime.remesh import _ExactRemeshing
 from brachyprep.runtime.tolerances import tol
 from brachyprep.runtime.working import WorkingSystem
 
@@ -61,28 +72,6 @@ __all__ = ["Simulator", "StepResult", "Contact"]
 log = logging.getLogger(__name__)
 
 
-@dataclass
-class Contact:
-    """A working node on the needle.
-
-    node : tissue node id; rest : (3,) its rest position (mm; the nominal one unless relocated);
-    s : arclength on the needle from the base (mm); stuck : stick/slip state; threshold : friction
-    (or puncture) force, N; region : the region it was added in; puncture : threshold is the
-    region's puncture force (the node holds the tip); slip_sign : +1/-1, direction of the friction
-    force on the tissue along the shaft while slipping; relocation : how far its rest position was
-    moved without updating K (mm; 0 when remeshed exactly).
-    """
-
-    node: int
-    rest: np.ndarray
-    s: float
-    stuck: bool = True
-    threshold: float = 0.0
-    region: int = 0
-    puncture: bool = False
-    slip_sign: float = 1.0
-    relocation: float = 0.0
-    remeshed: bool = False
 
 
 @dataclass
@@ -120,20 +109,11 @@ class StepResult:
         return float(-self.force[2])
 
 
-def _frames(t: np.ndarray, lateral: np.ndarray) -> np.ndarray:
-    """(w, 3, 3) right-handed local frames, columns (e1, t, e1 x t); e1 = ``lateral`` made orthogonal to each unit t (w, 3)."""
-    e1 = lateral[None, :] - (t @ lateral)[:, None] * t
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    return np.stack([e1, t, _cross(e1, t)], axis=2)
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (m, 3) arrays (np.cross costs ~20 us per call at this size)."""
-    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
 
 
-class Simulator:
+class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
     """Needle insertion into the tissue of a bundle.
 
     bundle : path or open :class:`Bundle` (read lazily: the mesh at start; K^-1 rows of the contact
@@ -227,63 +207,9 @@ class Simulator:
             self._rings[e] = np.concatenate([[self._tube_pos[e]], pos[(pos >= 0) & (around != e)]])
         return self._rings[e]
 
-    def _init_exact(self) -> None:
-        b = self.bundle
-        self._K = b.K().tocsr()
-        self._fixed_dof = np.zeros(self._K.shape[0], bool)
-        self._fixed_dof[fem.node_dofs(b.read("/fem/fixed_nodes"))] = True
-        self._E_el = b.read("/regions/youngs_modulus").astype(float)[self.region]
-        self._nu_el = b.read("/regions/poissons_ratio").astype(float)[self.region]
-        self._stored[:] = True  # every column is available from the factorisation
-        self._lu = None
-        self.remesh_seconds: list[float] = []
 
-    def _factor(self):
-        if self._lu is None:
-            import scipy.sparse.linalg as spla
 
-            self._lu = spla.splu(self._K.tocsc())
-        return self._lu
 
-    def _exact_columns(self) -> np.ndarray:
-        """(3n, 3w) columns of the current K'^-1 at the contact nodes' dofs (cached per contact set)."""
-        if self._Xw is None:
-            dofs = fem.node_dofs([c.node for c in self.contacts])
-            E = np.zeros((self._K.shape[0], len(dofs)))
-            E[dofs, np.arange(len(dofs))] = 1.0
-            self._Xw = self._factor().solve(E)
-        return self._Xw
-
-    def _move_node(self, node: int, target: np.ndarray) -> bool:
-        """Remesh (2.25): move ``node``'s nominal position to ``target``, K' = K - sum Ke(P) + sum Ke(P').
-        False (and nothing changed) if the node is fixed or a surrounding tet would invert."""
-        if self._fixed_dof[3 * node]:
-            return False
-        ptr, idx = self._node_el
-        els = idx[ptr[node]:ptr[node + 1]]
-        trial = self.nominal.copy()
-        trial[node] = target
-        try:
-            new = fem.element_stiffness(trial, self.tets[els], self._E_el[els], self._nu_el[els])
-        except FemError:
-            return False  # a surrounding tet would turn inside out
-        g, vol = fem.shape_gradients(trial, self.tets[els])
-        edges = trial[self.tets[els]][:, [1, 2, 3, 2, 3, 3]] - trial[self.tets[els]][:, [0, 0, 0, 1, 1, 2]]
-        if np.any(vol < tol.degenerate_tet * np.linalg.norm(edges, axis=2).mean(axis=1) ** 3):
-            return False
-        old = fem.element_stiffness(self.nominal, self.tets[els], self._E_el[els], self._nu_el[els])
-        dofs = fem.node_dofs(self.tets[els].ravel()).reshape(len(els), 12)
-        dK = new - old
-        keep = ~self._fixed_dof[dofs]
-        dK *= keep[:, :, None] & keep[:, None, :]  # fixed dofs keep their identity rows and columns
-        self._K = (self._K + fem.assemble(dK, self.tets[els], len(self.points))).tocsr()
-        self.nominal = trial
-        self._lu, self._Xw = None, None
-        pos = self._tube_pos[els]
-        ok = pos >= 0
-        self._tube_inv[pos[ok]] = g[ok, 1:]  # the shape gradients of corners 1-3 are the inverse Jacobian's rows
-        self._tube_p0[pos[ok]] = trial[self.tets[els[ok], 0]]
-        return True
 
     def nominal_points(self) -> np.ndarray:
         """(n, 3) the nominal mesh as the simulation uses it (mm): remeshed nodes moved ("exact"), or the
@@ -421,90 +347,6 @@ class Simulator:
             return -1, None
         return int(self._tube[among][i]), w[i]
 
-    def _knots(self, base: np.ndarray, R: np.ndarray) -> np.ndarray:
-        return base + (self._knot_nominal + self.u_hat) @ R.T
-
-    def _forces_scene(self) -> np.ndarray:
-        """(w, 3) forces the needle puts on the contact nodes (scene frame, N)."""
-        if not self.contacts:
-            return np.zeros((0, 3))
-        fl = self._f_local.reshape(-1, 3)
-        return np.einsum("wij,wj->wi", self._frames, fl)
-
-    # ------------------------------------------------------------------ contact set
-    def _rebuild(self, frames: np.ndarray) -> None:
-        fk = np.zeros(3 * len(self.contacts), bool)
-        for j, c in enumerate(self.contacts):
-            fk[3 * j + 1] = not c.stuck
-        if self._C_w is None:
-            self._C_w = self.compliance_w()
-        self.ws = WorkingSystem.in_frames(self._C_w, frames, fk)
-        self._frames = frames
-
-    def _thresholds(self) -> None:
-        order = sorted(range(len(self.contacts)), key=lambda j: self.contacts[j].s)
-        L = self.needle.length
-        for k, j in enumerate(order):
-            c = self.contacts[j]
-            if c.puncture:
-                c.threshold = float(self.puncture[c.region])
-                continue
-            nxt = self.contacts[order[k + 1]].s if k + 1 < len(order) else L
-            c.threshold = float(self.friction[c.region]) * max(nxt - c.s, 0.0)
-
-    def _maybe_add(self, tip: np.ndarray, events: list) -> None:
-        near = self._nearest_tip_contact()
-        u_ref = np.zeros(3) if near is None else self._contact_displacement(near)
-        e, _ = self.locate(tip - u_ref, near=self.tip_element)
-        if e < 0:
-            if self.tip_element >= 0:
-                events.append("tip left the tissue")
-            self.tip_element, self.tip_region = -1, -1
-            return
-        if e == self.tip_element:
-            return
-        self.tip_element = e
-        reg = int(self.region[e])
-        punct = reg != self.tip_region  # crossing into another region (or into the tissue): a puncture
-        in_contact = {c.node for c in self.contacts}
-        corners = [int(v) for v in self.tets[e]]
-        if in_contact.intersection(corners) and not punct:
-            return  # the element is already coupled to the needle
-        cand = [v for v in corners if self._stored[v] and v not in in_contact]
-        if not cand:
-            self.tip_region = reg
-            events.append(f"element {e} has no stored K^-1 column; not coupled")
-            return
-        u_c = self.displacements(cand)
-        base_pts = self.nominal if self.remesh == "exact" else self.points
-        d = np.linalg.norm(base_pts[cand] + u_c - tip, axis=1)
-        k = int(np.argmin(d))
-        node = cand[k]
-        rest = tip - u_c[k]
-        moved = float(np.linalg.norm(rest - base_pts[node]))
-        remeshed = False
-        if self.remesh == "exact":
-            t0 = time.perf_counter()
-            remeshed = self._move_node(node, rest)
-            self.remesh_seconds.append(time.perf_counter() - t0)
-            if not remeshed:
-                events.append(f"node {node} could not be moved (fixed, or a tet would invert): relocated instead")
-        c = Contact(node=node, rest=rest, s=self.needle.length, stuck=True, region=reg, puncture=punct,
-                    relocation=0.0 if remeshed else moved, remeshed=remeshed)
-        self.contacts.append(c)
-        self.tip_region = reg
-        events.append(f"added {node} {self.region_names[reg]}" + (" (puncture)" if punct else ""))
-        self.ws, self._C_w, self._Xw = None, None, None  # the contact set changed: rebuild KW
-
-    def _nearest_tip_contact(self) -> int | None:
-        if not self.contacts:
-            return None
-        return int(np.argmax([c.s for c in self.contacts]))
-
-    def _contact_displacement(self, j: int) -> np.ndarray:
-        c = self.contacts[j]
-        return self._last_pos[j] - c.rest if j < len(self._last_pos) else np.zeros(3)
-
     # ------------------------------------------------------------------ the step
     def step(self, base: np.ndarray, rotation: np.ndarray | None = None, *, nodes=None, depth: float = float("nan")) -> StepResult:
         """One iteration for the needle base at ``base`` (3,) mm with ``rotation`` (3, 3) needle -> scene."""
@@ -554,167 +396,10 @@ class Simulator:
                           relocation=max((c.relocation for c in self.contacts), default=0.0),
                           coupling_change=change, switches=switches)
 
-    def _solve_contacts(self, base: np.ndarray, R: np.ndarray, reversed_: bool, events: list) -> int:
-        w = len(self.contacts)
-        if w == 0:
-            self._f_local = np.zeros(0)
-            self._last_pos = np.zeros((0, 3))
-            return 0
-        s = np.array([c.s for c in self.contacts])
-        P, T = self.needle.interpolate(self._knots(base, R), s)
-        frames = _frames(T, R[:, 0])
-        if self.ws is None or self._frames is None or len(self._frames) != w or \
-                np.max(np.abs(frames - self._frames)) > tol.frame_update:
-            self._rebuild(frames)
-        switches = 0
-        if reversed_:  # Alg. 5.3 line 7: the motion changed direction -> slipping nodes stick
-            for j, c in enumerate(self.contacts):
-                if not c.stuck:
-                    c.stuck = True
-                    self.ws.switch(3 * j + 1)
-                    switches += 1
-        self._thresholds()
-        rest = np.array([c.rest for c in self.contacts])
-        for _ in range(tol.sim_state_passes):
-            slip_force = np.array([0.0 if c.stuck else c.slip_sign * c.threshold for c in self.contacts])
-            if self.needle_kind == "flexible" and self.coupling == "implicit":
-                self.u_hat = self._coupled_deflection(base, R, s, frames, rest, slip_force)
-                P, _ = self.needle.interpolate(self._knots(base, R), s)
-            u_target = np.einsum("wji,wj->wi", frames, P - rest)  # local frame
-            y = u_target.copy()
-            fk = np.array([not c.stuck for c in self.contacts])
-            y[fk, 1] = slip_force[fk]
-            x = self.ws.solve(y.ravel()).reshape(w, 3)
-            changed = False
-            for j, c in enumerate(self.contacts):
-                if c.stuck and abs(x[j, 1]) > c.threshold:
-                    c.stuck = False
-                    # kinetic friction drags the tissue the way the needle moves (relative to it)
-                    c.slip_sign = self.direction if self.direction != 0.0 else math.copysign(1.0, x[j, 1])
-                    if c.puncture:
-                        events.append(f"punctured {self.region_names[c.region]} at {x[j, 1]:.3f} N")
-                        c.puncture = False
-                        self._thresholds()
-                    self.ws.switch(3 * j + 1)
-                    switches += 1
-                    changed = True
-            if not changed:
-                break
-        f_local = x.copy()
-        u_local = u_target.copy()
-        for j, c in enumerate(self.contacts):
-            if not c.stuck:
-                f_local[j, 1] = y[j, 1]
-                u_local[j, 1] = x[j, 1]
-        if not np.all(np.isfinite(f_local)):
-            raise FemError("the working system gave non-finite forces", hint="report this bundle and needle pose")
-        self._f_local = f_local.ravel()
-        pos = rest + np.einsum("wij,wj->wi", frames, u_local)
-        for j, c in enumerate(self.contacts):
-            if not c.stuck:  # the node slid along the shaft: its arclength follows
-                c.s = float(c.s + np.dot(T[j], pos[j] - P[j]))
-                if self.direction >= 0 and c.s > self.needle.length:
-                    c.s = self.needle.length  # advancing, the tip holds what is ahead of it
-        self._last_pos = pos
-        return switches
 
-    def _coupled_deflection(self, base, R, s, frames, rest, slip_force) -> np.ndarray:
-        """Needle knot deflection (s + 1, 3), needle frame, solved together with the tissue forces.
 
-        For fixed stick/slip states everything is linear: the contact points are P = P0 + R G u (G: the
-        knots-to-contact interpolation), the tissue answers f = S (P - rest) + f0 (S from KW's
-        displacement-known block in the local frames, f0 the slipping nodes' friction), and the needle
-        u = C_n G^T R^T (-f).  So (I + H Q G) u = -H q0 with H = C_n G^T, Q = R^T S R; solved in the
-        contact space by Woodbury (3w unknowns instead of 3 x knots).
-        """
-        w = len(s)
-        nd = self.needle
-        h = nd.length / nd.sections
-        i = np.minimum((np.clip(s, 0, nd.length) // h).astype(int), nd.sections - 1)
-        t = (np.clip(s, 0, nd.length) - i * h) / h
-        G = np.zeros((w, 3, nd.sections + 1, 3))  # knot 0 (the clamped base) is dropped below
-        jj = np.arange(w)
-        for d in range(3):
-            G[jj, d, i, d] += 1 - t
-            G[jj, d, i + 1, d] += t
-        G = G[:, :, 1:, :].reshape(3 * w, 3 * nd.sections)
-        fk = np.zeros(3 * w, bool)
-        fk[1::3] = slip_force != 0.0
-        fk[1::3] |= np.array([not c.stuck for c in self.contacts])
-        KW = self.ws.KW
-        D = ~fk
-        S_loc = np.zeros((3 * w, 3 * w))
-        S_loc[np.ix_(D, D)] = KW[np.ix_(D, D)]
-        yF = np.zeros(3 * w)
-        yF[1::3] = slip_force
-        f0_loc = np.zeros(3 * w)
-        f0_loc[D] = KW[np.ix_(D, fk)] @ yF[fk]
-        f0_loc[fk] = yF[fk]
-        BR = np.einsum("ab,wac->wbc", R, frames)  # local -> needle frame, per node (R^T B_j)
-        Bn = np.zeros((w, 3, w, 3))
-        Bn[jj, :, jj, :] = BR
-        Bn = Bn.reshape(3 * w, 3 * w)
-        Q = Bn @ S_loc @ Bn.T
-        P0 = base + np.outer(s, R[:, 2])  # straight needle
-        q0 = Q @ ((P0 - rest) @ R).ravel() + Bn @ f0_loc
-        H = nd.C @ G.T
-        rhs = self._delta - H @ q0  # the quadratic needle's correction (zero when linear) rides along
-        M = Q @ G
-        z = np.linalg.solve(np.eye(3 * w) + M @ H, M @ rhs)
-        u = np.zeros((nd.sections + 1, 3))
-        u[1:] = (rhs - H @ z).reshape(-1, 3)
-        if not np.all(np.isfinite(u)):
-            raise FemError("the coupled needle-tissue system is singular for the current contact states",
-                           hint="report this bundle and needle pose")
-        return u
 
-    def _quadratic_correction(self, R: np.ndarray, events: list) -> None:
-        """Update the knot correction (quadratic minus linear needle) for this step's needle forces."""
-        nd = self.needle
-        if not self.contacts:
-            self._delta[:], self._u_nl = 0.0, None
-            return
-        kf = nd.distribute(np.array([c.s for c in self.contacts]), (-self._forces_scene()) @ R)
-        knots_q, u_nl, info = nd.deflect_newton(kf, self._u_nl)
-        if not info["converged"]:
-            events.append(f"quadratic needle did not converge ({info['reason']}): linear needle this step")
-            self._delta[:], self._u_nl = 0.0, None
-            return
-        self._u_nl = u_nl
-        self._delta = (knots_q[1:] - nd.deflect(kf)[1:]).ravel()
 
-    def _deflect(self, R: np.ndarray) -> float:
-        if self.needle_kind == "rigid":
-            return 0.0
-        if not self.contacts:  # nothing loads the needle: it springs back (damped)
-            delta = -self.gain * self.u_hat
-            self.u_hat += delta
-            return float(np.abs(delta).max())
-        fs = self._forces_scene()
-        s = np.array([c.s for c in self.contacts])
-        kf = self.needle.distribute(s, (-fs) @ R)  # needle frame
-        target = self.needle.deflect(kf)
-        delta = self.gain * (target - self.u_hat)
-        self.u_hat += delta
-        if not np.all(np.isfinite(self.u_hat)) or np.abs(self.u_hat).max() > tol.needle_diverged * self.needle.length:
-            raise FemError(f"the damped needle-tissue coupling diverged (needle_gain {self.gain}: deflection "
-                           f"{np.abs(self.u_hat).max():.3g} mm on a {self.needle.length:g} mm needle)",
-                           hint="lower needle_gain, or use coupling='implicit' (stable for any gain)")
-        return float(np.abs(delta).max())
-
-    def _release(self, events: list) -> None:
-        keep = []
-        for j, c in enumerate(self.contacts):
-            if self.direction < 0 and c.s > self.needle.length + tol.sim_release and not c.stuck:
-                events.append(f"released {c.node}")
-            else:
-                keep.append(j)
-        if len(keep) != len(self.contacts):
-            self.contacts = [self.contacts[j] for j in keep]
-            self._f_local = self._f_local.reshape(-1, 3)[keep].ravel()
-            self._last_pos = self._last_pos[keep]
-            self._frames = self._frames[keep] if self._frames is not None else None
-            self.ws, self._C_w, self._Xw = None, None, None
 
     # ------------------------------------------------------------------ convenience
     def insert(self, hole: str, depth: float, speed: float = 1.0, *, start: float = 0.0, nodes=None):

@@ -10,7 +10,7 @@ mid-gland), some double clicks < 0.5 mm apart, the prostate 3-4.5 cm wide with a
 flattened posterior side, the urethra a small loop inside it, the rectum below
 it around the probe.
 
-Geometry, in the scene frame of :mod:`brachyprep.pipeline.frames` (x = image
+Geometry, in the scene frame of :mod:`brachyprep.pipeline.geometry.frames` (x = image
 columns, y = image rows = posterior, z = slice normal = patient superior): the
 probe axis is at (57.85, 78.0) mm; slice k is at z = 5 k mm, k = 0 (apex) ...
 11 (past the base, showing the bladder).  Images are synthesised from an
@@ -277,7 +277,7 @@ def _common(ds, spec: SampleSpec, study_uid: str, frame_uid: str) -> None:
 
 def _file_dataset(sop_class: str, sop_uid: str):
     from pydicom.dataset import FileDataset, FileMetaDataset
-    from pydicom.uid import ExplicitVRLittleEndian, PYDICOM_IMPLEMENTATION_UID
+    from pydicom.uid import PYDICOM_IMPLEMENTATION_UID, ExplicitVRLittleEndian
 
     meta = FileMetaDataset()
     meta.MediaStorageSOPClassUID = sop_class
@@ -292,8 +292,8 @@ def _file_dataset(sop_class: str, sop_uid: str):
 
 def generate(out_dir: Path, spec: SampleSpec | None = None) -> list[Path]:
     """Write the sample patient (US_000.dcm ... and RS.dcm) into ``out_dir``; return the paths."""
-    from pydicom.sequence import Sequence
     from pydicom.dataset import Dataset
+    from pydicom.sequence import Sequence
 
     spec = spec or SampleSpec()
     out_dir = Path(out_dir)

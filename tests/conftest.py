@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from brachyprep.pipeline.build import build
+from brachyprep.pipeline.engine.build import build
 from brachyprep.runtime.bundle import BUNDLE_FILE_NAME
 from brachyprep.samples.generate import sample_dir
 

@@ -5,7 +5,10 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from brachyprep.samples.synthetic import circle, make_patient  # the synthetic cases live in the package (bench uses them)
+from brachyprep.samples.synthetic import (  # the synthetic cases live in the package (bench uses them)
+    circle,
+    make_patient,
+)
 
 __all__ = ["REPO", "SHARED", "testdata", "copy_case", "pydicom_rtstruct", "circle", "make_patient"]
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from brachyprep.cli.main import main
-from brachyprep.pipeline.build import build
+from brachyprep.pipeline.engine.build import build
 from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, layout, open_bundle, sha256_of, validate
 from brachyprep.runtime.errors import BundleFormatError
 from brachyprep.samples.generate import sample_dir
@@ -81,7 +81,7 @@ def test_the_writer_writes_only_what_the_layout_describes_and_everything_validat
 
 
 def test_the_writer_refuses_a_dataset_the_layout_does_not_describe(tmp_path):
-    from brachyprep.pipeline.bundle import _Writer
+    from brachyprep.pipeline.stages.bundle import _Writer
     from brachyprep.runtime.errors import InternalError
 
     with h5py.File(tmp_path / "x.h5", "w") as f:
@@ -240,13 +240,13 @@ def test_no_patient_identity_in_the_bundle(tmp_path):
     # long strings only: 3-byte ones occur by chance in 100 MB of compressed data
     for secret in [b"DOEHOFFMANN", b"JANEQ", b"MRN4711XYZ", b"19591231", b"ST ELSEWHERE", *(u.encode() for u in uids)]:
         assert secret not in blob, secret
-    from brachyprep.pipeline.bundle import study_hash
+    from brachyprep.pipeline.stages.bundle import study_hash
 
     assert len(study) == 64 and study == study_hash(uids)[0]
 
 
 def test_an_interrupted_write_leaves_the_previous_bundle_and_no_partial_file(built, tmp_path):
-    from brachyprep.pipeline import bundle as bundle_mod
+    from brachyprep.pipeline.stages import bundle as bundle_mod
 
     a = built.artifacts
     target = tmp_path / BUNDLE_FILE_NAME
@@ -266,7 +266,7 @@ def test_an_interrupted_write_leaves_the_previous_bundle_and_no_partial_file(bui
 
 
 def _scene():
-    from brachyprep.pipeline.scene import load_scene
+    from brachyprep.pipeline.engine.scene import load_scene
 
     return load_scene(sample_dir() / "scene.toml").data
 
@@ -278,8 +278,8 @@ def test_a_killed_build_keeps_the_old_bundle_and_the_next_build_cleans_up(built,
     code = textwrap.dedent('''
         import sys, time
         from pathlib import Path
-        from brachyprep.pipeline import bundle as b
-        from brachyprep.pipeline.build import build
+        from brachyprep.pipeline.stages import bundle as b
+        from brachyprep.pipeline.engine.build import build
         real = b.write_bundle
         def slow(*a, **k):
             def progress(p):

@@ -7,10 +7,10 @@ import shutil
 
 import numpy as np
 import pytest
+from helpers import make_patient, testdata
 
 from brachyprep.cli.main import main
 from brachyprep.samples.generate import sample_dir
-from helpers import make_patient, testdata
 
 
 def _one_line(err: str) -> str:
@@ -232,7 +232,7 @@ def test_bench_quick_writes_the_report_with_real_numbers(tmp_path, capsys):
 
 
 def test_pareto_front():
-    from brachyprep.pipeline.benchreport import pareto
+    from brachyprep.benchmarks.report import pareto
 
     assert pareto([1, 2, 3, 4], [4, 3, 3.5, 1]) == [True, True, False, True]
     assert pareto([1, 1], [2, 2]) == [True, True]
@@ -244,11 +244,11 @@ def test_grid_field_interpolates_a_linear_field_exactly():
     outside the mesh."""
     import scipy.spatial
 
-    from brachyprep.pipeline.benchreport import _grid_field
+    from brachyprep.benchmarks.report import _grid_field
 
     rng = np.random.default_rng(3)
     pts = np.vstack([np.stack(np.meshgrid(*[[0.0, 10.0]] * 3, indexing="ij"), -1).reshape(-1, 3), rng.uniform(1, 9, (40, 3))])
-    from brachyprep.pipeline.renumber import right_handed
+    from brachyprep.pipeline.stages.renumber import right_handed
 
     tets, _ = right_handed(pts, scipy.spatial.Delaunay(pts).simplices)  # as in every bundle
     A = np.array([[0.1, -0.2, 0.3], [0.05, 0.0, -0.1], [0.2, 0.1, 0.0]])

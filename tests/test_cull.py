@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import circle, testdata
 from shapely.geometry import Polygon
 
-from brachyprep.pipeline.cull import CullConfig, cull, cull_loop, loop_deviation, node_count_table
-from brachyprep.pipeline.dicomio import PatientDir
-from brachyprep.pipeline.extract import configure as extract_cfg, extract
-from brachyprep.pipeline.scene import load_scene, scene_from_mapping
+from brachyprep.pipeline.adapters.dicomio import PatientDir
+from brachyprep.pipeline.engine.scene import load_scene, scene_from_mapping
+from brachyprep.pipeline.stages.cull import CullConfig, cull, cull_loop, loop_deviation, node_count_table
+from brachyprep.pipeline.stages.extract import configure as extract_cfg
+from brachyprep.pipeline.stages.extract import extract
 from brachyprep.samples.generate import sample_dir
-from helpers import circle, testdata
 
 
 @pytest.fixture(scope="module")

@@ -6,15 +6,15 @@ import shutil
 
 import numpy as np
 import pytest
+from helpers import circle, make_patient, pydicom_rtstruct, testdata
 
-from brachyprep.pipeline.contours import signed_area, stacked_volume
-from brachyprep.pipeline.dicomio import PatientDir
-from brachyprep.pipeline.extract import configure, extract
+from brachyprep.pipeline.adapters.dicomio import PatientDir
+from brachyprep.pipeline.engine.scene import load_scene, scene_from_mapping
+from brachyprep.pipeline.geometry.contours import signed_area, stacked_volume
 from brachyprep.pipeline.inspection import inspect_patient
-from brachyprep.pipeline.scene import load_scene, scene_from_mapping
+from brachyprep.pipeline.stages.extract import configure, extract
 from brachyprep.runtime.errors import ContourError, DicomInputError
 from brachyprep.samples.generate import sample_dir
-from helpers import circle, make_patient, pydicom_rtstruct, testdata
 
 
 def run(root, structures=None, strictness="warn", required=None, **inp):

@@ -7,10 +7,10 @@ import dataclasses
 import numpy as np
 import pytest
 
+from brachyprep.pipeline.engine.build import build
+from brachyprep.pipeline.stages.kinv import _components_without_fixed, dense_inverse, solve_columns
+from brachyprep.pipeline.stages.renumber import TetMesh, node_elements, right_handed
 from brachyprep.runtime import fem
-from brachyprep.pipeline.build import build
-from brachyprep.pipeline.kinv import _components_without_fixed, dense_inverse, solve_columns
-from brachyprep.pipeline.renumber import TetMesh, node_elements, right_handed
 from brachyprep.samples.generate import sample_dir
 
 CORNER = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
@@ -96,7 +96,7 @@ def test_a_floating_region_is_named():
 
 
 def test_too_few_constraints_are_an_error_naming_the_region():
-    from brachyprep.pipeline.kinv import KinvConfig, kinv
+    from brachyprep.pipeline.stages.kinv import KinvConfig, kinv
     from brachyprep.runtime.errors import FemError
 
     pts, tets = block_mesh(nx=3, ny=3, nz=3)
@@ -157,7 +157,7 @@ def test_stiff_inclusion(ratio):
 
 @pytest.mark.parametrize("angle", [5.0, 2.0])
 def test_an_element_with_a_small_dihedral_angle(angle):
-    from brachyprep.pipeline.quality import metrics
+    from brachyprep.pipeline.geometry.quality import metrics
 
     base = np.array([[0, 0, 0], [2, 0, 0], [1, np.sqrt(3), 0]], float)  # equilateral: three small-angle edges
     c = base.mean(axis=0)
@@ -194,7 +194,7 @@ def test_dense_inverse_single_thread_guard_and_non_positive_definite(caplog):
     K = fem.apply_dirichlet(fem.assemble_stiffness(pts, tets, np.full(len(tets), 0.06), np.full(len(tets), 0.3)),
                             np.nonzero(pts[:, 2] == 0)[0])
     X1 = dense_inverse(K)
-    with caplog.at_level(logging.INFO, logger="brachyprep.pipeline.kinv"):
+    with caplog.at_level(logging.INFO, logger="brachyprep.pipeline.stages.kinv"):
         X2 = dense_inverse(K, max_threaded_rows=10)  # force the one-thread route
     assert "one BLAS thread" in caplog.text
     assert np.abs(X2 - X1).max() < 1e-12 * np.abs(X1).max()
@@ -222,8 +222,8 @@ def test_sample_kinv_needle_mode(sample):
 
 
 def test_float32_option_reports_its_error(sample):
-    from brachyprep.pipeline.kinv import configure, kinv
-    from brachyprep.pipeline.scene import load_scene
+    from brachyprep.pipeline.engine.scene import load_scene
+    from brachyprep.pipeline.stages.kinv import configure, kinv
 
     cfg = configure(load_scene(sample_dir() / "scene.toml"))
     r32 = kinv(sample.artifacts["renumber"], sample.artifacts["extract"], dataclasses.replace(cfg, dtype="float32"))
@@ -233,8 +233,8 @@ def test_float32_option_reports_its_error(sample):
 
 
 def test_full_mode_on_the_sample_agrees_with_needle_mode(sample):
-    from brachyprep.pipeline.kinv import configure, kinv
-    from brachyprep.pipeline.scene import load_scene
+    from brachyprep.pipeline.engine.scene import load_scene
+    from brachyprep.pipeline.stages.kinv import configure, kinv
 
     cfg = configure(load_scene(sample_dir() / "scene.toml"))
     full = kinv(sample.artifacts["renumber"], sample.artifacts["extract"], dataclasses.replace(cfg, mode="full"))
@@ -260,8 +260,8 @@ def test_needle_mode_on_a_10000_node_mesh_stays_small(tmp_path):
         sys.path.insert(0, sys.argv[1])
         from test_kinv import block_mesh
         from brachyprep.runtime import fem
-        from brachyprep.pipeline.kinv import solve_columns
-        from brachyprep.pipeline.renumber import rcm_order
+        from brachyprep.pipeline.stages.kinv import solve_columns
+        from brachyprep.pipeline.stages.renumber import rcm_order
         pts, tets = block_mesh(nx=22, ny=22, nz=22, h=2.0, jitter=0.3)
         perm = rcm_order(len(pts), tets); inv = np.argsort(perm); pts = pts[perm]; tets = inv[tets]
         K = fem.apply_dirichlet(fem.assemble_stiffness(pts, tets, np.full(len(tets), 0.06), np.full(len(tets), 0.45)),

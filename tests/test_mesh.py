@@ -6,15 +6,15 @@ import dataclasses
 
 import numpy as np
 import pytest
+from helpers import testdata
 
-from brachyprep.pipeline import meshrepair, quality
-from brachyprep.pipeline.build import build
-from brachyprep.pipeline.mesh import MeshConfig, box_bounds, fixed_nodes
-from brachyprep.pipeline.renumber import bandwidth, node_elements, rcm_order, right_handed
+from brachyprep.pipeline.engine.build import build
+from brachyprep.pipeline.geometry import meshrepair, quality
+from brachyprep.pipeline.stages.mesh import MeshConfig, box_bounds, fixed_nodes
+from brachyprep.pipeline.stages.renumber import bandwidth, node_elements, rcm_order, right_handed
 from brachyprep.runtime.errors import ConfigError, MeshingError
 from brachyprep.runtime.tolerances import tol
 from brachyprep.samples.generate import sample_dir
-from helpers import testdata
 
 REGULAR = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], float)
 CORNER = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)

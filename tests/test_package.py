@@ -11,7 +11,6 @@ import zipfile
 from pathlib import Path
 
 import pytest
-
 from helpers import REPO
 
 HEAVY = ("gmsh", "pydicom", "pyvista", "vtk", "trimesh", "manifold3d", "meshio", "matplotlib", "shapely", "rich", "jsonschema")
@@ -36,7 +35,7 @@ def test_wheel_contains_schemas_sample_and_entry_point(wheel):
         "brachyprep/samples/trus_phantom/US_011.dcm",
         "brachyprep/samples/trus_phantom/scene.toml",
         "brachyprep/samples/generate.py",
-        "brachyprep/pipeline/extract.py",
+        "brachyprep/pipeline/stages/extract.py",
         "brachyprep/runtime/errors.py",
         "brachyprep/cli/main.py",
     ):
@@ -90,6 +89,6 @@ def test_runtime_imports_with_only_numpy_scipy_h5py():
 
 
 def test_the_blocker_really_blocks():
-    code = "import sys\nclass B:\n    def find_spec(self, n, p=None, t=None):\n        if n.split('.')[0] == 'pydicom': raise ImportError(n)\nsys.meta_path.insert(0, B())\nimport brachyprep.pipeline.dicomio as d\nd.PatientDir('.').load()"
+    code = "import sys\nclass B:\n    def find_spec(self, n, p=None, t=None):\n        if n.split('.')[0] == 'pydicom': raise ImportError(n)\nsys.meta_path.insert(0, B())\nimport brachyprep.pipeline.adapters.dicomio as d\nd.PatientDir('.').load()"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
     assert proc.returncode != 0 and "ImportError" in proc.stderr

@@ -7,8 +7,9 @@ import re
 import shlex
 import shutil
 
-from brachyprep.cli.main import main
 from helpers import REPO
+
+from brachyprep.cli.main import main
 
 README = (REPO / "README.md").read_text()
 
@@ -41,7 +42,7 @@ def test_readme_main_job_runs(tmp_path, monkeypatch, capsys):
 
 
 def test_readme_scene_example_is_valid(tmp_path):
-    from brachyprep.pipeline.scene import load_scene
+    from brachyprep.pipeline.engine.scene import load_scene
 
     toml = README.split("```toml", 1)[1].split("```", 1)[0]
     (tmp_path / "scene.toml").write_text(toml)

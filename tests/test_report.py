@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from brachyprep.cli.main import main
-from brachyprep.pipeline.build import build
-from brachyprep.pipeline.report import build_report, load_mesh_npz
+from brachyprep.pipeline.engine.build import build
+from brachyprep.pipeline.stages.report import build_report, load_mesh_npz
 from brachyprep.samples.generate import sample_dir
 
 

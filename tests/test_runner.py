@@ -9,11 +9,11 @@ from dataclasses import dataclass
 
 import pytest
 
-from brachyprep.pipeline import dag
-from brachyprep.pipeline.build import build
-from brachyprep.pipeline.cache import ArtifactStore
-from brachyprep.pipeline.runner import run_build
-from brachyprep.pipeline.scene import Scene, scene_from_mapping
+from brachyprep.pipeline.engine import dag
+from brachyprep.pipeline.engine.build import build
+from brachyprep.pipeline.engine.cache import ArtifactStore
+from brachyprep.pipeline.engine.runner import run_build
+from brachyprep.pipeline.engine.scene import Scene, scene_from_mapping
 from brachyprep.runtime.errors import ConfigError, ContourError, InternalError
 from brachyprep.samples.generate import sample_dir
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from brachyprep.pipeline.scene import load_scene, normalise_name, scene_from_mapping
+from brachyprep.pipeline.engine.scene import load_scene, normalise_name, scene_from_mapping
 from brachyprep.runtime.errors import ConfigError
 
 

@@ -217,8 +217,8 @@ def test_quadratic_needle_strain_in_the_simulation_stays_close_to_linear_for_sma
 
 
 def test_all_node_displacements_without_keeping_the_block_match_the_cached_read(bundle, monkeypatch):
-    from brachyprep.runtime.tolerances import Tolerances, tol
     import brachyprep.runtime.simulate as S
+    from brachyprep.runtime.tolerances import Tolerances, tol
 
     sim = Simulator(bundle)
     list(sim.insert("D4", 30.0, 1.0))

@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import circle, make_patient
 
-from brachyprep.pipeline.build import build
+from brachyprep.pipeline.engine.build import build
 from brachyprep.runtime.errors import ContourError
 from brachyprep.samples.generate import sample_dir
-from helpers import circle, make_patient
 
 ZS = (0.0, 5.0, 10.0, 15.0, 20.0)
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from brachyprep.pipeline.build import build
-from brachyprep.pipeline.tag import TagConfig, barycentric, pixel_positions, tag
+from brachyprep.pipeline.engine.build import build
+from brachyprep.pipeline.stages.tag import TagConfig, barycentric, pixel_positions, tag
 from brachyprep.samples.generate import sample_dir
 
 

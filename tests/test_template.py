@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from brachyprep.pipeline.build import build
-from brachyprep.pipeline.scene import load_scene, scene_from_mapping
-from brachyprep.pipeline.template import place_template
+from brachyprep.pipeline.engine.build import build
+from brachyprep.pipeline.engine.scene import load_scene, scene_from_mapping
+from brachyprep.pipeline.geometry.template import place_template
 from brachyprep.runtime.errors import ConfigError
 from brachyprep.runtime.template import TemplateGrid
 from brachyprep.samples.generate import sample_dir

@@ -6,18 +6,20 @@ import dataclasses
 
 import numpy as np
 import pytest
+from helpers import circle, testdata
 
-from brachyprep.pipeline import surfcheck
-from brachyprep.pipeline.contours import ContourSet, Loop, Plane, Structure
-from brachyprep.pipeline.cull import CullConfig, CullResult, cull
-from brachyprep.pipeline.dicomio import PatientDir
-from brachyprep.pipeline.extract import configure as extract_cfg, extract
-from brachyprep.pipeline.scene import load_scene, scene_from_mapping
-from brachyprep.pipeline.tile import TileConfig, configure as tile_cfg, reslice_accuracy, tile, tile_structure
-from brachyprep.pipeline.tiling import optimal_strip
+from brachyprep.pipeline.adapters.dicomio import PatientDir
+from brachyprep.pipeline.engine.scene import load_scene, scene_from_mapping
+from brachyprep.pipeline.geometry import surfcheck
+from brachyprep.pipeline.geometry.contours import ContourSet, Loop, Plane, Structure
+from brachyprep.pipeline.geometry.tiling import optimal_strip
+from brachyprep.pipeline.stages.cull import CullConfig, CullResult, cull
+from brachyprep.pipeline.stages.extract import configure as extract_cfg
+from brachyprep.pipeline.stages.extract import extract
+from brachyprep.pipeline.stages.tile import TileConfig, reslice_accuracy, tile, tile_structure
+from brachyprep.pipeline.stages.tile import configure as tile_cfg
 from brachyprep.runtime.errors import SurfaceError
 from brachyprep.samples.generate import sample_dir
-from helpers import circle, testdata
 
 CFG = TileConfig()
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from brachyprep.pipeline.build import build
+from brachyprep.pipeline.engine.build import build
 from brachyprep.runtime.fem import node_dofs
 from brachyprep.runtime.working import WorkingSystem, sweep, working_matrix
 from brachyprep.samples.generate import sample_dir
@@ -16,8 +16,8 @@ def compliance(tmp_path_factory):
     """C = (K^-1)_11 of 12 sample nodes along the needle path of template hole D4 (real K^-1, mm/N)."""
     r = build(sample_dir(), outdir=tmp_path_factory.mktemp("working"), until="kinv")
     k, m = r.artifacts["kinv"], r.artifacts["renumber"]
-    from brachyprep.pipeline.template import place_template
-    from brachyprep.pipeline.scene import load_scene
+    from brachyprep.pipeline.engine.scene import load_scene
+    from brachyprep.pipeline.geometry.template import place_template
 
     grid = place_template(load_scene(sample_dir() / "scene.toml").get("template"), r.artifacts["extract"])
     xy = grid.hole_xy("D4")
@@ -84,10 +84,10 @@ def test_rotating_the_whole_scene_rotates_the_results():
     """A rotated mesh (re-assembled, re-solved) with rotated local frames gives the same local
     answers and rotated scene-frame ones: FEM, K^-1 columns and local frames agree."""
     from scipy.spatial.transform import Rotation
-
-    from brachyprep.runtime import fem
-    from brachyprep.pipeline.kinv import solve_columns
     from test_kinv import block_mesh
+
+    from brachyprep.pipeline.stages.kinv import solve_columns
+    from brachyprep.runtime import fem
 
     pts, tets = block_mesh(nx=4, ny=4, nz=6, jitter=0.3)
     fixed = np.nonzero(pts[:, 2] == 0)[0]

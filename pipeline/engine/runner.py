@@ -9,7 +9,7 @@ Stages never touch the file system; this module does, for them:
   module's source, its configuration object, the content hashes of its inputs),
   so changing one material's Young's modulus re-runs only the stages whose
   configuration contains materials, and their descendants;
-* artifacts are stored in an :class:`~brachyprep.pipeline.cache.ArtifactStore`;
+* artifacts are stored in an :class:`~brachyprep.pipeline.engine.cache.ArtifactStore`;
 * stage outputs (files) and ``build.json`` are written atomically.
 """
 
@@ -28,10 +28,10 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, Protocol
 
-from brachyprep.pipeline import dag
-from brachyprep.pipeline.cache import ArtifactStore
-from brachyprep.pipeline.fsutil import atomic_write_bytes, atomic_write_text
-from brachyprep.pipeline.scene import Scene, canonical_json
+from brachyprep.pipeline.engine import dag
+from brachyprep.pipeline.engine.cache import ArtifactStore
+from brachyprep.pipeline.engine.fsutil import atomic_write_bytes, atomic_write_text
+from brachyprep.pipeline.engine.scene import Scene, canonical_json
 from brachyprep.runtime.errors import BrachyprepError, ConfigError, InternalError
 
 __all__ = ["BuildResult", "StageRecord", "run_build", "BUILD_JSON", "RunnerHooks", "package_versions"]
@@ -50,7 +50,7 @@ _VERSIONED_PACKAGES = (
 
 
 class Source(Protocol):
-    """What the runner needs of the patient source (see :mod:`brachyprep.pipeline.dicomio`)."""
+    """What the runner needs of the patient source (see :mod:`brachyprep.pipeline.adapters.dicomio`)."""
 
     def manifest(self) -> list[dict[str, Any]]: ...
     def load(self) -> Any: ...

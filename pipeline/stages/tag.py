@@ -29,11 +29,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from brachyprep.pipeline.contours import ContourSet
-from brachyprep.pipeline.dag import register_stage
+from brachyprep.pipeline.engine.dag import register_stage
+from brachyprep.pipeline.engine.scene import Scene
+from brachyprep.pipeline.geometry.contours import ContourSet
+from brachyprep.pipeline.stages.renumber import TetMesh
 from brachyprep.runtime.fem import shape_gradients
-from brachyprep.pipeline.renumber import TetMesh
-from brachyprep.pipeline.scene import Scene
 from brachyprep.runtime.tolerances import tol
 
 __all__ = ["TagConfig", "VoxelTags", "tag", "configure", "pixel_positions", "barycentric", "locate", "locate_planes"]

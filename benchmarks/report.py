@@ -26,8 +26,8 @@ from __future__ import annotations
 
 import json
 import logging
-import platform
 import os
+import platform
 import tempfile
 import time
 from dataclasses import dataclass
@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from brachyprep.pipeline.fsutil import atomic_write_text
+from brachyprep.pipeline.engine.fsutil import atomic_write_text
 
 __all__ = ["run_bench", "pareto", "median_time", "mesher_rows"]
 
@@ -107,7 +107,7 @@ class _Built:
 _ERROR_TAG = "brachyprep-bench-error: "
 _BUILD_PROGRAM = (
     "import json, sys\n"
-    "from brachyprep.pipeline.build import build\n"
+    "from brachyprep.pipeline.engine.build import build\n"
     "from brachyprep.runtime.errors import BrachyprepError\n"
     "a = json.loads(sys.argv[1])\n"
     "try:\n"
@@ -205,7 +205,7 @@ def _grid_field(us, pts, tets, target):
     bounding box of ``target`` (whole-millimetre corners, so every mesh of the same surfaces samples the
     same points), (loads, q, 3), NaN outside the mesh, and the containing tet of each point (the tag
     stage's locate and barycentric weights, found once for all the loads)."""
-    from brachyprep.pipeline.tag import barycentric, locate
+    from brachyprep.pipeline.stages.tag import barycentric, locate
 
     lo = np.floor(target.min(axis=0))
     hi = np.ceil(target.max(axis=0))
@@ -328,8 +328,8 @@ def _stability_rows(bundle_path: Path | None = None) -> list[dict]:
         case(f"stiffness ratio {ratio:.0e}", np.where(inner, 0.06 * ratio, 0.06), np.full(len(tets), 0.45))
     # An element with a small dihedral angle: two tets on an equilateral base, one with its apex at the
     # height that gives `angle` at the base edges (tests/test_kinv.py has the same case).
-    from brachyprep.pipeline.kinv import solve_columns
-    from brachyprep.pipeline.renumber import right_handed
+    from brachyprep.pipeline.stages.kinv import solve_columns
+    from brachyprep.pipeline.stages.renumber import right_handed
 
     for angle in (5.0, 2.0):
         base = np.array([[0, 0, 0], [2, 0, 0], [1, np.sqrt(3), 0]], float)
@@ -385,8 +385,8 @@ def _geometry_rows(work: Path) -> list[dict]:
     """The contour and meshing hard cases of tests/test_stability.py, built end to end on small
     synthetic patients (samples/synthetic.py): outcome, mesh size and quality, and the case's own
     error measure."""
-    from brachyprep.pipeline import quality, surfcheck
-    from brachyprep.pipeline.build import build
+    from brachyprep.pipeline.engine.build import build
+    from brachyprep.pipeline.geometry import quality, surfcheck
     from brachyprep.runtime.errors import BrachyprepError
     from brachyprep.samples.generate import sample_dir
     from brachyprep.samples.synthetic import circle, make_patient
@@ -567,9 +567,10 @@ def mesher_rows(surfaces, cfg, variants, repeats: int, others: bool = True) -> l
     the fraction of interface triangles kept, and whether issue 5's targets are met."""
     import dataclasses
 
-    from brachyprep.pipeline import gmshio, quality
-    from brachyprep.pipeline.mesh import mesh
-    from brachyprep.pipeline.renumber import right_handed
+    from brachyprep.pipeline.adapters import gmshio
+    from brachyprep.pipeline.geometry import quality
+    from brachyprep.pipeline.stages.mesh import mesh
+    from brachyprep.pipeline.stages.renumber import right_handed
 
     def row(name, t, pts, tets, interfaces):
         tets, _ = right_handed(pts, tets, degenerate=0.0)
@@ -654,8 +655,8 @@ TARGET = {"nodes": 600, "dihedral_min_deg": 15.0, "dihedral_max_deg": 150.0, "as
 
 
 def _mesher_comparison(patient: Path, work: Path, mode: str, repeats: int, scene: Path | None) -> list[dict]:
-    from brachyprep.pipeline.build import build, resolve_scene
-    from brachyprep.pipeline.mesh import configure
+    from brachyprep.pipeline.engine.build import build, resolve_scene
+    from brachyprep.pipeline.stages.mesh import configure
 
     r = build(patient, outdir=work / "meshers", scene_file=scene, until="tile")
     cfg = configure(resolve_scene(Path(patient), scene))

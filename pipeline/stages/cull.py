@@ -27,9 +27,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from brachyprep.pipeline.contours import ContourSet, Loop, Plane, Structure, signed_area
-from brachyprep.pipeline.dag import register_stage
-from brachyprep.pipeline.scene import Scene
+from brachyprep.pipeline.engine.dag import register_stage
+from brachyprep.pipeline.engine.scene import Scene
+from brachyprep.pipeline.geometry.contours import ContourSet, Loop, Plane, Structure, signed_area
 from brachyprep.runtime.tolerances import tol
 
 __all__ = ["CullConfig", "cull", "cull_loop", "loop_deviation", "CullResult", "node_count_table", "configure"]

@@ -5,7 +5,7 @@ Per structure, between each pair of adjacent planes:
 * loops are matched by overlap of their filled outlines (outer loops with outer
   loops, holes with holes);
 * a one-to-one match is tiled optimally over all start offsets
-  (:func:`~brachyprep.pipeline.tiling.optimal_strip`; ``tile.cost = "edge"``,
+  (:func:`~brachyprep.pipeline.geometry.tiling.optimal_strip`; ``tile.cost = "edge"``,
   minimum sum of squared edge lengths, by default, or ``"area"``, minimum area);
 * one-to-many (and many-to-one) branching splits the single loop by a chord
   between the branches, raised to the mid-plane as a saddle, and tiles each
@@ -35,12 +35,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from brachyprep.pipeline import surfcheck
-from brachyprep.pipeline.contours import ContourSet, Structure, by_name, stacked_volume
-from brachyprep.pipeline.cull import CullResult
-from brachyprep.pipeline.dag import register_stage
-from brachyprep.pipeline.scene import Scene
-from brachyprep.pipeline.tiling import cap_region, optimal_strip, split_loop
+from brachyprep.pipeline.engine.dag import register_stage
+from brachyprep.pipeline.engine.scene import Scene
+from brachyprep.pipeline.geometry import surfcheck
+from brachyprep.pipeline.geometry.contours import ContourSet, Structure, by_name, stacked_volume
+from brachyprep.pipeline.geometry.tiling import cap_region, optimal_strip, split_loop
+from brachyprep.pipeline.stages.cull import CullResult
 from brachyprep.runtime.errors import SurfaceError
 from brachyprep.runtime.tolerances import tol
 

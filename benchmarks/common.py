@@ -7,7 +7,7 @@ import platform
 from importlib import metadata
 from typing import Sequence
 
-from brachyprep.pipeline.benchreport import median_time  # noqa: F401 - re-exported for the scripts
+from brachyprep.benchmarks.report import median_time  # noqa: F401 - re-exported for the scripts
 
 __all__ = ["machine_info", "median_time", "table"]
 

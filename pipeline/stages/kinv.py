@@ -33,10 +33,10 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from brachyprep.pipeline.engine.dag import register_stage
+from brachyprep.pipeline.engine.scene import Scene
+from brachyprep.pipeline.stages.renumber import TetMesh
 from brachyprep.runtime import fem
-from brachyprep.pipeline.dag import register_stage
-from brachyprep.pipeline.renumber import TetMesh
-from brachyprep.pipeline.scene import Scene
 from brachyprep.runtime.errors import FemError
 from brachyprep.runtime.tolerances import tol
 
@@ -138,7 +138,7 @@ def candidate_nodes(m: TetMesh, cfg: KinvConfig, contours=None) -> np.ndarray:
     tp = m.points[np.unique(tri)]
     if cfg.template is None or contours is None:
         raise FemError("kinv.mode = needle needs the template grid and the contours")
-    from brachyprep.pipeline.template import holes_over
+    from brachyprep.pipeline.geometry.template import holes_over
 
     holes = np.array(list(holes_over(cfg.template, contours, target).values()))
     if len(holes) == 0:

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from brachyprep.pipeline import quality
+from brachyprep.pipeline.geometry import quality
 from brachyprep.runtime.tolerances import tol
 
 __all__ = ["RepairReport", "repair"]
@@ -74,7 +74,7 @@ def _worst_of(p: np.ndarray, parts: bool = False):
     smallest margin, in degrees, of any dihedral angle inside the repair window or of the aspect
     ratio below its aim (weighted as in _badness), or -inf if a tet is not right-handed with a
     non-degenerate volume.  The optimiser calls this ~10^5 times on a dozen tets, so it works
-    from the six edge vectors in a few array passes (the same angles as pipeline/quality.py; a
+    from the six edge vectors in a few array passes (the same angles as pipeline/geometry/quality.py; a
     test compares them)."""
     E = p[:, _EB] - p[:, _EA]  # (m, 6, 3)
     a, b = E[:, _NA], E[:, _NB]
@@ -216,7 +216,9 @@ def repair(points: np.ndarray, tets: np.ndarray, region: np.ndarray, surface_tri
     """
     max_nodes = tol.repair_max_nodes if max_nodes is None else max_nodes
     P = np.asarray(points, float).copy()
-    from brachyprep.pipeline.renumber import right_handed  # here: renumber imports the mesh stage, which imports us
+    from brachyprep.pipeline.stages.renumber import (
+        right_handed,  # here: renumber imports the mesh stage, which imports us
+    )
 
     T, _ = right_handed(P, tets, degenerate=0.0)  # degenerate tets are renumber's error, not ours
     R = np.asarray(region).copy()

@@ -21,7 +21,7 @@ are reported.  The volume is meshed by gmsh's advancing front
 (``mesh.algorithm = "frontal"``, Mesh.Algorithm3D = 4; ``"delaunay"`` and
 ``"hxt"`` selectable) with gmsh's and Netgen's optimisers, sized per region by
 constant size fields, then the few tets they cannot fix are repaired
-(:mod:`brachyprep.pipeline.meshrepair`).  Fixed (Dirichlet) nodes: the thesis's
+(:mod:`brachyprep.pipeline.geometry.meshrepair`).  Fixed (Dirichlet) nodes: the thesis's
 patch of nodes on the first structure's surface (the prostate by default)
 around its most anterior point in the apical third, or the nodes on chosen box
 faces.
@@ -35,10 +35,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from brachyprep.pipeline import gmshio, meshrepair, quality, surfcheck
-from brachyprep.pipeline.dag import register_stage
-from brachyprep.pipeline.scene import Scene
-from brachyprep.pipeline.tile import SurfaceSet
+from brachyprep.pipeline.adapters import gmshio
+from brachyprep.pipeline.engine.dag import register_stage
+from brachyprep.pipeline.engine.scene import Scene
+from brachyprep.pipeline.geometry import meshrepair, quality, surfcheck
+from brachyprep.pipeline.stages.tile import SurfaceSet
 from brachyprep.runtime.errors import MeshingError
 from brachyprep.runtime.tolerances import tol
 
@@ -232,7 +233,7 @@ def fixed_nodes(points: np.ndarray, interfaces: dict[str, np.ndarray], box: np.n
 def _corridor(surfaces: SurfaceSet, cfg: MeshConfig, target: str) -> tuple[gmshio.Corridor, dict]:
     """Finer elements along the template needle paths that pass through the target structure
     (the first one), within ``corridor_reach`` of them, inside that structure only."""
-    from brachyprep.pipeline.template import holes_over
+    from brachyprep.pipeline.geometry.template import holes_over
 
     holes = holes_over(cfg.template, surfaces.contours, target)
     if not holes:

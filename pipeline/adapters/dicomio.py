@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from brachyprep.pipeline.fsutil import sha256_file
+from brachyprep.pipeline.engine.fsutil import sha256_file
 from brachyprep.runtime.errors import DicomInputError
 
 __all__ = ["PatientDir", "PatientFiles", "DicomFile", "IGNORED_NAMES"]

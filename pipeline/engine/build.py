@@ -10,17 +10,17 @@ import importlib
 import logging
 from pathlib import Path
 
-from brachyprep.pipeline import dag
-from brachyprep.pipeline.dicomio import PatientDir
-from brachyprep.pipeline.runner import BuildResult, RunnerHooks, run_build
-from brachyprep.pipeline.scene import SCENE_FILE_NAME, Scene, load_scene, scene_from_mapping
+from brachyprep.pipeline.adapters.dicomio import PatientDir
+from brachyprep.pipeline.engine import dag
+from brachyprep.pipeline.engine.runner import BuildResult, RunnerHooks, run_build
+from brachyprep.pipeline.engine.scene import SCENE_FILE_NAME, Scene, load_scene, scene_from_mapping
 
 __all__ = ["build", "load_stages", "resolve_scene", "default_outdir", "STAGE_MODULES", "DEFAULT_OUT_ROOT"]
 
 log = logging.getLogger(__name__)
 
 #: Modules whose import registers the implemented stages, in DAG order.
-STAGE_MODULES = ("brachyprep.pipeline.extract", "brachyprep.pipeline.cull", "brachyprep.pipeline.tile", "brachyprep.pipeline.mesh", "brachyprep.pipeline.renumber", "brachyprep.pipeline.report", "brachyprep.pipeline.kinv", "brachyprep.pipeline.tag", "brachyprep.pipeline.bundle")
+STAGE_MODULES = ("brachyprep.pipeline.stages.extract", "brachyprep.pipeline.stages.cull", "brachyprep.pipeline.stages.tile", "brachyprep.pipeline.stages.mesh", "brachyprep.pipeline.stages.renumber", "brachyprep.pipeline.stages.report", "brachyprep.pipeline.stages.kinv", "brachyprep.pipeline.stages.tag", "brachyprep.pipeline.stages.bundle")
 
 #: Default output root (relative to the current directory): OUT = ./brachyprep-out/<patient dir name>.
 DEFAULT_OUT_ROOT = Path("brachyprep-out")

@@ -15,10 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from brachyprep.pipeline import quality
-from brachyprep.pipeline.dag import register_stage
-from brachyprep.pipeline.mesh import MeshResult
-from brachyprep.pipeline.scene import Scene
+from brachyprep.pipeline.engine.dag import register_stage
+from brachyprep.pipeline.engine.scene import Scene
+from brachyprep.pipeline.geometry import quality
+from brachyprep.pipeline.stages.mesh import MeshResult
 from brachyprep.runtime.errors import MeshingError
 from brachyprep.runtime.tolerances import tol
 

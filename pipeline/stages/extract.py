@@ -1,10 +1,10 @@
 """Stage ``extract``: DICOM-RT contours and reference image geometry (thesis 3.1.2).
 
 Input: the parsed patient files.  Output: a :class:`ContourSet` in the scene
-frame (:mod:`brachyprep.pipeline.frames`) with, per scene structure, its planes,
+frame (:mod:`brachyprep.pipeline.geometry.frames`) with, per scene structure, its planes,
 each holding outer loops (counter-clockwise) and holes (clockwise), plus the
 reference image slices.  Oddities are handled by the scene's
-``input.strictness`` (:class:`~brachyprep.pipeline.strictness.Issues`).
+``input.strictness`` (:class:`~brachyprep.pipeline.engine.strictness.Issues`).
 """
 
 from __future__ import annotations
@@ -16,14 +16,20 @@ from typing import Any
 
 import numpy as np
 
-from brachyprep.pipeline import frames
-from brachyprep.pipeline.contours import (
-    ContourSet, ImageGeometry, Loop, Plane, ReferenceImages, Structure, signed_area,
+from brachyprep.pipeline.adapters.dicomio import DicomFile, PatientFiles
+from brachyprep.pipeline.engine.dag import SOURCE, register_stage
+from brachyprep.pipeline.engine.scene import Scene, normalise_name
+from brachyprep.pipeline.engine.strictness import Issues
+from brachyprep.pipeline.geometry import frames
+from brachyprep.pipeline.geometry.contours import (
+    ContourSet,
+    ImageGeometry,
+    Loop,
+    Plane,
+    ReferenceImages,
+    Structure,
+    signed_area,
 )
-from brachyprep.pipeline.dag import SOURCE, register_stage
-from brachyprep.pipeline.dicomio import DicomFile, PatientFiles
-from brachyprep.pipeline.scene import Scene, normalise_name
-from brachyprep.pipeline.strictness import Issues
 from brachyprep.runtime.errors import ContourError, DicomInputError
 from brachyprep.runtime.tolerances import tol
 

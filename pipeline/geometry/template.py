@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from brachyprep.pipeline.contours import ContourSet
+from brachyprep.pipeline.geometry.contours import ContourSet
 from brachyprep.runtime.template import TemplateGrid
 from brachyprep.runtime.tolerances import tol
 

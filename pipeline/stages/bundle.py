@@ -35,14 +35,14 @@ from typing import Callable
 
 import numpy as np
 
-from brachyprep.pipeline.contours import ContourSet
-from brachyprep.pipeline.dag import register_stage
-from brachyprep.pipeline.kinv import KinvResult
-from brachyprep.pipeline.renumber import TetMesh
-from brachyprep.pipeline.report import QualityReport
-from brachyprep.pipeline.scene import Scene, canonical_json
-from brachyprep.pipeline.tag import VoxelTags
-from brachyprep.pipeline.tile import SurfaceSet
+from brachyprep.pipeline.engine.dag import register_stage
+from brachyprep.pipeline.engine.scene import Scene, canonical_json
+from brachyprep.pipeline.geometry.contours import ContourSet
+from brachyprep.pipeline.stages.kinv import KinvResult
+from brachyprep.pipeline.stages.renumber import TetMesh
+from brachyprep.pipeline.stages.report import QualityReport
+from brachyprep.pipeline.stages.tag import VoxelTags
+from brachyprep.pipeline.stages.tile import SurfaceSet
 from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, FORMAT, FORMAT_VERSION, Dims, dtype_ok, match_entry, sha256_of
 from brachyprep.runtime.errors import BundleFormatError, InternalError
 from brachyprep.runtime.tolerances import tol
@@ -177,7 +177,7 @@ def write_bundle(path: Path, *, mesh: TetMesh, contours: ContourSet, surfaces: S
     """Write the bundle atomically to ``path``; returns (datasets written, MB per top-level group)."""
     import h5py
 
-    from brachyprep.pipeline.template import holes_over, place_template, probe_axis
+    from brachyprep.pipeline.geometry.template import holes_over, place_template, probe_axis
 
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")

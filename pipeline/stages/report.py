@@ -21,10 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from brachyprep.pipeline import quality
-from brachyprep.pipeline.dag import register_stage
-from brachyprep.pipeline.renumber import TetMesh
-from brachyprep.pipeline.scene import Scene
+from brachyprep.pipeline.engine.dag import register_stage
+from brachyprep.pipeline.engine.scene import Scene
+from brachyprep.pipeline.geometry import quality
+from brachyprep.pipeline.stages.renumber import TetMesh
 
 __all__ = ["ReportConfig", "QualityReport", "report", "build_report", "mesh_npz", "load_mesh_npz", "regenerate", "THESIS_MESH"]
 
@@ -187,7 +187,7 @@ def regenerate(target) -> dict:
     """
     from pathlib import Path
 
-    from brachyprep.pipeline.fsutil import atomic_write_bytes
+    from brachyprep.pipeline.engine.fsutil import atomic_write_bytes
     from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, open_bundle
     from brachyprep.runtime.errors import BundleFormatError
 

@@ -1,6 +1,6 @@
 """Data types shared by the contour stages (extract, cull, tile): frozen dataclasses.
 
-All coordinates are in the scene frame (see :mod:`brachyprep.pipeline.frames`), mm.
+All coordinates are in the scene frame (see :mod:`brachyprep.pipeline.geometry.frames`), mm.
 """
 
 from __future__ import annotations

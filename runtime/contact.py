@@ -1,0 +1,212 @@
+"""The contact set of :class:`~brachyprep.runtime.simulate.Simulator`: contact nodes, their local frames and
+the stick/slip automaton (thesis 2.2-2.4, Alg. 5.3).
+
+A node joins when the tip enters a new element (2.5); each step every node's stuck/slipping state is
+serviced with the rank-one boundary-condition switch of the working system (2.3, App. B); nodes behind
+a retracting tip are released.  Written by hand: the automaton is the thesis's, specific to this model.
+A mixin: it works on the simulator's own state.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from brachyprep.runtime.errors import FemError
+from brachyprep.runtime.tolerances import tol
+from brachyprep.runtime.working import WorkingSystem
+
+
+@dataclass
+class Contact:
+    """A working node on the needle.
+
+    node : tissue node id; rest : (3,) its rest position (mm; the nominal one unless relocated);
+    s : arclength on the needle from the base (mm); stuck : stick/slip state; threshold : friction
+    (or puncture) force, N; region : the region it was added in; puncture : threshold is the
+    region's puncture force (the node holds the tip); slip_sign : +1/-1, direction of the friction
+    force on the tissue along the shaft while slipping; relocation : how far its rest position was
+    moved without updating K (mm; 0 when remeshed exactly).
+    """
+
+    node: int
+    rest: np.ndarray
+    s: float
+    stuck: bool = True
+    threshold: float = 0.0
+    region: int = 0
+    puncture: bool = False
+    slip_sign: float = 1.0
+    relocation: float = 0.0
+    remeshed: bool = False
+
+
+def _frames(t: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+    """(w, 3, 3) right-handed local frames, columns (e1, t, e1 x t); e1 = ``lateral`` made orthogonal to each unit t (w, 3)."""
+    e1 = lateral[None, :] - (t @ lateral)[:, None] * t
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    return np.stack([e1, t, _cross(e1, t)], axis=2)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (m, 3) arrays (np.cross costs ~20 us per call at this size)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
+class _ContactSet:
+    """Mixin of :class:`~brachyprep.runtime.simulate.Simulator` (see the module docstring)."""
+
+    def _rebuild(self, frames: np.ndarray) -> None:
+        fk = np.zeros(3 * len(self.contacts), bool)
+        for j, c in enumerate(self.contacts):
+            fk[3 * j + 1] = not c.stuck
+        if self._C_w is None:
+            self._C_w = self.compliance_w()
+        self.ws = WorkingSystem.in_frames(self._C_w, frames, fk)
+        self._frames = frames
+
+    def _thresholds(self) -> None:
+        order = sorted(range(len(self.contacts)), key=lambda j: self.contacts[j].s)
+        L = self.needle.length
+        for k, j in enumerate(order):
+            c = self.contacts[j]
+            if c.puncture:
+                c.threshold = float(self.puncture[c.region])
+                continue
+            nxt = self.contacts[order[k + 1]].s if k + 1 < len(order) else L
+            c.threshold = float(self.friction[c.region]) * max(nxt - c.s, 0.0)
+
+    def _maybe_add(self, tip: np.ndarray, events: list) -> None:
+        near = self._nearest_tip_contact()
+        u_ref = np.zeros(3) if near is None else self._contact_displacement(near)
+        e, _ = self.locate(tip - u_ref, near=self.tip_element)
+        if e < 0:
+            if self.tip_element >= 0:
+                events.append("tip left the tissue")
+            self.tip_element, self.tip_region = -1, -1
+            return
+        if e == self.tip_element:
+            return
+        self.tip_element = e
+        reg = int(self.region[e])
+        punct = reg != self.tip_region  # crossing into another region (or into the tissue): a puncture
+        in_contact = {c.node for c in self.contacts}
+        corners = [int(v) for v in self.tets[e]]
+        if in_contact.intersection(corners) and not punct:
+            return  # the element is already coupled to the needle
+        cand = [v for v in corners if self._stored[v] and v not in in_contact]
+        if not cand:
+            self.tip_region = reg
+            events.append(f"element {e} has no stored K^-1 column; not coupled")
+            return
+        u_c = self.displacements(cand)
+        base_pts = self.nominal if self.remesh == "exact" else self.points
+        d = np.linalg.norm(base_pts[cand] + u_c - tip, axis=1)
+        k = int(np.argmin(d))
+        node = cand[k]
+        rest = tip - u_c[k]
+        moved = float(np.linalg.norm(rest - base_pts[node]))
+        remeshed = False
+        if self.remesh == "exact":
+            t0 = time.perf_counter()
+            remeshed = self._move_node(node, rest)
+            self.remesh_seconds.append(time.perf_counter() - t0)
+            if not remeshed:
+                events.append(f"node {node} could not be moved (fixed, or a tet would invert): relocated instead")
+        c = Contact(node=node, rest=rest, s=self.needle.length, stuck=True, region=reg, puncture=punct,
+                    relocation=0.0 if remeshed else moved, remeshed=remeshed)
+        self.contacts.append(c)
+        self.tip_region = reg
+        events.append(f"added {node} {self.region_names[reg]}" + (" (puncture)" if punct else ""))
+        self.ws, self._C_w, self._Xw = None, None, None  # the contact set changed: rebuild KW
+
+    def _nearest_tip_contact(self) -> int | None:
+        if not self.contacts:
+            return None
+        return int(np.argmax([c.s for c in self.contacts]))
+
+    def _contact_displacement(self, j: int) -> np.ndarray:
+        c = self.contacts[j]
+        return self._last_pos[j] - c.rest if j < len(self._last_pos) else np.zeros(3)
+
+    def _solve_contacts(self, base: np.ndarray, R: np.ndarray, reversed_: bool, events: list) -> int:
+        w = len(self.contacts)
+        if w == 0:
+            self._f_local = np.zeros(0)
+            self._last_pos = np.zeros((0, 3))
+            return 0
+        s = np.array([c.s for c in self.contacts])
+        P, T = self.needle.interpolate(self._knots(base, R), s)
+        frames = _frames(T, R[:, 0])
+        if self.ws is None or self._frames is None or len(self._frames) != w or \
+                np.max(np.abs(frames - self._frames)) > tol.frame_update:
+            self._rebuild(frames)
+        switches = 0
+        if reversed_:  # Alg. 5.3 line 7: the motion changed direction -> slipping nodes stick
+            for j, c in enumerate(self.contacts):
+                if not c.stuck:
+                    c.stuck = True
+                    self.ws.switch(3 * j + 1)
+                    switches += 1
+        self._thresholds()
+        rest = np.array([c.rest for c in self.contacts])
+        for _ in range(tol.sim_state_passes):
+            slip_force = np.array([0.0 if c.stuck else c.slip_sign * c.threshold for c in self.contacts])
+            if self.needle_kind == "flexible" and self.coupling == "implicit":
+                self.u_hat = self._coupled_deflection(base, R, s, frames, rest, slip_force)
+                P, _ = self.needle.interpolate(self._knots(base, R), s)
+            u_target = np.einsum("wji,wj->wi", frames, P - rest)  # local frame
+            y = u_target.copy()
+            fk = np.array([not c.stuck for c in self.contacts])
+            y[fk, 1] = slip_force[fk]
+            x = self.ws.solve(y.ravel()).reshape(w, 3)
+            changed = False
+            for j, c in enumerate(self.contacts):
+                if c.stuck and abs(x[j, 1]) > c.threshold:
+                    c.stuck = False
+                    # kinetic friction drags the tissue the way the needle moves (relative to it)
+                    c.slip_sign = self.direction if self.direction != 0.0 else math.copysign(1.0, x[j, 1])
+                    if c.puncture:
+                        events.append(f"punctured {self.region_names[c.region]} at {x[j, 1]:.3f} N")
+                        c.puncture = False
+                        self._thresholds()
+                    self.ws.switch(3 * j + 1)
+                    switches += 1
+                    changed = True
+            if not changed:
+                break
+        f_local = x.copy()
+        u_local = u_target.copy()
+        for j, c in enumerate(self.contacts):
+            if not c.stuck:
+                f_local[j, 1] = y[j, 1]
+                u_local[j, 1] = x[j, 1]
+        if not np.all(np.isfinite(f_local)):
+            raise FemError("the working system gave non-finite forces", hint="report this bundle and needle pose")
+        self._f_local = f_local.ravel()
+        pos = rest + np.einsum("wij,wj->wi", frames, u_local)
+        for j, c in enumerate(self.contacts):
+            if not c.stuck:  # the node slid along the shaft: its arclength follows
+                c.s = float(c.s + np.dot(T[j], pos[j] - P[j]))
+                if self.direction >= 0 and c.s > self.needle.length:
+                    c.s = self.needle.length  # advancing, the tip holds what is ahead of it
+        self._last_pos = pos
+        return switches
+
+    def _release(self, events: list) -> None:
+        keep = []
+        for j, c in enumerate(self.contacts):
+            if self.direction < 0 and c.s > self.needle.length + tol.sim_release and not c.stuck:
+                events.append(f"released {c.node}")
+            else:
+                keep.append(j)
+        if len(keep) != len(self.contacts):
+            self.contacts = [self.contacts[j] for j in keep]
+            self._f_local = self._f_local.reshape(-1, 3)[keep].ravel()
+            self._last_pos = self._last_pos[keep]
+            self._frames = self._frames[keep] if self._frames is not None else None
+            self.ws, self._C_w, self._Xw = None, None, None
