@@ -39,7 +39,7 @@ def main(argv=None) -> int:
 
         def write():
             return write_bundle(path, mesh=a["renumber"], contours=a["extract"], surfaces=a["tile"], kinv=a["kinv"],
-                                tags=a["tag"], quality=a["report"], scene=scene.data, scene_sha256=scene.digest,
+                                tags=a["tag"], quality=a["report"], placement=a["template"], scene=scene.data, scene_sha256=scene.digest,
                                 provenance={}, compression=comp)
 
         t, (_, sizes) = median_time(write, args.repeats)

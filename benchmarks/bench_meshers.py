@@ -34,8 +34,9 @@ def main(argv=None) -> int:
     print(machine_info())
     with tempfile.TemporaryDirectory() as tmp:
         res = build(sample_dir(), outdir=Path(tmp), until="tile")
+        placed = build(sample_dir(), outdir=Path(tmp), until="template")
     cfg = configure(load_scene(sample_dir() / "scene.toml"))
-    rows = mesher_rows(res.artifacts["tile"], cfg, MESHERS["full"], repeats=args.repeats)
+    rows = mesher_rows(res.artifacts["tile"], placed.artifacts["template"], cfg, MESHERS["full"], repeats=args.repeats)
     base = next(r["seconds"] for r in rows if r["mesher"].startswith("gmsh delaunay + repair"))
     print(table(["mesher", "nodes", "tets", "time s (median)", "x vs gmsh delaunay + repair", "min dihedral deg", "max dihedral deg",
                  "max aspect ratio", "tets with aspect > 10", "interface triangles kept", "issue-5 targets"],

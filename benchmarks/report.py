@@ -561,7 +561,7 @@ def _plot(path: Path, x, y, labels, xlabel, ylabel, front) -> None:
     plt.close(fig)
 
 
-def mesher_rows(surfaces, cfg, variants, repeats: int, others: bool = True) -> list[dict]:
+def mesher_rows(surfaces, placement, cfg, variants, repeats: int, others: bool = True) -> list[dict]:
     """The mesh stage on the same tiled surfaces for each (algorithm, optimise, repair), and TetGen and
     fTetWild on the same piecewise-linear complex if installed: nodes, tets, median seconds, quality,
     the fraction of interface triangles kept, and whether issue 5's targets are met."""
@@ -592,7 +592,7 @@ def mesher_rows(surfaces, cfg, variants, repeats: int, others: bool = True) -> l
         default = (algo, opt, rep) == (cfg.algorithm, cfg.optimize, cfg.repair)
         # each algorithm on its own: no fallback to another one, except in the default row
         c = dataclasses.replace(cfg, algorithm=algo, optimize=opt, repair=rep, fallback=cfg.fallback if default else "none")
-        t, m = median_time(lambda: mesh(surfaces, c), repeats)
+        t, m = median_time(lambda: mesh(surfaces, placement, c), repeats)
         label = f"gmsh {algo}" + ("" if opt else ", no optimisation") + (" + repair" if rep else ", no repair")
         if default:
             label += " (default)" + (" [kept the fallback's mesh]" if m.surface_report.get("fallback", {}).get("kept") else "")
@@ -659,8 +659,9 @@ def _mesher_comparison(patient: Path, work: Path, mode: str, repeats: int, scene
     from brachyprep.pipeline.stages.mesh import configure
 
     r = build(patient, outdir=work / "meshers", scene_file=scene, until="tile")
+    placed = build(patient, outdir=work / "meshers", scene_file=scene, until="template")  # extract: a cache hit
     cfg = configure(resolve_scene(Path(patient), scene))
-    return mesher_rows(r.artifacts["tile"], cfg, MESHERS[mode], repeats=min(repeats, 3), others=mode == "full")
+    return mesher_rows(r.artifacts["tile"], placed.artifacts["template"], cfg, MESHERS[mode], repeats=min(repeats, 3), others=mode == "full")
 
 
 def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5, scene: Path | None = None) -> dict:

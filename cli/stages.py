@@ -1,4 +1,4 @@
-"""``brachyprep stages``: the build DAG, implemented and planned stages."""
+"""``brachyprep stages``: the build DAG as the stages registered it."""
 
 from __future__ import annotations
 
@@ -15,23 +15,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     stages = load_stages()
-    order = dag.stage_order(stages)
-    rows = []
-    for name in order + [n for n in dag.PLANNED_STAGES if n not in stages]:
-        st = stages.get(name)
-        inputs = st.inputs if st else dag.PLANNED_STAGES[name]
-        rows.append({
+    rows = [
+        {
             "stage": name,
-            "inputs": list(inputs),
-            "implemented": st is not None,
-            "version": st.version if st else None,
-            "summary": st.summary if st else "planned",
-        })
+            "inputs": list(stages[name].inputs),
+            "version": stages[name].version,
+            "code_hash": stages[name].code_hash,
+            "modules": list(stages[name].modules),
+            "summary": stages[name].summary,
+        }
+        for name in dag.stage_order(stages)
+    ]
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
     width = max(len(", ".join(r["inputs"])) for r in rows)
     for r in rows:
-        mark = "" if r["implemented"] else "  (planned)"
-        print(f"{r['stage']:<9} <- {', '.join(r['inputs']):<{width}}  {r['summary']}{mark}")
+        print(f"{r['stage']:<9} <- {', '.join(r['inputs']):<{width}}  {r['summary']}")
     return 0

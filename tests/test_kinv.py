@@ -226,7 +226,7 @@ def test_float32_option_reports_its_error(sample):
     from brachyprep.pipeline.stages.kinv import configure, kinv
 
     cfg = configure(load_scene(sample_dir() / "scene.toml"))
-    r32 = kinv(sample.artifacts["renumber"], sample.artifacts["extract"], dataclasses.replace(cfg, dtype="float32"))
+    r32 = kinv(sample.artifacts["renumber"], sample.artifacts["template"], dataclasses.replace(cfg, dtype="float32"))
     assert r32.block.dtype == np.float32
     assert 1e-9 < r32.checks["float32_relative_error"] < 1e-6
     assert np.allclose(r32.block, sample.artifacts["kinv"].block, rtol=1e-5, atol=1e-9)
@@ -237,7 +237,7 @@ def test_full_mode_on_the_sample_agrees_with_needle_mode(sample):
     from brachyprep.pipeline.stages.kinv import configure, kinv
 
     cfg = configure(load_scene(sample_dir() / "scene.toml"))
-    full = kinv(sample.artifacts["renumber"], sample.artifacts["extract"], dataclasses.replace(cfg, mode="full"))
+    full = kinv(sample.artifacts["renumber"], sample.artifacts["template"], dataclasses.replace(cfg, mode="full"))
     needle = sample.artifacts["kinv"]
     n = len(sample.artifacts["renumber"].points)
     assert full.block.shape == (3 * n, 3 * n) and full.checks["method"].startswith("dense Cholesky")

@@ -12,6 +12,7 @@ from brachyprep.pipeline.engine.build import build
 from brachyprep.pipeline.geometry import meshrepair, quality
 from brachyprep.pipeline.stages.mesh import MeshConfig, box_bounds, fixed_nodes
 from brachyprep.pipeline.stages.renumber import bandwidth, node_elements, rcm_order, right_handed
+from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, open_bundle
 from brachyprep.runtime.errors import ConfigError, MeshingError
 from brachyprep.runtime.tolerances import tol
 from brachyprep.samples.generate import sample_dir
@@ -313,6 +314,17 @@ def test_needle_corridor_refines_only_inside_the_prostate(tmp_path):
     ea = np.median(quality.metrics(a.points, a.tets)["max_edge"][a.region == 0])
     eb = np.median(quality.metrics(b.points, b.tets)["max_edge"][b.region == 0])
     assert abs(eb - ea) < 0.15 * ea  # ... the surrounding box is not
+    # One placement for every stage: the corridor meshed, the K^-1 columns stored and the holes the
+    # bundle offers are the same holes (they were placed three times, from different contours).
+    placed = b_res.artifacts["template"]
+    assert info["holes"] == sorted(placed.target_holes) and len(placed.target_holes) > 10
+    with open_bundle(b_res.outdir / BUNDLE_FILE_NAME) as bun:
+        assert [str(h) for h in bun.read("/template/holes_over_target")] == list(placed.target_holes)
+        assert np.allclose(bun.attrs("/template")["row1_xy"], placed.grid.row1_xy)
+    k = b_res.artifacts["kinv"]
+    holes_xy = np.array(list(placed.target_xy().values()))
+    d = np.linalg.norm(b.points[k.nodes][:, None, :2] - holes_xy[None], axis=2).min(axis=1)
+    assert d.max() <= 5.0 + 1e-9  # kinv.reach around those holes, and no other
 
 
 def test_too_few_fixed_nodes_is_an_error(sample_build):

@@ -36,7 +36,7 @@ def test_readme_main_job_runs(tmp_path, monkeypatch, capsys):
     assert main(argv[1:]) == 0
     record = json.loads((tmp_path / "brachyprep-out" / "trus_phantom" / "build.json").read_text())
     assert record["status"] == "ok"
-    assert set(record["stages"]) == {"extract", "cull", "tile", "mesh", "renumber", "report", "kinv", "tag", "bundle"}
+    assert set(record["stages"]) == {"extract", "cull", "template", "tile", "mesh", "renumber", "report", "kinv", "tag", "bundle"}
     # the README's validate command accepts what the main job wrote
     assert main(["validate", "brachyprep-out/trus_phantom/bundle.vtkhdf"]) == 0
 

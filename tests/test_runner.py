@@ -177,26 +177,31 @@ def test_cycles_and_missing_dependencies_are_config_errors():
         dag.stage_order({"a": s("a", ("zz",))})
 
 
+#: The real DAG in the runner's order (depth from the source, then name).
+ALL_STAGES = ["extract", "cull", "template", "tile", "mesh", "renumber", "kinv", "report", "tag", "bundle"]
+
+
 def test_sample_build_caches_and_reruns_only_what_a_change_touches(tmp_path):
     out = tmp_path / "out"
     first = build(sample_dir(), outdir=out)
-    assert first.ran == ["extract", "cull", "tile", "mesh", "renumber", "kinv", "tag", "report", "bundle"]
+    assert first.ran == ALL_STAGES
     record = json.loads((out / "build.json").read_text())
     assert record["status"] == "ok"
     assert {f["path"] for f in record["inputs"]["files"]} >= {"RS.dcm", "US_000.dcm", "US_011.dcm"}
     assert all(len(f["sha256"]) == 64 for f in record["inputs"]["files"])
     assert record["versions"]["pydicom"] != "not installed"
     second = build(sample_dir(), outdir=out)
-    assert second.cached == ["extract", "cull", "tile", "mesh", "renumber", "kinv", "tag", "report", "bundle"] and second.ran == []
+    assert second.cached == ALL_STAGES and second.ran == []
     # A material change re-runs only kinv (the only stage that reads Young's moduli) and the bundle.
     scene = tmp_path / "material.toml"
     scene.write_text((sample_dir() / "scene.toml").read_text().replace("youngs_modulus = 0.06", "youngs_modulus = 0.09"))
     changed = build(sample_dir(), outdir=out, scene_file=scene)
-    assert changed.ran == ["kinv", "bundle"] and len(changed.cached) == 7
+    assert changed.ran == ["kinv", "bundle"] and len(changed.cached) == 8
     # A culling change re-runs cull and what depends on it.
     scene.write_text((sample_dir() / "scene.toml").read_text().replace("threshold = 5.0", "threshold = 4.0"))
     third = build(sample_dir(), outdir=out, scene_file=scene)
-    assert third.ran == ["cull", "tile", "mesh", "renumber", "kinv", "tag", "report", "bundle"] and third.cached == ["extract"]
+    assert third.ran == ["cull", "tile", "mesh", "renumber", "kinv", "report", "tag", "bundle"]
+    assert third.cached == ["extract", "template"]
     assert third.artifacts["cull"].stats["prostate"]["nodes_after"] == 152
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import pkgutil
 from pathlib import Path
 
 from brachyprep.pipeline.adapters.dicomio import PatientDir
@@ -15,21 +16,21 @@ from brachyprep.pipeline.engine import dag
 from brachyprep.pipeline.engine.runner import BuildResult, RunnerHooks, run_build
 from brachyprep.pipeline.engine.scene import SCENE_FILE_NAME, Scene, load_scene, scene_from_mapping
 
-__all__ = ["build", "load_stages", "resolve_scene", "default_outdir", "STAGE_MODULES", "DEFAULT_OUT_ROOT"]
+__all__ = ["build", "load_stages", "resolve_scene", "default_outdir", "DEFAULT_OUT_ROOT"]
 
 log = logging.getLogger(__name__)
-
-#: Modules whose import registers the implemented stages, in DAG order.
-STAGE_MODULES = ("brachyprep.pipeline.stages.extract", "brachyprep.pipeline.stages.cull", "brachyprep.pipeline.stages.tile", "brachyprep.pipeline.stages.mesh", "brachyprep.pipeline.stages.renumber", "brachyprep.pipeline.stages.report", "brachyprep.pipeline.stages.kinv", "brachyprep.pipeline.stages.tag", "brachyprep.pipeline.stages.bundle")
 
 #: Default output root (relative to the current directory): OUT = ./brachyprep-out/<patient dir name>.
 DEFAULT_OUT_ROOT = Path("brachyprep-out")
 
 
 def load_stages() -> dict[str, dag.Stage]:
-    """Import every stage module; return the registry."""
-    for name in STAGE_MODULES:
-        importlib.import_module(name)
+    """Import every module of :mod:`brachyprep.pipeline.stages` (each registers its stage); return the
+    registry.  The graph is what the modules' ``register_stage(inputs=...)`` say, nothing else."""
+    from brachyprep.pipeline import stages
+
+    for info in pkgutil.iter_modules(stages.__path__):
+        importlib.import_module(f"{stages.__name__}.{info.name}")
     return dag.STAGES
 
 

@@ -15,6 +15,7 @@ machine) wrote; it is not a format for exchange, so pickle is acceptable here.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
 import os
@@ -25,9 +26,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from brachyprep.runtime.errors import CacheError
 
-__all__ = ["ArtifactStore", "CachedArtifact", "artifact_digest"]
+__all__ = ["ArtifactStore", "CachedArtifact", "artifact_digest", "freeze"]
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +42,40 @@ _HEADER = struct.Struct("<8s32sQ")
 class CachedArtifact:
     value: Any
     digest: str  # sha256 hex of the pickled payload: the artifact's content hash
+
+
+def freeze(value: Any) -> Any:
+    """Make every numpy array inside an artifact read-only, in place, and return the artifact.
+
+    Artifacts are frozen dataclasses, but their arrays would still be writable: a stage that changed
+    its input in place would change the value the cache (and every other consumer) holds.  Walks
+    dataclasses, tuples, lists, dicts and scipy sparse matrices.
+    """
+    seen: set[int] = set()
+
+    def walk(v: Any) -> None:
+        if id(v) in seen:
+            return
+        seen.add(id(v))
+        if isinstance(v, np.ndarray):
+            v.flags.writeable = False
+        elif dataclasses.is_dataclass(v) and not isinstance(v, type):
+            for f in dataclasses.fields(v):
+                walk(getattr(v, f.name))
+        elif isinstance(v, (tuple, list)):
+            for x in v:
+                walk(x)
+        elif isinstance(v, dict):
+            for x in v.values():
+                walk(x)
+        elif hasattr(v, "tocsr") and hasattr(v, "data"):  # scipy.sparse
+            for name in ("data", "indices", "indptr", "row", "col", "offsets"):
+                arr = getattr(v, name, None)
+                if isinstance(arr, np.ndarray):
+                    arr.flags.writeable = False
+
+    walk(value)
+    return value
 
 
 def _dumps(value: Any) -> bytes:
@@ -93,11 +130,11 @@ class ArtifactStore:
             except OSError:
                 pass
             return None
-        return CachedArtifact(value=value, digest=digest.hex())
+        return CachedArtifact(value=freeze(value), digest=digest.hex())
 
     def save(self, stage: str, key: str, value: Any) -> CachedArtifact:
-        """Store ``value`` atomically and return it with its content hash."""
-        payload = _dumps(value)
+        """Store ``value`` atomically and return it (its arrays made read-only) with its content hash."""
+        payload = _dumps(freeze(value))
         digest = hashlib.sha256(payload).digest()
         path = self.path(stage, key)
         try:

@@ -9,34 +9,22 @@ that object), and a version string.  The graph is the union of those inputs.
 
 from __future__ import annotations
 
+import ast
+import functools
 import hashlib
-import importlib
-import inspect
-import re
-import sys
+import heapq
+import importlib.util
 from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
 from typing import Any, Callable
 
 from brachyprep.runtime.errors import ConfigError
 
-__all__ = ["Stage", "register_stage", "STAGES", "SOURCE", "stage_order", "ancestors", "descendants", "PLANNED_STAGES"]
+__all__ = ["Stage", "register_stage", "STAGES", "SOURCE", "stage_order", "ancestors", "descendants", "code_hash", "module_closure", "package_version"]
 
 #: Name of the DAG's source node: the patient directory's files.
 SOURCE = "patient"
-
-#: The full pipeline as specified; stages not registered yet are shown as planned.
-PLANNED_STAGES: dict[str, tuple[str, ...]] = {
-    "extract": (SOURCE,),
-    "cull": ("extract",),
-    "tile": ("cull",),
-    "mesh": ("tile",),
-    "renumber": ("mesh",),
-    "kinv": ("renumber",),
-    "tag": ("renumber", "extract"),
-    "report": ("renumber",),
-    "bundle": ("extract", "tile", "renumber", "kinv", "tag", "report"),
-}
-
 
 @dataclass(frozen=True)
 class Stage:
@@ -53,37 +41,138 @@ class Stage:
     #: ``intact(artifact, outdir)`` says the file it wrote is still there, unchanged.
     sink: bool = False
     intact: Callable[[Any, Any], bool] | None = None
+    #: what the cache key knows of the stage's code (see :func:`code_hash`)
     code_hash: str = field(default="", compare=False)
+    #: the brachyprep modules hashed into ``code_hash``
+    modules: tuple[str, ...] = field(default=(), compare=False)
 
 
 #: Registered stages by name, in registration order.
 STAGES: dict[str, Stage] = {}
 
 
-_IMPORT = re.compile(r"(?:from|import)\s+(brachyprep(?:\.\w+)+)")
+#: The distribution whose modules the closure walks; other top-level imports are recorded by version.
+_PACKAGE = "brachyprep"
 
 
-def _module_hash(func: Callable[..., Any]) -> str:
-    """SHA-256 (16 hex) of the source of the stage's module and of every brachyprep module it imports,
-    transitively (also imports inside functions): a change to a helper module or to the named
-    tolerances invalidates the stages that use them."""
-    seen: dict[str, str] = {}
-    todo = [func.__module__]
+def _module_file(name: str) -> Path | None:
+    """The source file of module ``name`` without importing it (None if it is not a source module)."""
+    try:
+        spec = importlib.util.find_spec(name)
+    except (ImportError, ValueError, AttributeError):
+        return None
+    if spec is None or not spec.origin or not spec.origin.endswith(".py"):
+        return None
+    return Path(spec.origin)
+
+
+def _imported_modules(name: str, tree: ast.AST, is_package: bool) -> tuple[set[str], set[str]]:
+    """(brachyprep modules, other top-level packages) named by every import statement of a module's
+    syntax tree, at module level, inside functions or under ``if TYPE_CHECKING:`` (a stage that names an upstream
+    artifact's type may call its methods).  ``from x import y`` counts ``x`` and, where ``y``
+    is a submodule, ``x.y`` as well."""
+    ours: set[str] = set()
+    others: set[str] = set()
+
+    def add(mod: str) -> None:
+        if mod.split(".")[0] == _PACKAGE:
+            ours.add(mod)
+        elif mod and mod.split(".")[0] != "__future__":
+            others.add(mod.split(".")[0])
+
+    package = name if is_package else name.rpartition(".")[0]
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                add(alias.name)
+        elif isinstance(node, ast.ImportFrom):
+            base = importlib.util.resolve_name("." * node.level + (node.module or ""), package) if node.level else node.module
+            if not base:
+                continue
+            add(base)
+            base_file = _module_file(base) if base.split(".")[0] == _PACKAGE else None
+            if base_file is not None and base_file.name == "__init__.py":  # only a package has submodules
+                for alias in node.names:
+                    if alias.name != "*" and _module_file(f"{base}.{alias.name}") is not None:
+                        ours.add(f"{base}.{alias.name}")
+    return ours, others
+
+
+def module_closure(root: str, sources: dict[str, bytes] | None = None) -> tuple[dict[str, bytes], set[str]]:
+    """Every brachyprep module ``root`` imports, transitively, with its source bytes, and the other
+    top-level packages they import.
+
+    The walk reads each module's syntax tree (so imports inside functions count too) and resolves
+    names with :func:`importlib.util.find_spec`, importing no module itself.  A module's parent
+    packages belong to it (their ``__init__`` runs on import).  ``sources`` overrides a module's
+    source (tests use it to "touch" a helper).
+    """
+    sources = sources or {}
+    seen: dict[str, bytes] = {}
+    others: set[str] = set()
+    todo = [root]
     while todo:
         name = todo.pop()
         if name in seen:
             continue
+        path = _module_file(name)
+        if name in sources:
+            data = sources[name]
+        elif path is not None:
+            data = path.read_bytes()
+        else:
+            continue  # a namespace package (brachyprep itself) or a compiled module: no source of ours
+        seen[name] = data
+        parts = name.split(".")
+        todo.extend(".".join(parts[:i]) for i in range(2, len(parts)))
         try:
-            module = sys.modules.get(name) or importlib.import_module(name)
-            source = inspect.getsource(module)
-        except (ImportError, OSError, TypeError):
-            source = ""
-        seen[name] = source
-        todo.extend(m for m in _IMPORT.findall(source) if m not in seen)
+            tree = ast.parse(data)
+        except SyntaxError:
+            continue  # hashed as bytes all the same
+        is_package = path is not None and path.name == "__init__.py"
+        ours, theirs = _imported_modules(name, tree, is_package)
+        todo.extend(m for m in ours if m not in seen)
+        others |= theirs
+    return seen, others
+
+
+@functools.lru_cache(maxsize=None)
+def _distribution_versions() -> dict[str, str]:
+    """Top-level import name -> "distribution version" for the installed distributions."""
+    out: dict[str, str] = {}
+    for top, dists in metadata.packages_distributions().items():
+        names = []
+        for d in sorted(set(dists)):
+            try:
+                names.append(f"{d} {metadata.version(d)}")
+            except metadata.PackageNotFoundError:
+                continue
+        out[top] = ", ".join(names)
+    return out
+
+
+def package_version() -> str:
+    """The installed brachyprep version (package metadata; "unknown" when run from a bare tree)."""
+    try:
+        return metadata.version(_PACKAGE)
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def code_hash(module: str, sources: dict[str, bytes] | None = None) -> tuple[str, tuple[str, ...]]:
+    """SHA-256 (16 hex) of what a stage's code is: the source of its module and of every brachyprep
+    module it imports, transitively; the installed brachyprep version; and the versions of the
+    third-party packages those modules import (a new gmsh may mesh differently).  Also returns the
+    names of the brachyprep modules hashed (``brachyprep stages --json`` lists them)."""
+    closure, others = module_closure(module, sources)
+    versions = _distribution_versions()
     digest = hashlib.sha256()
-    for name in sorted(seen):
-        digest.update(name.encode() + b"\0" + seen[name].encode() + b"\0")
-    return digest.hexdigest()[:16]
+    digest.update(b"brachyprep " + package_version().encode() + b"\0")
+    for name in sorted(closure):
+        digest.update(name.encode() + b"\0" + hashlib.sha256(closure[name]).digest())
+    for top in sorted(others):
+        digest.update(f"{top}={versions.get(top, '')}".encode() + b"\0")
+    return digest.hexdigest()[:16], tuple(sorted(closure))
 
 
 def register_stage(
@@ -100,6 +189,7 @@ def register_stage(
 
     def deco(func: Callable[..., Any]) -> Callable[..., Any]:
         summary = (func.__doc__ or "").strip().splitlines()[0] if func.__doc__ else name
+        digest, modules = code_hash(func.__module__)
         STAGES[name] = Stage(
             name=name,
             func=func,
@@ -110,7 +200,8 @@ def register_stage(
             outputs=outputs,
             sink=sink,
             intact=intact,
-            code_hash=_module_hash(func),
+            code_hash=digest,
+            modules=modules,
         )
         return func
 
@@ -120,32 +211,43 @@ def register_stage(
 def stage_order(stages: dict[str, Stage] | None = None) -> list[str]:
     """Topological order of the registered stages.
 
-    Deterministic whatever order the stage modules were imported in: ties are
-    broken by the position in ``PLANNED_STAGES``, then by registration order.
+    Deterministic whatever order the stage modules were imported in: among the stages whose inputs
+    are all done, the one with the shortest longest path from the source goes first, then by name.
     """
     stages = STAGES if stages is None else stages
-    order: list[str] = []
+    depth: dict[str, int] = {}
     state: dict[str, int] = {}
 
-    def visit(n: str, chain: tuple[str, ...]) -> None:
+    def visit(n: str, chain: tuple[str, ...]) -> int:
         if state.get(n) == 2:
-            return
+            return depth[n]
         if state.get(n) == 1:
             raise ConfigError(f"stage graph has a cycle: {' -> '.join(chain + (n,))}")
         state[n] = 1
+        d = 0
         for dep in stages[n].inputs:
             if dep == SOURCE:
                 continue
             if dep not in stages:
                 raise ConfigError(f"stage '{n}' needs stage '{dep}', which is not registered")
-            visit(dep, chain + (n,))
-        state[n] = 2
-        order.append(n)
+            d = max(d, visit(dep, chain + (n,)) + 1)
+        state[n], depth[n] = 2, d
+        return d
 
-    planned = list(PLANNED_STAGES)
-    registered = list(stages)
-    for n in sorted(stages, key=lambda s: (planned.index(s) if s in planned else len(planned), registered.index(s))):
+    for n in sorted(stages):
         visit(n, ())
+    waiting = {n: {d for d in stages[n].inputs if d != SOURCE} for n in stages}
+    ready = [(depth[n], n) for n, deps in waiting.items() if not deps]
+    heapq.heapify(ready)
+    order: list[str] = []
+    while ready:
+        _, n = heapq.heappop(ready)
+        order.append(n)
+        for m, deps in waiting.items():
+            if n in deps:
+                deps.discard(n)
+                if not deps:
+                    heapq.heappush(ready, (depth[m], m))
     return order
 
 

@@ -5,11 +5,14 @@ Stages never touch the file system; this module does, for them:
 * the source node ``patient`` is the patient directory: its file manifest
   (relative path, size, SHA-256) keys the cache, and the files are parsed only
   when a stage that reads them has to run;
-* each stage's cache key is the SHA-256 of (stage name, version, a hash of its
-  module's source, its configuration object, the content hashes of its inputs),
-  so changing one material's Young's modulus re-runs only the stages whose
-  configuration contains materials, and their descendants;
-* artifacts are stored in an :class:`~brachyprep.pipeline.engine.cache.ArtifactStore`;
+* each stage's cache key is the SHA-256 of (stage name, version, its code hash
+  (:func:`~brachyprep.pipeline.engine.dag.code_hash`: the source of every brachyprep
+  module it imports, transitively, the installed brachyprep version and the versions
+  of the third-party packages those modules import), its configuration object, the
+  content hashes of its inputs), so changing one material's Young's modulus re-runs
+  only the stages whose configuration contains materials, and their descendants;
+* artifacts are stored in an :class:`~brachyprep.pipeline.engine.cache.ArtifactStore`,
+  their numpy arrays read-only (:func:`~brachyprep.pipeline.engine.cache.freeze`);
 * stage outputs (files) and ``build.json`` are written atomically.
 """
 

@@ -42,6 +42,7 @@ from brachyprep.pipeline.stages.kinv import KinvResult
 from brachyprep.pipeline.stages.renumber import TetMesh
 from brachyprep.pipeline.stages.report import QualityReport
 from brachyprep.pipeline.stages.tag import VoxelTags
+from brachyprep.pipeline.stages.template import TemplatePlacement
 from brachyprep.pipeline.stages.tile import SurfaceSet
 from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, FORMAT, FORMAT_VERSION, Dims, dtype_ok, match_entry, sha256_of
 from brachyprep.runtime.errors import BundleFormatError, InternalError
@@ -171,13 +172,11 @@ def _materials(scene: dict, m: TetMesh) -> dict[str, np.ndarray]:
 
 
 def write_bundle(path: Path, *, mesh: TetMesh, contours: ContourSet, surfaces: SurfaceSet, kinv: KinvResult,
-                 tags: VoxelTags, quality: QualityReport, scene: dict, scene_sha256: str, provenance: dict,
+                 tags: VoxelTags, quality: QualityReport, placement: TemplatePlacement, scene: dict, scene_sha256: str, provenance: dict,
                  build_key: str = "", compression: str = "gzip",
                  progress: Callable[[str], None] | None = None) -> tuple[int, dict]:
     """Write the bundle atomically to ``path``; returns (datasets written, MB per top-level group)."""
     import h5py
-
-    from brachyprep.pipeline.geometry.template import holes_over, place_template, probe_axis
 
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -257,17 +256,15 @@ def write_bundle(path: Path, *, mesh: TetMesh, contours: ContourSet, surfaces: S
                     w.put("/tags/element", np.asarray(tags.element, np.int32))
                     w.put("/tags/weights", np.asarray(tags.weights, np.float64))
             # template and needle
-            tcfg = scene["template"]
-            grid = place_template(tcfg, contours)
+            grid = placement.grid
             holes = grid.holes()
             w.group("/template", spacing=float(grid.spacing), center_column=grid.center_column,
-                    row1_xy=np.asarray(grid.row1_xy, np.float64),
-                    probe_xy=np.asarray(probe_axis(tcfg, contours), np.float64))
+                    row1_xy=np.asarray(grid.row1_xy, np.float64), probe_xy=np.asarray(placement.probe_xy, np.float64))
             w.put("/template/columns", list(grid.columns))
             w.put("/template/rows", list(grid.rows))
             w.put("/template/hole_names", list(holes))
             w.put("/template/hole_xy", np.array(list(holes.values()), np.float64).reshape(-1, 2))
-            w.put("/template/holes_over_target", list(holes_over(tcfg, contours, m.region_names[1])))
+            w.put("/template/holes_over_target", list(placement.target_holes))
             nd = scene["needle"]
             w.group("/needle", gauge=int(nd["gauge"]), length=float(nd["length"]), youngs_modulus=float(nd["youngs_modulus"]),
                     poissons_ratio=float(nd["poissons_ratio"]), sections=int(nd["sections"]))
@@ -353,17 +350,17 @@ def provenance_record(ctx) -> dict:
     }
 
 
-@register_stage("bundle", inputs=("extract", "tile", "renumber", "kinv", "tag", "report"), configure=configure,
-                version="1", sink=True, intact=intact)
+@register_stage("bundle", inputs=("extract", "tile", "renumber", "kinv", "tag", "report", "template"), configure=configure,
+                version="2", sink=True, intact=intact)
 def bundle(contours: ContourSet, surfaces: SurfaceSet, m: TetMesh, kinv: KinvResult, tags: VoxelTags,
-           quality: QualityReport, cfg: BundleConfig, *, ctx) -> BundleInfo:
+           quality: QualityReport, placement: TemplatePlacement, cfg: BundleConfig, *, ctx) -> BundleInfo:
     """Versioned HDF5 bundle (VTKHDF mesh + FEM + tags + images), written atomically."""
     t0 = time.perf_counter()
     out = Path(ctx.outdir) / BUNDLE_FILE_NAME
     _remove_stale(ctx.outdir)
     try:
         count, sizes = write_bundle(out, mesh=m, contours=contours, surfaces=surfaces, kinv=kinv, tags=tags, quality=quality,
-                                    scene=cfg.scene, scene_sha256=cfg.scene_sha256, provenance=provenance_record(ctx),
+                                    placement=placement, scene=cfg.scene, scene_sha256=cfg.scene_sha256, provenance=provenance_record(ctx),
                                     build_key=ctx.key, compression=cfg.compression)
     except OSError as exc:
         raise BundleFormatError(f"cannot write {out}: {exc}", hint="check free disk space and permissions of the output folder") from None

@@ -36,6 +36,7 @@ import scipy.sparse.linalg as spla
 from brachyprep.pipeline.engine.dag import register_stage
 from brachyprep.pipeline.engine.scene import Scene
 from brachyprep.pipeline.stages.renumber import TetMesh
+from brachyprep.pipeline.stages.template import TemplatePlacement
 from brachyprep.runtime import fem
 from brachyprep.runtime.errors import FemError
 from brachyprep.runtime.tolerances import tol
@@ -51,7 +52,6 @@ class KinvConfig:
     mode: str = "needle"
     dtype: str = "float64"
     reach: float = 5.0
-    template: dict | None = None
 
 
 def configure(scene: Scene) -> KinvConfig:
@@ -59,7 +59,7 @@ def configure(scene: Scene) -> KinvConfig:
     k = scene.get("kinv")
     return KinvConfig(
         materials=tuple((n, float(m["youngs_modulus"]), float(m["poissons_ratio"])) for n, m in sorted(mats.items())),
-        mode=k["mode"], dtype=k["dtype"], reach=float(k["reach"]), template=scene.get("template"),
+        mode=k["mode"], dtype=k["dtype"], reach=float(k["reach"]),
     )
 
 
@@ -130,17 +130,15 @@ def _components_without_fixed(m: TetMesh) -> list[str]:
     return bad
 
 
-def candidate_nodes(m: TetMesh, cfg: KinvConfig, contours=None) -> np.ndarray:
+def candidate_nodes(m: TetMesh, cfg: KinvConfig, placement: TemplatePlacement | None = None) -> np.ndarray:
     """Nodes within ``reach`` (mm, in-plane) of a template path that crosses the first structure,
     from the box's entry face to ``reach`` beyond that structure's base."""
     target = m.region_names[1]
     tri = dict(m.interfaces)[target]
     tp = m.points[np.unique(tri)]
-    if cfg.template is None or contours is None:
-        raise FemError("kinv.mode = needle needs the template grid and the contours")
-    from brachyprep.pipeline.geometry.template import holes_over
-
-    holes = np.array(list(holes_over(cfg.template, contours, target).values()))
+    if placement is None:
+        raise FemError("kinv.mode = needle needs the template placement")
+    holes = np.array(list(placement.target_xy().values()))
     if len(holes) == 0:
         raise FemError(f"kinv.mode = needle: no template hole lies over structure '{target}'")
     from scipy.spatial import cKDTree
@@ -212,8 +210,8 @@ def _residual(K: sp.csr_matrix, X: np.ndarray, dofs: np.ndarray, chunk: int = to
     return float(np.sqrt(sq) / np.sqrt(len(dofs)))
 
 
-@register_stage("kinv", inputs=("renumber", "extract"), configure=configure, version="2")
-def kinv(m: TetMesh, contours, cfg: KinvConfig) -> KinvResult:
+@register_stage("kinv", inputs=("renumber", "template"), configure=configure, version="3")
+def kinv(m: TetMesh, placement: TemplatePlacement, cfg: KinvConfig) -> KinvResult:
     """Constrained stiffness K and the needed columns of K^-1, with residual and conditioning checks."""
     t0 = time.perf_counter()
     warnings: list[str] = []
@@ -239,7 +237,7 @@ def kinv(m: TetMesh, contours, cfg: KinvConfig) -> KinvResult:
         # potrf succeeding proves K (hence K^-1) positive definite; potri + mirroring makes X symmetric
         sym, pd, method = 0.0, True, "dense Cholesky + potri"
     else:
-        nodes = candidate_nodes(m, cfg, contours)
+        nodes = candidate_nodes(m, cfg, placement)
         X, lu = solve_columns(K, nodes)
         inv_op = spla.LinearOperator(K.shape, matvec=lu.solve, rmatvec=lu.solve, dtype=float)
         cond = float(spla.onenormest(K) * spla.onenormest(inv_op))

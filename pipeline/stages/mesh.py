@@ -39,6 +39,7 @@ from brachyprep.pipeline.adapters import gmshio
 from brachyprep.pipeline.engine.dag import register_stage
 from brachyprep.pipeline.engine.scene import Scene
 from brachyprep.pipeline.geometry import meshrepair, quality, surfcheck
+from brachyprep.pipeline.stages.template import TemplatePlacement
 from brachyprep.pipeline.stages.tile import SurfaceSet
 from brachyprep.runtime.errors import MeshingError
 from brachyprep.runtime.tolerances import tol
@@ -70,7 +71,6 @@ class MeshConfig:
     box_faces: tuple[str, ...] = ("zmin", "zmax", "ymin")
     corridor_size: float | None = None  # mm, along template needle paths through the first structure
     corridor_reach: float = 5.0  # mm around each path
-    template: dict | None = None  # the scene's template section
 
 
 def configure(scene: Scene) -> MeshConfig:
@@ -88,7 +88,6 @@ def configure(scene: Scene) -> MeshConfig:
         fixed_method=fx["method"], patch_radius=float(fx["patch_radius"]),
         box_faces=tuple(fx["box_faces"]),
         corridor_size=m["needle_corridor_size"], corridor_reach=float(scene.get("kinv.reach")),
-        template=scene.get("template"),
     )
 
 
@@ -230,12 +229,11 @@ def fixed_nodes(points: np.ndarray, interfaces: dict[str, np.ndarray], box: np.n
     return out
 
 
-def _corridor(surfaces: SurfaceSet, cfg: MeshConfig, target: str) -> tuple[gmshio.Corridor, dict]:
+def _corridor(surfaces: SurfaceSet, cfg: MeshConfig, placement: TemplatePlacement) -> tuple[gmshio.Corridor, dict]:
     """Finer elements along the template needle paths that pass through the target structure
     (the first one), within ``corridor_reach`` of them, inside that structure only."""
-    from brachyprep.pipeline.geometry.template import holes_over
-
-    holes = holes_over(cfg.template, surfaces.contours, target)
+    target = placement.target
+    holes = placement.target_xy()
     if not holes:
         raise MeshingError(f"mesh.needle_corridor_size: no template hole lies over structure '{target}'",
                            hint="check template.row1_position / template.probe_axis")
@@ -248,8 +246,8 @@ def _corridor(surfaces: SurfaceSet, cfg: MeshConfig, target: str) -> tuple[gmshi
     return corridor, {"holes": sorted(holes), "size_mm": corridor.size, "reach_mm": corridor.reach}
 
 
-@register_stage("mesh", inputs=("tile",), configure=configure, version="3")
-def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
+@register_stage("mesh", inputs=("tile", "template"), configure=configure, version="4")
+def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) -> MeshResult:
     """Conforming tetrahedral mesh of the box and every scene structure (gmsh advancing front)."""
     t0 = time.perf_counter()
     warnings: list[str] = []
@@ -290,7 +288,10 @@ def mesh(surfaces: SurfaceSet, cfg: MeshConfig) -> MeshResult:
         volumes.append(gmshio.VolumeSpec(n, 1 + i, tuple(1 + j for j, m in enumerate(names) if inside.get(m) == n), sizes[n]))
     corridor, corridor_info = (None, {})
     if cfg.corridor_size is not None:
-        corridor, corridor_info = _corridor(surfaces, cfg, names[0])
+        if placement.target != names[0]:
+            raise MeshingError(f"the template was placed for structure '{placement.target}' but the first meshed "
+                               f"structure is '{names[0]}'", hint="list the target structure first in the scene")
+        corridor, corridor_info = _corridor(surfaces, cfg, placement)
     def volume_mesh(algorithm: str):
         out = gmshio.mesh_regions(
             surf_list, volumes, algorithm=algorithm, optimize=cfg.optimize, size_max=max(cfg.box_size, cfg.box_far_size),
