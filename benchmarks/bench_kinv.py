@@ -87,7 +87,7 @@ def main(argv=None) -> int:
                 continue
             rows.append([r["nodes"], label, r["columns"], r["seconds"], (base / r["seconds"]) if base else "", r["peak_mb"], r["residual"]])
     print(table(["nodes", "method", "columns", "time s", "x faster than inv", "peak RSS MB", "residual"], rows))
-    print("reference on these machines (issue 6): inv ~0.2 / 7 / 110 s; Cholesky+potri ~0.08 / 2.5 / 32 s; sparse, 300 columns ~0.1 / 1.1 / 5 s")
+    print("reference on these machines (first measured): inv ~0.2 / 7 / 110 s; Cholesky+potri ~0.08 / 2.5 / 32 s; sparse, 300 columns ~0.1 / 1.1 / 5 s")
     return 0
 
 

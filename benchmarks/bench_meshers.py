@@ -1,6 +1,6 @@
 """Meshers on the same surfaces: gmsh Frontal / Delaunay / HXT (with and without optimisation and
 brachyprep's repair), TetGen and fTetWild -> nodes, tets, time, dihedral range, aspect ratio,
-conformity, and whether issue 5's targets are met.
+conformity, and whether the mesh quality targets are met.
 
     pip install -e ".[bench]"           # optional: TetGen and fTetWild
     python benchmarks/bench_meshers.py [--repeats N]
@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     rows = mesher_rows(res.artifacts["tile"], placed.artifacts["template"], cfg, MESHERS["full"], repeats=args.repeats)
     base = next(r["seconds"] for r in rows if r["mesher"].startswith("gmsh delaunay + repair"))
     print(table(["mesher", "nodes", "tets", "time s (median)", "x vs gmsh delaunay + repair", "min dihedral deg", "max dihedral deg",
-                 "max aspect ratio", "tets with aspect > 10", "interface triangles kept", "issue-5 targets"],
+                 "max aspect ratio", "tets with aspect > 10", "interface triangles kept", "quality targets"],
                 [[r["mesher"], r["nodes"], r["tets"], r["seconds"], base / r["seconds"], r["dihedral_min_deg"], r["dihedral_max_deg"],
                   r["aspect_ratio_max"], r["aspect_over_10"], r["interface_kept"], "yes" if r["targets"] else "no"] for r in rows]))
     print("thesis (GiD, advancing front): 570 nodes, 2801 tets, dihedral 9.94 / 159.49 deg, aspect ratio < 15")

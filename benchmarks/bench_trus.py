@@ -43,11 +43,11 @@ def main(argv=None) -> int:
             u = sim.displacements()
             z = float(b.read("/images/slice_z")[5])
             one, two = TrusSynthesizer(b, threads=1), TrusSynthesizer(b, threads=2)
-            X_ref, _ = one._map_rows(one._tables(z, u, dtype=np.float64), slice(None))
+            X_ref, _ = one.nominal_positions(z, u, dtype=np.float64)
             ref = one.sample(X_ref, "linear")
             rows = []
             X32, _ = one.nominal_positions(z, u)
-            X2, _ = one._map_rows(one._tables(z, u), slice(None), 2)
+            X2, _ = one.nominal_positions(z, u, stride=2)
             for order in ("nearest", "linear", "cubic"):
                 one.image(z, u, order=order)  # warm the caches (cubic: the spline coefficients)
             cases = [

@@ -4,29 +4,54 @@ from __future__ import annotations
 
 import os
 import platform
+import statistics
+import time
 from importlib import metadata
 from typing import Sequence
 
-from brachyprep.benchmarks.report import median_time  # noqa: F401 - re-exported for the scripts
+__all__ = ["machine", "machine_info", "median_time", "table"]
 
-__all__ = ["machine_info", "median_time", "table"]
+#: The packages whose versions a benchmark records beside its numbers.
+VERSIONED = ("brachyprep", "numpy", "scipy", "gmsh", "trimesh", "manifold3d", "vtk")
 
 
-def machine_info() -> str:
+def median_time(fn, repeats: int = 5) -> tuple[float, object]:
+    """Median wall time (s) of ``repeats`` calls of ``fn``, and its last result."""
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out
+
+
+def _blas() -> str:
     try:
         import threadpoolctl
 
-        blas = ", ".join(f"{i['internal_api']} {i.get('num_threads')}t" for i in threadpoolctl.threadpool_info())
+        return ", ".join(f"{i['internal_api']} {i.get('num_threads')}t" for i in threadpoolctl.threadpool_info())
     except Exception:  # noqa: BLE001 - optional
-        blas = "?"
-    versions = []
-    for name in ("brachyprep", "numpy", "scipy", "gmsh", "trimesh", "manifold3d", "vtk"):
+        return "?"
+
+
+def machine() -> dict:
+    """The machine, thread settings and package versions a benchmark ran with (for its JSON)."""
+    versions = {}
+    for name in VERSIONED:
         try:
-            versions.append(f"{name} {metadata.version(name)}")
+            versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             pass
-    return (f"machine: {platform.platform()}, {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}, "
-            f"BLAS: {blas}\nversions: {', '.join(versions)}")
+    return {"platform": platform.platform(), "processor": platform.machine(), "cpus": os.cpu_count(),
+            "python": platform.python_version(), "blas": _blas(), **versions}
+
+
+def machine_info() -> str:
+    """:func:`machine` as the two lines a benchmark script prints above its table."""
+    m = machine()
+    versions = ", ".join(f"{n} {m[n]}" for n in VERSIONED if n in m)
+    return (f"machine: {m['platform']}, {m['processor']}, {m['cpus']} cores, python {m['python']}, "
+            f"BLAS: {m['blas']}\nversions: {versions}")
 
 
 def table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> str:

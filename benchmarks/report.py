@@ -13,7 +13,7 @@ Every variant is a real build of the patient directory with scene overrides.  Sw
 * **box grading** (far element size 14-90 mm at the default sizes) -> mesh nodes, K^-1 time, step,
   and the FEM error against the same reference;
 * **meshers** (gmsh Frontal / Delaunay / HXT with and without optimisation and repair, TetGen and
-  fTetWild if installed) on the same tiled surfaces -> quality table, time, issue 5's targets;
+  fTetWild if installed) on the same tiled surfaces -> quality table, time, the mesh quality targets;
 * **TRUS interpolation** (nearest / linear / cubic) -> time per frame and grey error against a float64
   map with linear interpolation;
 * **stability**: hard cases of the FEM and the needle with their condition numbers and errors.
@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import platform
 import tempfile
 import time
 from dataclasses import dataclass
@@ -35,7 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
+from brachyprep.benchmarks.common import machine, median_time, table
 from brachyprep.pipeline.engine.fsutil import atomic_write_text
+from brachyprep.runtime.geometry import signed_volumes
 
 __all__ = ["run_bench", "pareto", "median_time", "mesher_rows"]
 
@@ -63,18 +64,6 @@ LOAD_HOLES = ("C3", "D4", "E5")
 LOAD_DEPTHS = (0.3, 0.5, 0.7)
 LOAD_N = 0.1
 LOAD_SIGMA = 4.0  # mm
-
-
-def median_time(fn, repeats: int = 5) -> tuple[float, object]:
-    """Median wall time (s) of ``repeats`` calls of ``fn``, and its last result (benchmarks/ use it too)."""
-    import statistics
-
-    times, out = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
 
 
 def pareto(cost: list[float], error: list[float]) -> list[bool]:
@@ -164,8 +153,7 @@ def _load_fields(bundle_path: Path):
         # A smooth load: a point force makes a singular field whose discretisation error depends on where
         # the nodes happen to fall, not on h.  So the force density is a Gaussian of width LOAD_SIGMA about
         # the point, lumped onto the nodes by their share of the tet volumes, and scaled to LOAD_N in total.
-        q = pts[tets]
-        vol = np.abs(np.einsum("ij,ij->i", np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]), q[:, 3] - q[:, 0])) / 6
+        vol = np.abs(signed_volumes(pts, tets))
         lumped = np.zeros(len(pts))
         np.add.at(lumped, tets, np.repeat(vol[:, None] / 4, 4, axis=1))
         lu = spla.splu(b.K().tocsc())
@@ -270,7 +258,7 @@ def _trus_rows(bundle_path: Path, repeats: int) -> list[dict]:
         u = sim.displacements()
         synth = TrusSynthesizer(b)
         z = synth.plane_behind(float(tip[2]))
-        X, _ = synth._map_rows(synth._tables(z, u, dtype=np.float64), slice(None))
+        X, _ = synth.nominal_positions(z, u, dtype=np.float64)
         ref = synth.sample(X, "linear")
         rows = []
         for order in ("nearest", "linear", "cubic"):
@@ -306,8 +294,7 @@ def _stability_rows(bundle_path: Path | None = None) -> list[dict]:
                 cubes += [[v[0], v[1], v[3], v[4]], [v[1], v[2], v[3], v[6]], [v[1], v[4], v[5], v[6]],
                           [v[3], v[4], v[6], v[7]], [v[1], v[3], v[4], v[6]]]
     tets = np.array(cubes)
-    p = g[tets]
-    vol = np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0])
+    vol = signed_volumes(g, tets)
     tets[vol < 0] = tets[vol < 0][:, [0, 2, 1, 3]]
     fixed = np.nonzero(g[:, 2] == 0)[0]
     cen = g[tets].mean(axis=1)
@@ -523,26 +510,6 @@ def _growth(sizes: list[dict]) -> dict:
     return out
 
 
-def _machine() -> dict:
-    from importlib import metadata
-
-    versions = {}
-    for name in ("brachyprep", "numpy", "scipy", "gmsh"):
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            pass
-    return {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(), **versions}
-
-
-def _table(headers: list[str], rows: list[list]) -> str:
-    def fmt(v):
-        return f"{v:.3g}" if isinstance(v, float) else str(v)
-
-    return "\n".join(["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
-                     + ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows])
-
-
 def _plot(path: Path, x, y, labels, xlabel, ylabel, front) -> None:
     import matplotlib
 
@@ -564,7 +531,7 @@ def _plot(path: Path, x, y, labels, xlabel, ylabel, front) -> None:
 def mesher_rows(surfaces, placement, cfg, variants, repeats: int, others: bool = True) -> list[dict]:
     """The mesh stage on the same tiled surfaces for each (algorithm, optimise, repair), and TetGen and
     fTetWild on the same piecewise-linear complex if installed: nodes, tets, median seconds, quality,
-    the fraction of interface triangles kept, and whether issue 5's targets are met."""
+    the fraction of interface triangles kept, and whether the mesh quality targets are met."""
     import dataclasses
 
     from brachyprep.pipeline.adapters import gmshio
@@ -650,7 +617,7 @@ def mesher_rows(surfaces, placement, cfg, variants, repeats: int, others: bool =
     return rows
 
 
-#: Issue 5's mesh targets at the default sizes.
+#: The mesh quality targets (docs/meshing.md) at the default sizes.
 TARGET = {"nodes": 600, "dihedral_min_deg": 15.0, "dihedral_max_deg": 150.0, "aspect_ratio_max": 10.0}
 
 
@@ -670,7 +637,7 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
     scene : a scene file for every variant (default: PATIENT_DIR/scene.toml, or the defaults)."""
     mode = "quick" if quick else "full"
     out = Path(out)
-    data: dict = {"machine": _machine(), "mode": mode, "patient": Path(patient).name}
+    data: dict = {"machine": machine(), "mode": mode, "patient": Path(patient).name}
     with tempfile.TemporaryDirectory(prefix="brachyprep-bench-") as td:
         work = Path(td)
         cull = []
@@ -763,7 +730,7 @@ def _write(out: Path, data: dict) -> None:
           "## Culling threshold", "", "![culling](culling.png)", "",
           "Fixed nodes: the default boundary's prostate patch, which the culling changes (a patch of 3 is a "
           "near-point support, and the build warns).", "",
-          _table(["threshold mm", "contour nodes", "Hausdorff to contours mm", "volume error %", "mesh nodes", "fixed nodes",
+          table(["threshold mm", "contour nodes", "Hausdorff to contours mm", "volume error %", "mesh nodes", "fixed nodes",
                   "K^-1 s", "build s", "pareto"],
                  [[c["threshold_mm"], c["contour_nodes"], c["hausdorff_mm"], c["volume_error_pct"], c["mesh_nodes"],
                    c["fixed_nodes"], c["kinv_s"], c["build_s"], "*" if c["pareto"] else ""] for c in cull]), "",
@@ -779,7 +746,7 @@ def _write(out: Path, data: dict) -> None:
           "the largest over the loads.  These builds hold the box faces zmin, zmax, ymin (the same boundary "
           "for every mesh; the default prostate patch is a node set that changes with the mesh).", "",
           "![element size](element_size.png)", "",
-          _table(["prostate element mm", "mesh nodes", "mesh s", "K^-1 s", "tag s", "bundle MB", "step ms", "FEM error (median)",
+          table(["prostate element mm", "mesh nodes", "mesh s", "K^-1 s", "tag s", "bundle MB", "step ms", "FEM error (median)",
                   "FEM error (max)", "pareto"],
                  [[s["prostate_element_mm"], s["mesh_nodes"], s["stage_s"].get("mesh", 0.0), s["stage_s"].get("kinv", 0.0),
                    s["stage_s"].get("tag", 0.0), s["bundle_mb"], s["step_ms"],
@@ -792,14 +759,14 @@ def _write(out: Path, data: dict) -> None:
           f"of prostate {data['box_grading_reference']['prostate_element_mm']:g} mm / box "
           f"{data['box_grading_reference']['box_element_mm']:g} mm ({data['box_grading_reference']['mesh_nodes']} nodes).", "",
           "![box grading](box_grading.png)", "",
-          _table(["far element mm", "mesh nodes", "K^-1 s", "bundle MB", "step ms", "FEM error (median)", "FEM error (max)", "pareto"],
+          table(["far element mm", "mesh nodes", "K^-1 s", "bundle MB", "step ms", "FEM error (median)", "FEM error (max)", "pareto"],
                  [[g["far_element_mm"], g["mesh_nodes"], g["kinv_s"], g["bundle_mb"], g["step_ms"], g["fem_error_rel_l2"],
                    g["fem_error_max"], "*" if g["pareto"] else ""] for g in data["box_grading"]]), "",
           "## Meshers on the same tiled surfaces (the default scene)", "",
-          f"Targets (issue 5): at most {TARGET['nodes']} nodes, dihedral angles within {TARGET['dihedral_min_deg']:g}-"
+          f"Mesh quality targets: at most {TARGET['nodes']} nodes, dihedral angles within {TARGET['dihedral_min_deg']:g}-"
           f"{TARGET['dihedral_max_deg']:g} degrees, aspect ratio at most {TARGET['aspect_ratio_max']:g}, every interface "
           "triangle kept.  Thesis (GiD): 570 nodes, 2801 tets, 9.94 / 159.49 degrees, aspect ratio < 15.", "",
-          _table(["mesher", "nodes", "tets", "s (median)", "min dihedral", "max dihedral", "max aspect", "aspect > 10",
+          table(["mesher", "nodes", "tets", "s (median)", "min dihedral", "max dihedral", "max aspect", "aspect > 10",
                   "interface kept", "targets"],
                  [[r["mesher"], r["nodes"], r["tets"], r["seconds"], r["dihedral_min_deg"], r["dihedral_max_deg"],
                    r["aspect_ratio_max"], r["aspect_over_10"], r["interface_kept"], "yes" if r["targets"] else "no"]
@@ -807,26 +774,26 @@ def _write(out: Path, data: dict) -> None:
           "## K^-1 mode and precision (the default scene)", "",
           "Displacement error: relative L2 over all nodes of a simulated insertion (D4 to 40 mm, rigid needle) "
           "against the full float64 inverse.", "",
-          _table(["mode", "dtype", "K^-1 s", "block MB", "bundle MB", "residual", "float32 error", "displacement error"],
+          table(["mode", "dtype", "K^-1 s", "block MB", "bundle MB", "residual", "float32 error", "displacement error"],
                  [[k["mode"], k["dtype"], k["kinv_s"], k["block_mb"], k["bundle_mb"], k["residual"], k["float32_error"],
                    "reference" if k["reference"] else k["displacement_error"]] for k in data["kinv"]]), "",
           "## Tag stride (the default scene)" + ("" if data.get("images", True) else ": skipped, no image series"), "",
           "The walk corrects the coarser start elements, so the TRUS map differs from stride 1 by rounding at most; "
           "stride trades tag time and bundle size against the margin shortcut, which needs stride 1.", "",
-          _table(["stride", "tag s", "bundle MB", "TRUS ms per frame", "grey difference from stride 1 (max)"],
+          table(["stride", "tag s", "bundle MB", "TRUS ms per frame", "grey difference from stride 1 (max)"],
                  [[t["stride"], t["tag_s"], t["bundle_mb"], t["trus_ms"], t["grey_difference_max"]] for t in data["tags"]]), "",
           f"## Growth with mesh size ({sizes[0]['mesh_nodes']} to {sizes[-1]['mesh_nodes']} nodes, the element-size sweep)", "",
           "b is fitted to seconds ~ nodes^b; peak memory is the process's resident high-water mark during the stage "
           "(Linux VmHWM, reset before each stage; every variant is built in a fresh process, so it includes only what the "
           "same build's earlier stages hold).", "",
-          _table(["stage", "b", f"s at {sizes[0]['mesh_nodes']}", f"s at {sizes[-1]['mesh_nodes']}",
+          table(["stage", "b", f"s at {sizes[0]['mesh_nodes']}", f"s at {sizes[-1]['mesh_nodes']}",
                   f"peak MiB at {sizes[0]['mesh_nodes']}", f"peak MiB at {sizes[-1]['mesh_nodes']}"],
                  [[k, v["exponent"], v["seconds_small"], v["seconds_large"],
                    "n/a" if v["peak_mb_small"] is None else v["peak_mb_small"],
                    "n/a" if v["peak_mb_large"] is None else v["peak_mb_large"]] for k, v in data["growth"].items()]), "",
           f"## TRUS interpolation (the needle inserted 40 mm at {LOAD_HOLE}, the default scene)"
           + ("" if data.get("images", True) else ": skipped, no image series"), "",
-          _table(["interpolation", "ms per frame", "grey error mean", "grey error p99"],
+          table(["interpolation", "ms per frame", "grey error mean", "grey error p99"],
                  [[t["interpolation"], t["ms"], t["grey_error_mean"], t["grey_error_p99"]] for t in data["trus"]]), "",
           "## Stability", "",
           "FEM rows: a 5 x 5 x 9-node block, 2 mm tets, base fixed: condition number of K, relative residual "
@@ -835,11 +802,11 @@ def _write(out: Path, data: dict) -> None:
           "the updated working matrix from a fresh one (residual column) and that drift over cond (backward-error column).  Needle rows: condition number of the knot "
           "compliance, Euler-Bernoulli error of the tip deflection (residual column) and orthogonal coupling "
           "(backward-error column).", "",
-          _table(["case", "condition", "residual / EB error", "backward error / coupling", "finite"],
+          table(["case", "condition", "residual / EB error", "backward error / coupling", "finite"],
                  [[r["case"], r["condition"], r["residual"], r["backward_error"], r["finite"]] for r in data["stability"]]), "",
           "Contour and meshing cases (small synthetic patients, built to renumbering): each builds, or fails with a "
           "one-line error; the error column is the case's own measure.", "",
-          _table(["case", "outcome", "nodes", "min dihedral", "max dihedral", "conforming", "measure", "error"],
+          table(["case", "outcome", "nodes", "min dihedral", "max dihedral", "conforming", "measure", "error"],
                  [[r["case"], r["outcome"], r.get("nodes", ""), r.get("dihedral_min_deg", ""), r.get("dihedral_max_deg", ""),
                    r.get("conforming", ""), r.get("measure", ""), r.get("error", "")] for r in data["geometry_stability"]]), ""]
     atomic_write_text(out / "bench.md", "\n".join(md))

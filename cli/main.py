@@ -12,9 +12,9 @@ import argparse
 import importlib
 import logging
 import sys
-from importlib import metadata
 
 from brachyprep.runtime.errors import BrachyprepError
+from brachyprep.runtime.version import package_version
 
 __all__ = ["main", "entry", "SUBCOMMANDS"]
 
@@ -30,16 +30,9 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def _version() -> str:
-    try:
-        return metadata.version("brachyprep")
-    except metadata.PackageNotFoundError:  # pragma: no cover - running from an uninstalled tree
-        return "unknown"
-
-
 def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="brachyprep", description="Patient-specific prostate brachytherapy simulation models from DICOM-RT.")
-    parser.add_argument("--version", action="version", version=f"brachyprep {_version()}")
+    parser.add_argument("--version", action="version", version=f"brachyprep {package_version()}")
     common = argparse.ArgumentParser(add_help=False)
     g = common.add_argument_group("output")
     g.add_argument("-q", "--quiet", action="store_true", help="print errors only")

@@ -18,8 +18,9 @@ from brachyprep.runtime.errors import (
     SurfaceError,
 )
 from brachyprep.runtime.tolerances import tol
+from brachyprep.runtime.version import __version__
 
 __all__ = [
     "BrachyprepError", "BundleFormatError", "CacheError", "ConfigError", "ContourError",
-    "DicomInputError", "FemError", "InternalError", "MeshingError", "SurfaceError", "tol",
+    "DicomInputError", "FemError", "InternalError", "MeshingError", "SurfaceError", "tol", "__version__",
 ]

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from brachyprep.runtime.errors import BundleFormatError
+from brachyprep.runtime.geometry import signed_volumes
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "BUNDLE_FILE_NAME", "bundle_path", "layout", "sha256_of", "match_entry", "Dims",
            "validate", "Validation", "Bundle", "open_bundle"]
@@ -319,8 +320,7 @@ def _invariants(f, dims: Dims, v: list[str]) -> None:
     rng("/VTKHDF/Connectivity", conn, 0, n)
     if conn.size and conn.min() >= 0 and conn.max() < n and np.all(np.isfinite(pts)):
         t = conn.reshape(-1, 4)
-        p = pts[t]
-        vol = np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0])) / 6.0
+        vol = signed_volumes(pts, t)
         if np.any(vol <= 0):
             v.append(f"/VTKHDF/Connectivity: {int(np.sum(vol <= 0))} tets are not right-handed (signed volume <= 0)")
     r = dims.values.get("r", 0)

@@ -37,6 +37,7 @@ import scipy.sparse.linalg as spla
 
 from brachyprep.runtime import fem
 from brachyprep.runtime.errors import ConfigError
+from brachyprep.runtime.geometry import signed_volumes
 from brachyprep.runtime.tolerances import tol
 
 __all__ = ["GAUGE_DIAMETER_MM", "needle_diameter", "section_mesh", "NeedleModel"]
@@ -109,8 +110,7 @@ def section_mesh(diameter: float, length: float, sections: int, layers: int, rin
         for e in range(4):
             tets.append(np.stack([quad[:, e], quad[:, (e + 1) % 4], F, Mv], 1))
     T = np.concatenate(tets).astype(np.int64)
-    p = pts[T]
-    vol = np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0])
+    vol = signed_volumes(pts, T)
     T[vol < 0] = T[vol < 0][:, [0, 2, 1, 3]]
     interfaces = (np.arange(0, nl + 1, layers)[:, None] * per_iface + np.arange(per_iface)).astype(np.int64)
     return pts, T, interfaces

@@ -68,7 +68,7 @@ class Tolerances:
     #: A tet whose |volume| is below this times its mean edge length cubed is degenerate.
     #: (A regular tet has 0.118; a 2-degree sliver about 1e-3.)
     degenerate_tet: float = 1e-8
-    #: Mesh repair aims every tet's dihedral angles into this window (degrees); the issue-5
+    #: Mesh repair aims every tet's dihedral angles into this window (degrees); the mesh-quality
     #: targets are 15 / 150, so the aim leaves a margin.
     repair_min_dihedral: float = 16.0
     repair_max_dihedral: float = 148.0

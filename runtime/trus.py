@@ -32,25 +32,12 @@ from scipy import ndimage
 
 from brachyprep.runtime.bundle import Bundle
 from brachyprep.runtime.errors import BundleFormatError, ConfigError
+from brachyprep.runtime.geometry import face_neighbours
 from brachyprep.runtime.tolerances import tol
 
 __all__ = ["TrusSynthesizer", "face_neighbours"]
 
 _ORDERS = {"nearest": 0, "linear": 1, "cubic": 3}
-
-
-def face_neighbours(tets: np.ndarray) -> np.ndarray:
-    """(k, 4) the tet across the face opposite each corner (-1 on the boundary)."""
-    k = len(tets)
-    faces = np.stack([tets[:, [1, 2, 3]], tets[:, [0, 2, 3]], tets[:, [0, 1, 3]], tets[:, [0, 1, 2]]], axis=1)
-    key = np.sort(faces.reshape(-1, 3), axis=1)
-    order = np.lexsort(key.T[::-1])
-    ks = key[order]
-    same = np.all(ks[1:] == ks[:-1], axis=1)
-    nb = np.full(4 * k, -1, np.int64)
-    a, b = order[:-1][same], order[1:][same]
-    nb[a], nb[b] = b // 4, a // 4
-    return nb.reshape(k, 4)
 
 
 class TrusSynthesizer:
@@ -134,14 +121,19 @@ class TrusSynthesizer:
             self._tags[s] = el
         return self._tags[s]
 
-    def nominal_positions(self, z: float, displacements: np.ndarray | None, rows: slice = slice(None)) -> tuple[np.ndarray, dict]:
-        """(r, C, 3) float32 nominal positions X (mm) of the plane-z pixels (image rows ``rows``) under
-        node displacements (n, 3) mm.
+    def nominal_positions(self, z: float, displacements: np.ndarray | None, rows: slice = slice(None), *,
+                          stride: int = 1, dtype=np.float32) -> tuple[np.ndarray, dict]:
+        """(r, C, 3) nominal positions X (mm) of the plane-z pixels (image rows ``rows``) under node
+        displacements (n, 3) mm.
+
+        stride : > 1 maps every stride-th pixel and interpolates bilinearly between (the speed option
+            whose error ``benchmarks/bench_trus.py`` reports).
+        dtype : float32 (the images' own) or float64 (the reference the float32 map is measured against).
 
         Also returns stats: pixels that walked from their tagged element, walk steps, pixels left
         outside the deformed mesh (they keep their own position).
         """
-        return self._map_rows(self._tables(z, displacements), rows)
+        return self._map_rows(self._tables(z, displacements, dtype=dtype), rows, stride)
 
     def _tables(self, z: float, displacements: np.ndarray | None, dtype=np.float32, nominal: np.ndarray | None = None) -> dict:
         """Per element, the affine maps of the deformed tet restricted to plane z, in float32 about the

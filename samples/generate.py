@@ -33,14 +33,14 @@ from pathlib import Path
 
 import numpy as np
 
+from brachyprep.samples.dicomwriter import RTSTRUCT_STORAGE, US_IMAGE_STORAGE, file_dataset, uid
+
 __all__ = ["SampleSpec", "generate", "SAMPLE_NAME", "sample_dir", "main"]
 
 log = logging.getLogger(__name__)
 
 SAMPLE_NAME = "trus_phantom"
 
-US_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.6.1"
-RT_STRUCTURE_SET_STORAGE = "1.2.840.10008.5.1.4.1.1.481.3"
 DETACHED_STUDY = "1.2.840.10008.3.1.2.3.1"
 
 
@@ -245,13 +245,7 @@ def images(spec: SampleSpec, cont: dict[str, dict[int, np.ndarray]]) -> np.ndarr
 # ----------------------------------------------------------------------------- DICOM
 
 def _uid(*parts: object) -> str:
-    """A deterministic DICOM UID: ``2.25.<UUID-5 of the parts as an integer>`` (PS3.5 B.2).
-
-    (pydicom's ``generate_uid(prefix=None)`` ignores its entropy sources and is random.)
-    """
-    import uuid
-
-    return "2.25." + str(uuid.uuid5(uuid.NAMESPACE_OID, "brachyprep-sample/" + "/".join(map(str, parts))).int)
+    return uid("brachyprep-sample", *parts)
 
 
 def _ds(value: float) -> str:
@@ -275,21 +269,6 @@ def _common(ds, spec: SampleSpec, study_uid: str, frame_uid: str) -> None:
     ds.PositionReferenceIndicator = ""
 
 
-def _file_dataset(sop_class: str, sop_uid: str):
-    from pydicom.dataset import FileDataset, FileMetaDataset
-    from pydicom.uid import PYDICOM_IMPLEMENTATION_UID, ExplicitVRLittleEndian
-
-    meta = FileMetaDataset()
-    meta.MediaStorageSOPClassUID = sop_class
-    meta.MediaStorageSOPInstanceUID = sop_uid
-    meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    meta.ImplementationClassUID = PYDICOM_IMPLEMENTATION_UID
-    ds = FileDataset(None, {}, file_meta=meta, preamble=b"\0" * 128)
-    ds.SOPClassUID = sop_class
-    ds.SOPInstanceUID = sop_uid
-    return ds
-
-
 def generate(out_dir: Path, spec: SampleSpec | None = None) -> list[Path]:
     """Write the sample patient (US_000.dcm ... and RS.dcm) into ``out_dir``; return the paths."""
     from pydicom.dataset import Dataset
@@ -307,7 +286,7 @@ def generate(out_dir: Path, spec: SampleSpec | None = None) -> list[Path]:
     origin = np.asarray(spec.patient_origin)
     written = []
     for k in range(spec.n_slices):
-        ds = _file_dataset(US_IMAGE_STORAGE, sop_uids[k])
+        ds = file_dataset(US_IMAGE_STORAGE, sop_uids[k])
         _common(ds, spec, study_uid, frame_uid)
         ds.Modality = "US"
         ds.SeriesInstanceUID = us_series
@@ -328,7 +307,7 @@ def generate(out_dir: Path, spec: SampleSpec | None = None) -> list[Path]:
         ds.save_as(path, enforce_file_format=True)
         written.append(path)
 
-    rs = _file_dataset(RT_STRUCTURE_SET_STORAGE, _uid("rs", spec.seed))
+    rs = file_dataset(RTSTRUCT_STORAGE, _uid("rs", spec.seed))
     _common(rs, spec, study_uid, frame_uid)
     del rs.FrameOfReferenceUID, rs.PositionReferenceIndicator
     rs.Modality = "RTSTRUCT"

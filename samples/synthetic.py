@@ -10,10 +10,10 @@ from typing import Iterable
 
 import numpy as np
 
+from brachyprep.samples.dicomwriter import RTSTRUCT_STORAGE, US_IMAGE_STORAGE, file_dataset, uid
+
 __all__ = ["circle", "make_patient"]
 
-US_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.6.1"
-RTSTRUCT = "1.2.840.10008.5.1.4.1.1.481.3"
 
 
 def circle(cx: float, cy: float, r: float, n: int = 24, phase: float = 0.0) -> np.ndarray:
@@ -22,9 +22,7 @@ def circle(cx: float, cy: float, r: float, n: int = 24, phase: float = 0.0) -> n
 
 
 def _uid(*parts) -> str:
-    import uuid
-
-    return "2.25." + str(uuid.uuid5(uuid.NAMESPACE_OID, "brachyprep-tests/" + "/".join(map(str, parts))).int)
+    return uid("brachyprep-tests", *parts)
 
 
 def make_patient(
@@ -50,9 +48,8 @@ def make_patient(
         or (m, 3) already in patient mm.
     slice_z : slice offsets along the normal (mm); None writes no image series.
     """
-    from pydicom.dataset import Dataset, FileDataset, FileMetaDataset
+    from pydicom.dataset import Dataset
     from pydicom.sequence import Sequence
-    from pydicom.uid import ExplicitVRLittleEndian
 
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
@@ -63,21 +60,16 @@ def make_patient(
     study, series, frame = _uid("study", root), _uid("series", root), frame_uid or _uid("frame", root)
 
     def fds(sop_class, sop_uid):
-        meta = FileMetaDataset()
-        meta.MediaStorageSOPClassUID = sop_class
-        meta.MediaStorageSOPInstanceUID = sop_uid
-        meta.TransferSyntaxUID = ExplicitVRLittleEndian
-        ds = FileDataset(None, {}, file_meta=meta, preamble=b"\0" * 128)
-        ds.SOPClassUID, ds.SOPInstanceUID = sop_class, sop_uid
+        ds = file_dataset(sop_class, sop_uid)
         ds.PatientName, ds.PatientID, ds.StudyInstanceUID = patient_name, "ID-0001", study
         return ds
 
     sops = []
     if slice_z is not None:
         for k, z in enumerate(slice_z):
-            uid = _uid("img", root, k)
-            sops.append((z, uid))
-            ds = fds(US_IMAGE_STORAGE, uid)
+            sop = _uid("img", root, k)
+            sops.append((z, sop))
+            ds = fds(US_IMAGE_STORAGE, sop)
             ds.Modality = modality
             ds.SeriesInstanceUID, ds.FrameOfReferenceUID = series, frame
             ds.ImagePositionPatient = [f"{v:.4f}" for v in o + z * ez]
@@ -88,7 +80,7 @@ def make_patient(
             ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 8, 8, 7, 0
             ds.PixelData = np.full(size, 100, dtype=np.uint8).tobytes()
             ds.save_as(root / f"IMG_{k:03d}.dcm", enforce_file_format=True)
-    rs = fds(RTSTRUCT, _uid("rs", root))
+    rs = fds(RTSTRUCT_STORAGE, _uid("rs", root))
     rs.Modality = "RTSTRUCT"
     rs.SeriesInstanceUID = _uid("rs-series", root)
     ref_series = Dataset()

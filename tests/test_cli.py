@@ -215,7 +215,7 @@ def test_bench_quick_writes_the_report_with_real_numbers(tmp_path, capsys):
     assert (uniform["far_element_mm"], graded["far_element_mm"]) == (14.0, 60.0)
     assert graded["mesh_nodes"] < 0.7 * uniform["mesh_nodes"] and graded["fem_error_rel_l2"] > uniform["fem_error_rel_l2"] > 0
     assert uniform["pareto"] and graded["pareto"]
-    # the mesher comparison: the default meets issue 5's quality targets (its node budget takes the 60 mm far
+    # the mesher comparison: the default meets the mesh quality targets (its node budget takes the 60 mm far
     # box, see test_mesh), the same mesh without the repair does not
     default, bare = data["meshers"]
     assert "(default)" in default["mesher"] and default["nodes"] <= 700 and default["interface_kept"] == 1.0

@@ -12,12 +12,11 @@ import pytest
 
 from brachyprep.cli.main import main
 from brachyprep.pipeline.engine import dag
-from brachyprep.pipeline.engine.build import build, load_stages
+from brachyprep.pipeline.engine.build import load_stages
 from brachyprep.pipeline.engine.cache import ArtifactStore, freeze
 from brachyprep.pipeline.engine.runner import run_build
 from brachyprep.pipeline.engine.scene import scene_from_mapping
 from brachyprep.runtime.errors import InternalError
-from brachyprep.samples.generate import sample_dir
 
 P = "brachyprep.pipeline."
 #: helper module -> the stages whose code key must change when it changes (and no other).  Written out
@@ -52,7 +51,9 @@ def _source(module: str) -> bytes:
 @pytest.mark.parametrize("helper", sorted(TOUCHES))
 def test_touching_a_helper_changes_exactly_the_keys_of_the_stages_that_use_it(stages, helper):
     touched = {helper: _source(helper) + b"\n# touched\n"}
-    changed = {n for n, s in stages.items() if dag.code_hash(s.func.__module__, touched)[0] != s.code_hash}
+    base = {n: dag.code_hash(s.func.__module__)[0] for n, s in stages.items()}
+    assert base == {n: s.code_hash for n, s in stages.items()}  # what registration hashed, unless a file changed since
+    changed = {n for n, s in stages.items() if dag.code_hash(s.func.__module__, touched)[0] != base[n]}
     assert changed == TOUCHES[helper]
 
 

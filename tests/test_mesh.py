@@ -121,7 +121,7 @@ def sample_build(tmp_path_factory):
 
 
 def test_sample_mesh_meets_the_quality_targets(sample_build):
-    """Issue 5's quality targets at the default sizes (the thesis's GiD mesh: 570 nodes, 9.94 / 159.49
+    """The mesh quality targets at the default sizes (the thesis's GiD mesh: 570 nodes, 9.94 / 159.49
     degrees, aspect ratio up to 15); the margins are what the mesh must keep, not its exact values.
     The node budget is the next test: the default box grading (40 mm far) keeps accuracy instead."""
     m = sample_build.artifacts["renumber"]
@@ -144,7 +144,7 @@ def test_sample_mesh_meets_the_quality_targets(sample_build):
 
 
 def test_the_600_node_budget_with_the_coarser_box(tmp_path):
-    """box.far_element_size = 60 mm meets every issue-5 target, the node budget included (at a
+    """box.far_element_size = 60 mm meets every mesh quality target, the node budget included (at a
     displacement-error cost the bench's box-grading sweep reports)."""
     res = build(sample_dir(), outdir=tmp_path, until="renumber", scene_overrides={"box": {"far_element_size": 60.0}})
     m = res.artifacts["renumber"]
@@ -336,7 +336,7 @@ def test_too_few_fixed_nodes_is_an_error(sample_build):
 
 def test_remeshed_surfaces_keep_their_volume_and_report_their_deviation(tmp_path):
     """Remeshing at the element size cuts corners (4% of the prostate at 7 mm, 9% of the urethra at
-    3.5 mm, measured); the normal-offset correction gives that back to within 2%, as issue 5 asks."""
+    3.5 mm, measured); the normal-offset correction gives that back to within 2%, as the remeshing target asks."""
     over = {"structures": {n: {"surface": "remesh"} for n in ("prostate", "urethra", "rectum")}}
     res = build(sample_dir(), outdir=tmp_path / "o", until="mesh", scene_overrides=over)
     m = res.artifacts["mesh"]
@@ -364,7 +364,7 @@ def test_a_surface_gmsh_cannot_parametrise_is_one_line_naming_the_structure(tmp_
 def test_the_eclipse_phantom_culled_at_2_mm_meets_every_quality_target(tmp_path):
     """Clinical contours (PTV and rectum 1.3 mm apart).  At the thesis's 5 mm culling 51 tets stay poor,
     mostly between a kept surface and its neighbour or a box face (measured: 10 span the gap); at 2 mm the
-    surfaces have the nodes the space needs, and the repaired mesh meets every issue-5 quality target."""
+    surfaces have the nodes the space needs, and the repaired mesh meets every mesh quality target."""
     scene = tmp_path / "scene.toml"
     scene.write_text('[structures.prostate]\naliases = ["PTV"]\n[structures.rectum]\naliases = ["Rectum"]\n'
                      'required = false\n[cull]\nthreshold = 2.0\n')

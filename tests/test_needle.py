@@ -169,7 +169,7 @@ def test_the_fixed_point_iteration_2_31_diverges_on_a_slender_needle_and_says_so
 
 @pytest.mark.parametrize("E, nu", [(50000.0, 0.2), (50000.0, 0.45), (250000.0, 0.2), (250000.0, 0.45)])
 def test_needle_materials_from_50_to_250_GPa_and_nu_0_2_to_0_45(E, nu):
-    """Stability sweep (issue 9): Euler-Bernoulli within 5 %, symmetric, and the quadratic needle solved
+    """Stability sweep: Euler-Bernoulli within 5 %, symmetric, and the quadratic needle solved
     (the fixed-point iteration's divergence detected, Newton within 1 % of the elastica)."""
     nd = NeedleModel.build(length=100.0, diameter=needle_diameter(18), youngs_modulus=E, poissons_ratio=nu, sections=20)
     EI = E * nd.second_moment

@@ -1,4 +1,4 @@
-"""Numerical stability on hard inputs (issue 9): each case succeeds within a stated bound or fails with a
+"""Numerical stability on hard inputs: each case succeeds within a stated bound or fails with a
 clear error, never NaN or a silent wrong answer.  FEM and needle cases live in test_kinv.py,
 test_working.py and test_needle.py; these are the contour and meshing cases, built end to end."""
 

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from brachyprep.runtime.errors import ConfigError
+from brachyprep.runtime.version import package_version
 
 __all__ = ["Stage", "register_stage", "STAGES", "SOURCE", "stage_order", "ancestors", "descendants", "code_hash", "module_closure", "package_version"]
 
@@ -149,14 +150,6 @@ def _distribution_versions() -> dict[str, str]:
                 continue
         out[top] = ", ".join(names)
     return out
-
-
-def package_version() -> str:
-    """The installed brachyprep version (package metadata; "unknown" when run from a bare tree)."""
-    try:
-        return metadata.version(_PACKAGE)
-    except metadata.PackageNotFoundError:
-        return "unknown"
 
 
 def code_hash(module: str, sources: dict[str, bytes] | None = None) -> tuple[str, tuple[str, ...]]:

@@ -36,6 +36,7 @@ from brachyprep.pipeline.engine.cache import ArtifactStore
 from brachyprep.pipeline.engine.fsutil import atomic_write_bytes, atomic_write_text
 from brachyprep.pipeline.engine.scene import Scene, canonical_json
 from brachyprep.runtime.errors import BrachyprepError, ConfigError, InternalError
+from brachyprep.runtime.version import package_version
 
 __all__ = ["BuildResult", "StageRecord", "run_build", "BUILD_JSON", "RunnerHooks", "package_versions"]
 
@@ -105,6 +106,9 @@ class RunnerHooks:
 def package_versions() -> dict[str, str]:
     out = {"python": platform.python_version()}
     for name in _VERSIONED_PACKAGES:
+        if name == "brachyprep":
+            out[name] = package_version()
+            continue
         try:
             out[name] = metadata.version(name)
         except metadata.PackageNotFoundError:

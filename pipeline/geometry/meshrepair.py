@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from brachyprep.pipeline.geometry import quality
+from brachyprep.runtime.geometry import right_handed
 from brachyprep.runtime.tolerances import tol
 
 __all__ = ["RepairReport", "repair"]
@@ -216,10 +217,6 @@ def repair(points: np.ndarray, tets: np.ndarray, region: np.ndarray, surface_tri
     """
     max_nodes = tol.repair_max_nodes if max_nodes is None else max_nodes
     P = np.asarray(points, float).copy()
-    from brachyprep.pipeline.stages.renumber import (
-        right_handed,  # here: renumber imports the mesh stage, which imports us
-    )
-
     T, _ = right_handed(P, tets, degenerate=0.0)  # degenerate tets are renumber's error, not ours
     R = np.asarray(region).copy()
     all_tris = list(surface_tris) + ([box_tris] if box_tris is not None else [])

@@ -12,34 +12,22 @@ from __future__ import annotations
 
 import numpy as np
 
+from brachyprep.runtime.geometry import EDGES, FACES, edge_lengths, signed_volumes
+
 __all__ = ["signed_volumes", "edge_lengths", "dihedral_angles", "inradius", "circumradius", "metrics",
            "ASPECT_BINS", "RADIUS_EDGE_BINS", "histogram_table", "summary"]
 
-_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
 #: face k is opposite vertex k
-_FACES = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
 
 #: Thesis Table 3.1 bins.
 ASPECT_BINS = (1.1547, 2.0, 2.5, 3.0, 4.0, 6.0, 10.0, 15.0, np.inf)
 RADIUS_EDGE_BINS = (0.0, 0.707, 1.0, 1.1, 1.2, 1.4, 1.6, 1.8, 2.0, 2.5, 3.0, 10.0, np.inf)
 
 
-def signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """(k,) signed volume, mm^3: det[p1-p0, p2-p0, p3-p0] / 6, > 0 for right-handed tets (thesis 3.1)."""
-    p = points[tets]
-    return np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0])) / 6.0
-
-
-def edge_lengths(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """(k, 6) edge lengths, mm."""
-    p = points[tets]
-    return np.linalg.norm(p[:, _EDGES[:, 1]] - p[:, _EDGES[:, 0]], axis=2)
-
-
 def _face_normals(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Outward unit normals (k, 4, 3) and areas (k, 4) of the faces opposite each vertex."""
     p = points[tets]
-    a, b, c = (p[:, _FACES[:, i]] for i in range(3))
+    a, b, c = (p[:, FACES[:, i]] for i in range(3))
     n = np.cross(b - a, c - a)
     area = 0.5 * np.linalg.norm(n, axis=2)
     n = n / np.maximum(2 * area, 1e-300)[..., None]
@@ -52,7 +40,7 @@ def dihedral_angles(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """(k, 6) interior dihedral angles, degrees, at the six edges."""
     n, _ = _face_normals(points, tets)
     out = np.empty((len(tets), 6))
-    for e, (i, j) in enumerate(_EDGES):
+    for e, (i, j) in enumerate(EDGES):
         # the edge (i, j) is shared by the faces opposite the two other vertices
         k, l = [v for v in range(4) if v not in (i, j)]
         c = -np.einsum("ij,ij->i", n[:, k], n[:, l])
@@ -122,7 +110,7 @@ def face_owners(tets: np.ndarray, triangles: np.ndarray) -> np.ndarray:
 
     Raises ValueError when a triangle is a face of more than two tets (a broken mesh).
     """
-    faces = np.sort(tets[:, _FACES].reshape(-1, 3), axis=1)
+    faces = np.sort(tets[:, FACES].reshape(-1, 3), axis=1)
     owner = np.repeat(np.arange(len(tets)), 4)
     tri = np.sort(np.asarray(triangles), axis=1)
     key_dtype = np.dtype((np.void, faces.dtype.itemsize * 3))

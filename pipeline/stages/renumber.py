@@ -20,6 +20,7 @@ from brachyprep.pipeline.engine.scene import Scene
 from brachyprep.pipeline.geometry import quality
 from brachyprep.pipeline.stages.mesh import MeshResult
 from brachyprep.runtime.errors import MeshingError
+from brachyprep.runtime.geometry import right_handed  # re-exported: the stage's rule
 from brachyprep.runtime.tolerances import tol
 
 __all__ = ["RenumberConfig", "TetMesh", "renumber", "right_handed", "rcm_order", "bandwidth", "node_elements", "configure"]
@@ -68,25 +69,6 @@ class TetMesh:
         return {"nodes": int(len(self.points)), "tets": int(len(self.tets)), "flipped": self.flipped,
                 "bandwidth_nodes_before": self.bandwidth_before, "bandwidth_nodes_after": self.bandwidth_after,
                 "bandwidth_dofs_after": 3 * self.bandwidth_after + 2, "conformity": self.conformity}
-
-
-def right_handed(points: np.ndarray, tets: np.ndarray, degenerate: float = tol.degenerate_tet) -> tuple[np.ndarray, int]:
-    """Tets with corners 3 and 4 swapped where the signed volume is negative; (tets, number flipped)."""
-    tets = np.array(tets, dtype=np.int64, copy=True)
-    vol = quality.signed_volumes(points, tets)
-    scale = quality.edge_lengths(points, tets).mean(axis=1) ** 3
-    bad = np.abs(vol) <= degenerate * scale
-    if np.any(bad):
-        i = int(np.nonzero(bad)[0][0])
-        c = points[tets[i]].mean(axis=0)
-        raise MeshingError(
-            f"{int(bad.sum())} degenerate tetrahedra (near-zero volume), e.g. element {i} at "
-            f"({c[0]:.1f}, {c[1]:.1f}, {c[2]:.1f}) mm with volume {vol[i]:.3g} mm^3",
-            hint="re-mesh with mesh.optimize = true or another mesh.algorithm",
-        )
-    neg = vol < 0
-    tets[neg, 2], tets[neg, 3] = tets[neg, 3].copy(), tets[neg, 2].copy()
-    return tets, int(neg.sum())
 
 
 def _graph(n: int, tets: np.ndarray):

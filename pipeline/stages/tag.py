@@ -34,6 +34,7 @@ from brachyprep.pipeline.engine.scene import Scene
 from brachyprep.pipeline.geometry.contours import ContourSet
 from brachyprep.pipeline.stages.renumber import TetMesh
 from brachyprep.runtime.fem import shape_gradients
+from brachyprep.runtime.geometry import barycentric  # re-exported
 from brachyprep.runtime.tolerances import tol
 
 __all__ = ["TagConfig", "VoxelTags", "tag", "configure", "pixel_positions", "barycentric", "locate", "locate_planes"]
@@ -83,26 +84,6 @@ def pixel_positions(contours: ContourSet, stride: int) -> np.ndarray:
         out[s, ..., 1] = Y + g.slice_offset[s, 1]
         out[s, ..., 2] = z
     return out
-
-
-def barycentric(points: np.ndarray, tets: np.ndarray, elem: np.ndarray, x: np.ndarray,
-                grads: np.ndarray | None = None) -> np.ndarray:
-    """(m, 4) barycentric coordinates of x (m, 3, mm) in tets[elem] (m,).
-
-    grads : optional (k, 4, 3) shape-function gradients of *all* tets (1/mm), so
-    that repeated elements are not re-inverted.
-    """
-    elem = np.asarray(elem, dtype=np.int64)
-    if grads is None:
-        uniq, inv = np.unique(elem, return_inverse=True)
-        g = shape_gradients(points, tets[uniq])[0][inv]
-    else:
-        g = grads[elem]
-    p0 = points[tets[elem, 0]]
-    w = np.empty((len(x), 4))
-    w[:, 1:] = np.einsum("mij,mj->mi", g[:, 1:], x - p0)
-    w[:, 0] = 1.0 - w[:, 1:].sum(axis=1)
-    return w
 
 
 def locate_planes(points: np.ndarray, tets: np.ndarray, z: np.ndarray, origin: np.ndarray,

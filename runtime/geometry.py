@@ -1,0 +1,89 @@
+"""Tetrahedron geometry shared by the build and the runtime: signed volumes, right-handedness,
+barycentric coordinates, face neighbours.  numpy only (``brachyprep.runtime`` imports no build stack).
+
+Conventions: points (n, 3) float64, mm, scene frame; tets (k, 4) int node ids.  A tet is right-handed
+when det[p1 - p0, p2 - p0, p3 - p0] > 0 (thesis 3.1).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from brachyprep.runtime.errors import MeshingError
+from brachyprep.runtime.tolerances import tol
+
+__all__ = ["signed_volumes", "edge_lengths", "right_handed", "barycentric", "face_neighbours", "EDGES", "FACES"]
+
+#: corner pairs of a tet's six edges
+EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
+#: the face opposite each corner
+FACES = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
+
+
+def signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """(k,) signed volume, mm^3: det[p1-p0, p2-p0, p3-p0] / 6, > 0 for right-handed tets."""
+    p = points[tets]
+    return np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0])) / 6.0
+
+
+def edge_lengths(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """(k, 6) edge lengths, mm, in the order of :data:`EDGES`."""
+    p = points[tets]
+    return np.linalg.norm(p[:, EDGES[:, 1]] - p[:, EDGES[:, 0]], axis=2)
+
+
+def right_handed(points: np.ndarray, tets: np.ndarray, degenerate: float = tol.degenerate_tet) -> tuple[np.ndarray, int]:
+    """A copy of ``tets`` with corners 3 and 4 swapped where the signed volume is negative, and how many
+    were swapped.  A tet whose |volume| is at most ``degenerate`` x (mean edge length)^3 has no
+    orientation: :class:`MeshingError` naming it (``degenerate = 0`` refuses only exactly flat ones)."""
+    tets = np.array(tets, dtype=np.int64, copy=True)
+    vol = signed_volumes(points, tets)
+    scale = edge_lengths(points, tets).mean(axis=1) ** 3
+    bad = np.abs(vol) <= degenerate * scale
+    if np.any(bad):
+        i = int(np.nonzero(bad)[0][0])
+        c = points[tets[i]].mean(axis=0)
+        raise MeshingError(
+            f"{int(bad.sum())} degenerate tetrahedra (near-zero volume), e.g. element {i} at "
+            f"({c[0]:.1f}, {c[1]:.1f}, {c[2]:.1f}) mm with volume {vol[i]:.3g} mm^3",
+            hint="re-mesh with mesh.optimize = true or another mesh.algorithm",
+        )
+    neg = vol < 0
+    tets[neg, 2], tets[neg, 3] = tets[neg, 3].copy(), tets[neg, 2].copy()
+    return tets, int(neg.sum())
+
+
+def barycentric(points: np.ndarray, tets: np.ndarray, elem: np.ndarray, x: np.ndarray,
+                grads: np.ndarray | None = None) -> np.ndarray:
+    """(m, 4) barycentric coordinates of x (m, 3, mm) in tets[elem] (m,).
+
+    grads : optional (k, 4, 3) shape-function gradients of *all* tets (1/mm, from
+    :func:`brachyprep.runtime.fem.shape_gradients`), so that repeated elements are not re-inverted.
+    """
+    elem = np.asarray(elem, dtype=np.int64)
+    if grads is None:
+        uniq, inv = np.unique(elem, return_inverse=True)
+        p = points[tets[uniq]]
+        jac = np.transpose(p[:, 1:] - p[:, :1], (0, 2, 1))  # columns p1-p0, p2-p0, p3-p0
+        g1 = np.linalg.inv(jac)[inv]  # rows: the gradients of corners 1-3
+    else:
+        g1 = grads[elem][:, 1:]
+    p0 = points[tets[elem, 0]]
+    w = np.empty((len(x), 4))
+    w[:, 1:] = np.einsum("mij,mj->mi", g1, x - p0)
+    w[:, 0] = 1.0 - w[:, 1:].sum(axis=1)
+    return w
+
+
+def face_neighbours(tets: np.ndarray) -> np.ndarray:
+    """(k, 4) the tet across the face opposite each corner (-1 on the boundary)."""
+    k = len(tets)
+    faces = tets[:, FACES]
+    key = np.sort(faces.reshape(-1, 3), axis=1)
+    order = np.lexsort(key.T[::-1])
+    ks = key[order]
+    same = np.all(ks[1:] == ks[:-1], axis=1)
+    nb = np.full(4 * k, -1, np.int64)
+    a, b = order[:-1][same], order[1:][same]
+    nb[a], nb[b] = b // 4, a // 4
+    return nb.reshape(k, 4)
