@@ -38,9 +38,20 @@ def main(argv=None) -> int:
         path = tmp / f"{comp}.vtkhdf"
 
         def write():
-            return write_bundle(path, mesh=a["renumber"], contours=a["extract"], surfaces=a["tile"], kinv=a["kinv"],
-                                tags=a["tag"], quality=a["report"], placement=a["template"], scene=scene.data, scene_sha256=scene.digest,
-                                provenance={}, compression=comp)
+            return write_bundle(
+                path,
+                mesh=a["renumber"],
+                contours=a["extract"],
+                surfaces=a["tile"],
+                kinv=a["kinv"],
+                tags=a["tag"],
+                quality=a["report"],
+                placement=a["template"],
+                scene=scene.data,
+                scene_sha256=scene.digest,
+                provenance={},
+                compression=comp,
+            )
 
         t, (_, sizes) = median_time(write, args.repeats)
         tv, res = median_time(lambda: validate(path), args.repeats)
@@ -48,8 +59,15 @@ def main(argv=None) -> int:
         with open_bundle(path) as b:
             b.points, b.tets, b.read("/fem/kinv/nodes")
         t_open = time.perf_counter() - t0
-        rows.append([comp, path.stat().st_size / 2**20, sizes.get("tags", 0.0), sizes.get("fem", 0.0), t, tv, t_open, res.ok])
-    print(table(["compression", "file MB", "tags MB", "fem MB", "write s (median)", "validate s", "open + mesh s", "valid"], rows))
+        rows.append(
+            [comp, path.stat().st_size / 2**20, sizes.get("tags", 0.0), sizes.get("fem", 0.0), t, tv, t_open, res.ok]
+        )
+    print(
+        table(
+            ["compression", "file MB", "tags MB", "fem MB", "write s (median)", "validate s", "open + mesh s", "valid"],
+            rows,
+        )
+    )
     return 0
 
 

@@ -1,4 +1,5 @@
-"""K^-1: sparse LU columns (needle mode: 300 columns), dense Cholesky+potri (full mode), sparse LU all columns, vs numpy.linalg.inv.
+"""K^-1: sparse LU columns (needle mode: 300 columns), dense Cholesky+potri (full mode), sparse LU all
+columns, vs numpy.linalg.inv.
 
     python benchmarks/bench_kinv.py [--sizes 600,2000,5000] [--skip-inv-above N]
 
@@ -18,7 +19,7 @@ import textwrap
 
 from brachyprep.benchmarks.common import machine_info, table
 
-CHILD = textwrap.dedent('''
+CHILD = textwrap.dedent("""
     import json, resource, sys, time, itertools
     import numpy as np
     from brachyprep.runtime import fem
@@ -27,7 +28,8 @@ CHILD = textwrap.dedent('''
     n_target, method = int(sys.argv[1]), sys.argv[2]
     k = round(n_target ** (1 / 3))
     nx, ny, nz = k, k, max(2, round(n_target / (k * k)))
-    g = np.stack(np.meshgrid(np.arange(nx) * 2.0, np.arange(ny) * 2.0, np.arange(nz) * 2.0, indexing="ij"), -1).reshape(-1, 3)
+    axes = (np.arange(nx) * 2.0, np.arange(ny) * 2.0, np.arange(nz) * 2.0)
+    g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     idx = np.arange(len(g)).reshape(nx, ny, nz)
     e = np.eye(3, dtype=int)
     tets = []
@@ -56,9 +58,10 @@ CHILD = textwrap.dedent('''
     t = time.perf_counter() - t0
     R = K @ X; R[cols, np.arange(len(cols))] -= 1.0
     res = float(np.linalg.norm(R) / np.sqrt(len(cols)))
-    print(json.dumps({"nodes": n, "seconds": t, "residual": res, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    print(json.dumps({"nodes": n, "seconds": t, "residual": res,
+                      "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                       "columns": int(len(cols))}))
-''')
+""")
 
 
 def run(n: int, method: str) -> dict:
@@ -79,15 +82,32 @@ def main(argv=None) -> int:
         results["sparse-all"] = run(n, "sparse-all") if n <= args.skip_sparse_all_above else None
         results["inv"] = run(n, "inv") if n <= args.skip_inv_above else None
         base = results["inv"]["seconds"] if results["inv"] else None
-        for m, label in (("needle", "sparse LU, 300 columns (needle mode)"), ("full", "dense Cholesky + potri (full mode)"),
-                         ("sparse-all", "sparse LU, all 3n columns (old full mode)"), ("inv", "numpy.linalg.inv (baseline)")):
+        for m, label in (
+            ("needle", "sparse LU, 300 columns (needle mode)"),
+            ("full", "dense Cholesky + potri (full mode)"),
+            ("sparse-all", "sparse LU, all 3n columns (old full mode)"),
+            ("inv", "numpy.linalg.inv (baseline)"),
+        ):
             r = results[m]
             if r is None:
                 rows.append([n, label, "skipped", "", "", "", ""])
                 continue
-            rows.append([r["nodes"], label, r["columns"], r["seconds"], (base / r["seconds"]) if base else "", r["peak_mb"], r["residual"]])
+            rows.append(
+                [
+                    r["nodes"],
+                    label,
+                    r["columns"],
+                    r["seconds"],
+                    (base / r["seconds"]) if base else "",
+                    r["peak_mb"],
+                    r["residual"],
+                ]
+            )
     print(table(["nodes", "method", "columns", "time s", "x faster than inv", "peak RSS MB", "residual"], rows))
-    print("reference on these machines (first measured): inv ~0.2 / 7 / 110 s; Cholesky+potri ~0.08 / 2.5 / 32 s; sparse, 300 columns ~0.1 / 1.1 / 5 s")
+    print(
+        "reference on these machines (first measured): inv ~0.2 / 7 / 110 s; Cholesky+potri ~0.08 / 2.5 / 32 s; "
+        "sparse, 300 columns ~0.1 / 1.1 / 5 s"
+    )
     return 0
 
 

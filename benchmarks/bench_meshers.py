@@ -38,16 +38,47 @@ def main(argv=None) -> int:
     cfg = configure(load_scene(sample_dir() / "scene.toml"))
     rows = mesher_rows(res.artifacts["tile"], placed.artifacts["template"], cfg, MESHERS["full"], repeats=args.repeats)
     base = next(r["seconds"] for r in rows if r["mesher"].startswith("gmsh delaunay + repair"))
-    print(table(["mesher", "nodes", "tets", "time s (median)", "x vs gmsh delaunay + repair", "min dihedral deg", "max dihedral deg",
-                 "max aspect ratio", "tets with aspect > 10", "interface triangles kept", "quality targets"],
-                [[r["mesher"], r["nodes"], r["tets"], r["seconds"], base / r["seconds"], r["dihedral_min_deg"], r["dihedral_max_deg"],
-                  r["aspect_ratio_max"], r["aspect_over_10"], r["interface_kept"], "yes" if r["targets"] else "no"] for r in rows]))
+    print(
+        table(
+            [
+                "mesher",
+                "nodes",
+                "tets",
+                "time s (median)",
+                "x vs gmsh delaunay + repair",
+                "min dihedral deg",
+                "max dihedral deg",
+                "max aspect ratio",
+                "tets with aspect > 10",
+                "interface triangles kept",
+                "quality targets",
+            ],
+            [
+                [
+                    r["mesher"],
+                    r["nodes"],
+                    r["tets"],
+                    r["seconds"],
+                    base / r["seconds"],
+                    r["dihedral_min_deg"],
+                    r["dihedral_max_deg"],
+                    r["aspect_ratio_max"],
+                    r["aspect_over_10"],
+                    r["interface_kept"],
+                    "yes" if r["targets"] else "no",
+                ]
+                for r in rows
+            ],
+        )
+    )
     print("thesis (GiD, advancing front): 570 nodes, 2801 tets, dihedral 9.94 / 159.49 deg, aspect ratio < 15")
     d = next(r for r in rows if "(default)" in r["mesher"])
-    print(f"brachyprep default against the thesis: {d['nodes']} / 570 nodes ({d['nodes'] / 570:.2f}x), "
-          f"min dihedral {d['dihedral_min_deg']:.2f} vs 9.94 deg ({d['dihedral_min_deg'] - 9.94:+.2f}), "
-          f"max dihedral {d['dihedral_max_deg']:.2f} vs 159.49 deg ({d['dihedral_max_deg'] - 159.49:+.2f}), "
-          f"max aspect ratio {d['aspect_ratio_max']:.2f} vs < 15; meshing {d['seconds']:.2f} s (median; target < 2 s)")
+    print(
+        f"brachyprep default against the thesis: {d['nodes']} / 570 nodes ({d['nodes'] / 570:.2f}x), "
+        f"min dihedral {d['dihedral_min_deg']:.2f} vs 9.94 deg ({d['dihedral_min_deg'] - 9.94:+.2f}), "
+        f"max dihedral {d['dihedral_max_deg']:.2f} vs 159.49 deg ({d['dihedral_max_deg'] - 159.49:+.2f}), "
+        f"max aspect ratio {d['aspect_ratio_max']:.2f} vs < 15; meshing {d['seconds']:.2f} s (median; target < 2 s)"
+    )
     return 0
 
 

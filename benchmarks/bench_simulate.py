@@ -7,7 +7,8 @@ it (prostate 4 mm; box 7 mm and 6.3 mm: ~2,600 and ~4,200 nodes), built into a t
 For each bundle and needle (rigid, flexible) the needle goes through template hole D4 to 60 mm at
 0.25 mm per step (timing every step), then holds there jittering +-0.05 mm along the shaft for
 ``--steps`` steps (direction reversals: stick/slip switches).  The flexible needle's contact frames
-turn a little every step, so its KW is rebuilt in the local frames every step anyway.  Baseline in the same run: the same
+turn a little every step, so its KW is rebuilt in the local frames every step anyway.  Baseline in the
+same run: the same
 held steps with KW rebuilt from the compliance every step (what a solver without the rank-one
 switch and frame caching does).  Also reported: working nodes, and the node-relocation error
 (how far contact nodes' rest positions were moved; compare with the element size).  Then, on the
@@ -39,7 +40,9 @@ def _bundle(tmp: Path, label: str, prostate: float | None, box: float | None) ->
     scene = None
     if prostate is not None:
         text = (sample_dir() / "scene.toml").read_text()
-        text = text.replace("element_size = 7.0 ", f"element_size = {prostate} ").replace("element_size = 14.0 ", f"element_size = {box} ")
+        text = text.replace("element_size = 7.0 ", f"element_size = {prostate} ").replace(
+            "element_size = 14.0 ", f"element_size = {box} "
+        )
         scene = tmp / f"{label}.toml"
         scene.write_text(text)
     out = tmp / label
@@ -88,10 +91,22 @@ def main(argv=None) -> int:
                     held, switches = _held(sim, args.steps, rebuild=False)
                     base_t, _ = _held(sim, args.steps, rebuild=True)
                     reloc = max(c.relocation for c in sim.contacts)
-                    rows.append([n, needle, len(sim.contacts), statistics.median(ins) * 1e3, max(ins) * 1e3,
-                                 statistics.median(held) * 1e3, float(np.percentile(held, 95)) * 1e3,
-                                 statistics.median(base_t) * 1e3, statistics.median(base_t) / statistics.median(held),
-                                 switches, reloc, r.axial_force])
+                    rows.append(
+                        [
+                            n,
+                            needle,
+                            len(sim.contacts),
+                            statistics.median(ins) * 1e3,
+                            max(ins) * 1e3,
+                            statistics.median(held) * 1e3,
+                            float(np.percentile(held, 95)) * 1e3,
+                            statistics.median(base_t) * 1e3,
+                            statistics.median(base_t) / statistics.median(held),
+                            switches,
+                            reloc,
+                            r.axial_force,
+                        ]
+                    )
             # node addition: relocation (K unchanged) vs exact remeshing (K updated and refactorised)
             rrows = []
             with open_bundle(Path(td) / "default" / "bundle.vtkhdf") as b:
@@ -109,18 +124,64 @@ def main(argv=None) -> int:
                             add_t.append(dt)
                     runs[mode] = np.array(F)
                     moved = [c for c in sim.contacts if c.remeshed]
-                    rrows.append([mode, len(add_t), statistics.median(add_t) * 1e3, max(add_t) * 1e3, len(moved),
-                                  max(c.relocation for c in sim.contacts), F[-1]])
+                    rrows.append(
+                        [
+                            mode,
+                            len(add_t),
+                            statistics.median(add_t) * 1e3,
+                            max(add_t) * 1e3,
+                            len(moved),
+                            max(c.relocation for c in sim.contacts),
+                            F[-1],
+                        ]
+                    )
                 dF = np.abs(runs["relocate"] - runs["exact"])
-                rrows.append(["|relocate - exact| (N)", "", "", "", "", f"mean {dF.mean():.3g}, median {np.median(dF):.3g}",
-                              f"max {dF.max():.3g}"])
-    print(table(["nodes", "needle", "working nodes", "insert step ms (median)", "insert step ms (max)",
-                 "held step ms (median)", "held step ms (p95)", "rebuild-KW step ms (median)", "x faster",
-                 "switches", "max relocation mm", "axial force at 60 mm N"], rows))
+                rrows.append(
+                    [
+                        "|relocate - exact| (N)",
+                        "",
+                        "",
+                        "",
+                        "",
+                        f"mean {dF.mean():.3g}, median {np.median(dF):.3g}",
+                        f"max {dF.max():.3g}",
+                    ]
+                )
+    print(
+        table(
+            [
+                "nodes",
+                "needle",
+                "working nodes",
+                "insert step ms (median)",
+                "insert step ms (max)",
+                "held step ms (median)",
+                "held step ms (p95)",
+                "rebuild-KW step ms (median)",
+                "x faster",
+                "switches",
+                "max relocation mm",
+                "axial force at 60 mm N",
+            ],
+            rows,
+        )
+    )
     print()
     print("Node addition on the default bundle, flexible needle, D4 to 60 mm at 0.25 mm/step:")
-    print(table(["remesh", "nodes added", "adding step ms (median)", "adding step ms (max)", "nodes moved in the mesh",
-                 "max relocation error mm", "axial force at 60 mm N"], rrows))
+    print(
+        table(
+            [
+                "remesh",
+                "nodes added",
+                "adding step ms (median)",
+                "adding step ms (max)",
+                "nodes moved in the mesh",
+                "max relocation error mm",
+                "axial force at 60 mm N",
+            ],
+            rrows,
+        )
+    )
     return 0
 
 

@@ -33,8 +33,10 @@ def main(argv=None) -> int:
     r = build(sample_dir(), outdir=Path(tempfile.mkdtemp()), until="renumber")
     m, cs = r.artifacts["renumber"], r.artifacts["extract"]
     print(machine_info())
-    print(f"mesh: {len(m.points)} nodes, {len(m.tets)} tets; slices: {len(cs.images.geometry.slice_z)} of "
-          f"{cs.images.geometry.columns} x {cs.images.geometry.rows}")
+    print(
+        f"mesh: {len(m.points)} nodes, {len(m.tets)} tets; slices: {len(cs.images.geometry.slice_z)} of "
+        f"{cs.images.geometry.columns} x {cs.images.geometry.rows}"
+    )
     rows = []
     for stride in (int(s) for s in args.strides.split(",")):
         res = {}
@@ -44,11 +46,35 @@ def main(argv=None) -> int:
         for method in ("vtk", "raster"):
             t, out = res[method]
             other = res["raster" if method == "vtk" else "vtk"][1]
-            rows.append([stride, out.element.size, method, t, base / t, int((out.element >= 0).sum()),
-                         out.checks["reconstruction_error_mm"], out.checks["weight_min"],
-                         float(np.mean(out.element != other.element))])
-    print(table(["stride", "voxels", "method", "median s", "x faster than vtk", "inside", "recon err mm", "min weight",
-                 "share differing"], rows))
+            rows.append(
+                [
+                    stride,
+                    out.element.size,
+                    method,
+                    t,
+                    base / t,
+                    int((out.element >= 0).sum()),
+                    out.checks["reconstruction_error_mm"],
+                    out.checks["weight_min"],
+                    float(np.mean(out.element != other.element)),
+                ]
+            )
+    print(
+        table(
+            [
+                "stride",
+                "voxels",
+                "method",
+                "median s",
+                "x faster than vtk",
+                "inside",
+                "recon err mm",
+                "min weight",
+                "share differing",
+            ],
+            rows,
+        )
+    )
     return 0
 
 

@@ -3,7 +3,7 @@ time, Hausdorff, volume error, minimum triangle angle.
 
     python benchmarks/bench_tiling.py [--repeats N]
 
-Runs on the sample's prostate and the Eclipse phantom's PTV (if ../shared is
+Runs on the sample's prostate and the Eclipse phantom's PTV (from tests/data, if the checkout is
 there).  The baseline in the same run is the level-set surface (the fallback)
 at the same culling threshold: the "x faster" column is its time over the
 optimal tiler's.  Times are medians of --repeats runs (2 noisy cores).
@@ -28,7 +28,7 @@ from brachyprep.samples.generate import sample_dir  # noqa: E402
 
 def cases():
     yield "sample prostate", sample_dir(), "Prostate"
-    eclipse = Path(__file__).resolve().parents[2] / "shared/data/rtstruct/eclipse_prostate_phantom"
+    eclipse = Path(__file__).resolve().parents[1] / "tests/data/rtstruct/eclipse_prostate_phantom"
     if eclipse.exists():
         yield "Eclipse PTV", eclipse, "PTV"
 
@@ -45,18 +45,51 @@ def main(argv=None) -> int:
         for threshold in (2.0, 3.0, 4.0, 5.0, 6.0):
             culled = cull(cs, CullConfig(threshold=threshold))
             res = {}
-            for label_m, method, cost in (("levelset", "levelset", "edge"), ("optimal edge", "optimal", "edge"), ("optimal area", "optimal", "area")):
+            for label_m, method, cost in (
+                ("levelset", "levelset", "edge"),
+                ("optimal edge", "optimal", "edge"),
+                ("optimal area", "optimal", "area"),
+            ):
                 cfg = dataclasses.replace(tile_cfg(scene), method=method, cost=cost, node_spacing=threshold)
                 t, out = median_time(lambda: tile(culled, cfg), args.repeats)
                 res[label_m] = (t, out.accuracy["s"])
             for label_m in ("optimal edge", "optimal area", "levelset"):
                 t, a = res[label_m]
-                rows.append([label, threshold, label_m, a["vertices"], a["triangles"], t, res["levelset"][0] / t,
-                             a["hausdorff_culled_mm"], a["hausdorff_original_mm"], a["mean_original_mm"], a["volume_error_pct"],
-                             a["min_triangle_angle_deg"]])
-    print(table(["case", "cull mm", "method", "vertices", "triangles", "time s (median)", "x faster than level-set",
-                 "Hausdorff to culled mm", "Hausdorff to original mm", "mean to original mm", "volume vs stacked %",
-                 "min triangle angle deg"], rows))
+                rows.append(
+                    [
+                        label,
+                        threshold,
+                        label_m,
+                        a["vertices"],
+                        a["triangles"],
+                        t,
+                        res["levelset"][0] / t,
+                        a["hausdorff_culled_mm"],
+                        a["hausdorff_original_mm"],
+                        a["mean_original_mm"],
+                        a["volume_error_pct"],
+                        a["min_triangle_angle_deg"],
+                    ]
+                )
+    print(
+        table(
+            [
+                "case",
+                "cull mm",
+                "method",
+                "vertices",
+                "triangles",
+                "time s (median)",
+                "x faster than level-set",
+                "Hausdorff to culled mm",
+                "Hausdorff to original mm",
+                "mean to original mm",
+                "volume vs stacked %",
+                "min triangle angle deg",
+            ],
+            rows,
+        )
+    )
     return 0
 
 

@@ -87,13 +87,34 @@ def main(argv=None) -> int:
                 lam = np.einsum("kij,kj->ki", Jinv, x - pd[:, 0])
                 np.argmax(np.minimum(1 - lam.sum(1), lam.min(1)))
             t_brute = (time.perf_counter() - t0) / len(pick) * X.size
-            rows.append(["Alg. 4.3 as written (every element per pixel), scaled from 500 pixels", t_brute * 1e3,
-                         1.0 / t_brute, 0.0, 0.0, 0.0, 0.0])
+            rows.append(
+                [
+                    "Alg. 4.3 as written (every element per pixel), scaled from 500 pixels",
+                    t_brute * 1e3,
+                    1.0 / t_brute,
+                    0.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                ]
+            )
             one.close()
             two.close()
     print(f"deformation: max |u| = {np.abs(u).max():.3f} mm, {len(sim.contacts)} contact nodes")
-    print(table(["method", "ms per frame (median)", "frames/s", "map error max mm", "map error mean mm",
-                 "grey error mean", "grey error p99"], rows))
+    print(
+        table(
+            [
+                "method",
+                "ms per frame (median)",
+                "frames/s",
+                "map error max mm",
+                "map error mean mm",
+                "grey error mean",
+                "grey error p99",
+            ],
+            rows,
+        )
+    )
     return 0
 
 

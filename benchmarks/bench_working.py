@@ -43,8 +43,20 @@ def main(argv=None) -> int:
         t_fresh, ref = median_time(lambda: working_matrix(C, ws.force_known), 201)
         drift = float(np.linalg.norm(ws.KW - ref) / np.linalg.norm(ref))
         rows.append([w, r, t_switch * 1e6, t_fresh * 1e6, t_fresh / t_switch, drift, ws.refreshes])
-    print(table(["working nodes", "dofs", "switch us (median)", "fresh us (median)", "x faster", "drift after switches",
-                 "fallbacks"], rows))
+    print(
+        table(
+            [
+                "working nodes",
+                "dofs",
+                "switch us (median)",
+                "fresh us (median)",
+                "x faster",
+                "drift after switches",
+                "fallbacks",
+            ],
+            rows,
+        )
+    )
     return 0
 
 

@@ -6,8 +6,8 @@ import os
 import platform
 import statistics
 import time
+from collections.abc import Sequence
 from importlib import metadata
-from typing import Sequence
 
 __all__ = ["machine", "machine_info", "median_time", "table"]
 
@@ -42,16 +42,24 @@ def machine() -> dict:
             versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             pass
-    return {"platform": platform.platform(), "processor": platform.machine(), "cpus": os.cpu_count(),
-            "python": platform.python_version(), "blas": _blas(), **versions}
+    return {
+        "platform": platform.platform(),
+        "processor": platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "blas": _blas(),
+        **versions,
+    }
 
 
 def machine_info() -> str:
     """:func:`machine` as the two lines a benchmark script prints above its table."""
     m = machine()
     versions = ", ".join(f"{n} {m[n]}" for n in VERSIONED if n in m)
-    return (f"machine: {m['platform']}, {m['processor']}, {m['cpus']} cores, python {m['python']}, "
-            f"BLAS: {m['blas']}\nversions: {versions}")
+    return (
+        f"machine: {m['platform']}, {m['processor']}, {m['cpus']} cores, python {m['python']}, "
+        f"BLAS: {m['blas']}\nversions: {versions}"
+    )
 
 
 def table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> str:

@@ -12,9 +12,16 @@ from brachyprep.pipeline.engine.runner import RunnerHooks, StageRecord
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("patient_dir", nargs="?", type=Path, help="folder with the DICOM image series and RTSTRUCT (default: the bundled sample)")
+    p.add_argument(
+        "patient_dir",
+        nargs="?",
+        type=Path,
+        help="folder with the DICOM image series and RTSTRUCT (default: the bundled sample)",
+    )
     p.add_argument("-o", "--out", type=Path, help=f"output folder (default: ./{DEFAULT_OUT_ROOT}/<patient dir name>)")
-    p.add_argument("--scene", type=Path, help="scene TOML (default: PATIENT_DIR/scene.toml if present, else the defaults)")
+    p.add_argument(
+        "--scene", type=Path, help="scene TOML (default: PATIENT_DIR/scene.toml if present, else the defaults)"
+    )
     p.add_argument("--force", action="store_true", help="ignore cached stage results")
     p.add_argument("--until", metavar="STAGE", help="run only STAGE and the stages it needs")
     p.add_argument("--jobs", type=int, default=1, metavar="N", help="independent stages run at once (default 1)")
@@ -26,7 +33,9 @@ def _hooks(args: argparse.Namespace) -> tuple[RunnerHooks, object | None]:
         return RunnerHooks(), None
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
-    progress = Progress(SpinnerColumn(), TextColumn("{task.description}", markup=False), TimeElapsedColumn(), transient=False)
+    progress = Progress(
+        SpinnerColumn(), TextColumn("{task.description}", markup=False), TimeElapsedColumn(), transient=False
+    )
     tasks: dict[str, int] = {}
 
     def start(name: str) -> None:
@@ -47,22 +56,48 @@ def run(args: argparse.Namespace) -> int:
     hooks, progress = _hooks(args)
     if progress is not None:
         with progress:  # type: ignore[attr-defined]
-            result = build(patient_dir, scene_file=args.scene, outdir=args.out, cache_dir=args.cache_dir,
-                           force=args.force, until=args.until, jobs=args.jobs, hooks=hooks)
+            result = build(
+                patient_dir,
+                scene_file=args.scene,
+                outdir=args.out,
+                cache_dir=args.cache_dir,
+                force=args.force,
+                until=args.until,
+                jobs=args.jobs,
+                hooks=hooks,
+            )
     else:
-        result = build(patient_dir, scene_file=args.scene, outdir=args.out, cache_dir=args.cache_dir,
-                       force=args.force, until=args.until, jobs=args.jobs, hooks=hooks)
+        result = build(
+            patient_dir,
+            scene_file=args.scene,
+            outdir=args.out,
+            cache_dir=args.cache_dir,
+            force=args.force,
+            until=args.until,
+            jobs=args.jobs,
+            hooks=hooks,
+        )
     if args.json:
         record = json.loads(result.build_json.read_text())
-        print(json.dumps({
-            "status": record["status"],
-            "outdir": str(result.outdir),
-            "build_json": str(result.build_json),
-            "stages": {n: {"status": r.status, "seconds": round(r.seconds, 4)} for n, r in result.records.items()},
-            "warnings": result.warnings,
-        }, indent=1))
+        print(
+            json.dumps(
+                {
+                    "status": record["status"],
+                    "outdir": str(result.outdir),
+                    "build_json": str(result.build_json),
+                    "stages": {
+                        n: {"status": r.status, "seconds": round(r.seconds, 4)} for n, r in result.records.items()
+                    },
+                    "warnings": result.warnings,
+                },
+                indent=1,
+            )
+        )
     elif not args.quiet:
         for name, rec in result.records.items():
-            print(f"{name:<9} {rec.status:<7} {rec.seconds:8.3f} s" + (f"  ({len(rec.warnings)} warnings)" if rec.warnings else ""))
+            print(
+                f"{name:<9} {rec.status:<7} {rec.seconds:8.3f} s"
+                + (f"  ({len(rec.warnings)} warnings)" if rec.warnings else "")
+            )
         print(f"wrote {result.build_json}")
     return 0

@@ -31,7 +31,9 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 
 
 def make_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="brachyprep", description="Patient-specific prostate brachytherapy simulation models from DICOM-RT.")
+    parser = argparse.ArgumentParser(
+        prog="brachyprep", description="Patient-specific prostate brachytherapy simulation models from DICOM-RT."
+    )
     parser.add_argument("--version", action="version", version=f"brachyprep {package_version()}")
     common = argparse.ArgumentParser(add_help=False)
     g = common.add_argument_group("output")
@@ -66,8 +68,15 @@ class _StderrHandler(logging.StreamHandler):
 def _setup_logging(args: argparse.Namespace) -> None:
     tty = sys.stderr.isatty() and not args.json
     # On a terminal the progress display shows the stages, so the default there is warnings only.
-    level = (logging.DEBUG if args.verbose else logging.ERROR if args.quiet
-             else logging.WARNING if (args.json or tty) else logging.INFO)
+    level = (
+        logging.DEBUG
+        if args.verbose
+        else logging.ERROR
+        if args.quiet
+        else logging.WARNING
+        if (args.json or tty)
+        else logging.INFO
+    )
     root = logging.getLogger("brachyprep")
     for h in list(root.handlers):
         root.removeHandler(h)
@@ -107,7 +116,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.debug:
             logging.getLogger("brachyprep").exception("internal error")
         print(
-            f"brachyprep {args.command}: internal error: {type(exc).__name__}: {exc} (a bug; rerun with --debug for the traceback and report it)",
+            f"brachyprep {args.command}: internal error: {type(exc).__name__}: {exc} (a bug; rerun with --debug for "
+            "the traceback and report it)",
             file=sys.stderr,
         )
         return 1

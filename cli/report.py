@@ -10,7 +10,9 @@ from brachyprep.pipeline.stages.report import regenerate
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("outdir", type=Path, metavar="BUNDLE_OR_OUTDIR", help="a bundle file, or a build output folder (holds mesh.npz)")
+    p.add_argument(
+        "outdir", type=Path, metavar="BUNDLE_OR_OUTDIR", help="a bundle file, or a build output folder (holds mesh.npz)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -19,6 +21,10 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(data, indent=1))
     elif not args.quiet:
-        print(f"{o['nodes']} nodes, {o['tets']} tets, dihedral {o['dihedral_min_deg']:.2f}..{o['dihedral_max_deg']:.2f} deg, "
-              f"max aspect ratio {o['aspect_ratio_max']:.2f}; wrote {(args.outdir if args.outdir.is_dir() else args.outdir.parent) / 'quality.html'}")
+        print(
+            f"{o['nodes']} nodes, {o['tets']} tets, dihedral {o['dihedral_min_deg']:.2f}..{o['dihedral_max_deg']:.2f} "
+            "deg, "
+            f"max aspect ratio {o['aspect_ratio_max']:.2f}; wrote "
+            f"{(args.outdir if args.outdir.is_dir() else args.outdir.parent) / 'quality.html'}"
+        )
     return 0

@@ -31,9 +31,25 @@ from brachyprep.runtime.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
-CSV_COLUMNS = ["step", "depth_mm", "tip_x_mm", "tip_y_mm", "tip_z_mm", "force_x_N", "force_y_N", "force_z_N",
-               "torque_x_Nmm", "torque_y_Nmm", "torque_z_Nmm", "axial_force_N", "contacts", "stuck", "switches",
-               "relocation_mm", "events"]
+CSV_COLUMNS = [
+    "step",
+    "depth_mm",
+    "tip_x_mm",
+    "tip_y_mm",
+    "tip_z_mm",
+    "force_x_N",
+    "force_y_N",
+    "force_z_N",
+    "torque_x_Nmm",
+    "torque_y_Nmm",
+    "torque_z_Nmm",
+    "axial_force_N",
+    "contacts",
+    "stuck",
+    "switches",
+    "relocation_mm",
+    "events",
+]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -42,12 +58,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--depth", type=float, required=True, help="final tip depth past the tissue's entry face, mm")
     p.add_argument("--speed", type=float, default=0.25, help="insertion per step, mm (default 0.25)")
     p.add_argument("--trus-every", type=int, default=0, metavar="N", help="write a TRUS frame every N steps (0: none)")
-    p.add_argument("--probe-z", type=float, default=None, help="TRUS plane z (mm, scene frame); default: the acquired slice at or just behind the tip")
-    p.add_argument("--interpolation", choices=["nearest", "linear", "cubic"], default="linear", help="TRUS slice interpolation")
-    p.add_argument("--needle", choices=["flexible", "rigid"], default="flexible", help="needle model (default flexible)")
-    p.add_argument("--remesh", choices=["relocate", "exact"], default="relocate",
-                   help="how a node joins the needle: relocate its rest position (fast, default) or move it in the mesh and update K (exact)")
-    p.add_argument("-o", "--out", type=Path, default=None, help="run folder (default ./brachyprep-run/<hole>-<depth>mm)")
+    p.add_argument(
+        "--probe-z",
+        type=float,
+        default=None,
+        help="TRUS plane z (mm, scene frame); default: the acquired slice at or just behind the tip",
+    )
+    p.add_argument(
+        "--interpolation", choices=["nearest", "linear", "cubic"], default="linear", help="TRUS slice interpolation"
+    )
+    p.add_argument(
+        "--needle", choices=["flexible", "rigid"], default="flexible", help="needle model (default flexible)"
+    )
+    p.add_argument(
+        "--remesh",
+        choices=["relocate", "exact"],
+        default="relocate",
+        help="how a node joins the needle: relocate its rest position (fast, default) or move it in the mesh and "
+        "update K (exact)",
+    )
+    p.add_argument(
+        "-o", "--out", type=Path, default=None, help="run folder (default ./brachyprep-run/<hole>-<depth>mm)"
+    )
 
 
 def _png(path: Path, img: np.ndarray) -> None:
@@ -73,7 +105,9 @@ def _plot(path: Path, rows: list[dict], hole: str) -> None:
         for ev in r["events"].split("; "):
             if ev.startswith("punctured"):
                 ax.axvline(r["depth_mm"], color="C3", lw=0.8, ls="--")
-                ax.annotate(ev.split(" at ")[0], (r["depth_mm"], f.max()), rotation=90, fontsize=7, va="top", ha="right")
+                ax.annotate(
+                    ev.split(" at ")[0], (r["depth_mm"], f.max()), rotation=90, fontsize=7, va="top", ha="right"
+                )
     ax.set_xlabel("insertion depth past the entry face (mm)")
     ax.set_ylabel("axial force at the needle base (N)")
     ax.set_title(f"needle insertion through {hole}")
@@ -113,17 +147,39 @@ def run(args: argparse.Namespace) -> int:
             t_prev = time.perf_counter()
             for i, r in enumerate(sim.insert(args.hole, args.depth, args.speed), start=1):
                 step_s.append(time.perf_counter() - t_prev)
-                rows.append({"step": i, "depth_mm": r.depth, "tip_x_mm": r.tip[0], "tip_y_mm": r.tip[1], "tip_z_mm": r.tip[2],
-                             "force_x_N": r.force[0], "force_y_N": r.force[1], "force_z_N": r.force[2],
-                             "torque_x_Nmm": r.torque[0], "torque_y_Nmm": r.torque[1], "torque_z_Nmm": r.torque[2],
-                             "axial_force_N": r.axial_force, "contacts": len(r.nodes), "stuck": int(r.stuck.sum()),
-                             "switches": r.switches, "relocation_mm": r.relocation, "events": "; ".join(r.events)})
+                rows.append(
+                    {
+                        "step": i,
+                        "depth_mm": r.depth,
+                        "tip_x_mm": r.tip[0],
+                        "tip_y_mm": r.tip[1],
+                        "tip_z_mm": r.tip[2],
+                        "force_x_N": r.force[0],
+                        "force_y_N": r.force[1],
+                        "force_z_N": r.force[2],
+                        "torque_x_Nmm": r.torque[0],
+                        "torque_y_Nmm": r.torque[1],
+                        "torque_z_Nmm": r.torque[2],
+                        "axial_force_N": r.axial_force,
+                        "contacts": len(r.nodes),
+                        "stuck": int(r.stuck.sum()),
+                        "switches": r.switches,
+                        "relocation_mm": r.relocation,
+                        "events": "; ".join(r.events),
+                    }
+                )
                 events += [{"step": i, "depth_mm": r.depth, "event": e} for e in r.events]
                 if synth is not None and i % args.trus_every == 0:
                     t0 = time.perf_counter()
                     z = args.probe_z if args.probe_z is not None else synth.plane_behind(float(r.tip[2]))
-                    img = synth.image(z, sim.displacements(), order=args.interpolation, needle=r.knots,
-                                      needle_diameter=sim.needle.diameter, nominal=sim.nominal_points())
+                    img = synth.image(
+                        z,
+                        sim.displacements(),
+                        order=args.interpolation,
+                        needle=r.knots,
+                        needle_diameter=sim.needle.diameter,
+                        nominal=sim.nominal_points(),
+                    )
                     trus_s.append(time.perf_counter() - t0)
                     _png(tmp / "trus" / f"frame_{i:04d}.png", img)
                 t_prev = time.perf_counter()
@@ -138,15 +194,27 @@ def run(args: argparse.Namespace) -> int:
             _plot(tmp / "force_vs_depth.png", rows, args.hole)
             peak = max(rows, key=lambda r: r["axial_force_N"])
             summary = {
-                "bundle": str(path), "build_key": bundle.attrs().get("build_key"),
-                "hole": args.hole, "depth_mm": args.depth, "speed_mm_per_step": args.speed, "needle": args.needle,
+                "bundle": str(path),
+                "build_key": bundle.attrs().get("build_key"),
+                "hole": args.hole,
+                "depth_mm": args.depth,
+                "speed_mm_per_step": args.speed,
+                "needle": args.needle,
                 "remesh": args.remesh,
-                "needle_model": {"nodes": sim.needle.nodes, "elements": sim.needle.elements, "sections": sim.needle.sections,
-                                 "bending_scale": sim.needle.bending_scale},
-                "steps": len(rows), "peak_axial_force_N": peak["axial_force_N"], "peak_depth_mm": peak["depth_mm"],
-                "final_contacts": rows[-1]["contacts"], "max_relocation_mm": max(r["relocation_mm"] for r in rows),
+                "needle_model": {
+                    "nodes": sim.needle.nodes,
+                    "elements": sim.needle.elements,
+                    "sections": sim.needle.sections,
+                    "bending_scale": sim.needle.bending_scale,
+                },
+                "steps": len(rows),
+                "peak_axial_force_N": peak["axial_force_N"],
+                "peak_depth_mm": peak["depth_mm"],
+                "final_contacts": rows[-1]["contacts"],
+                "max_relocation_mm": max(r["relocation_mm"] for r in rows),
                 "step_ms_median": 1e3 * float(np.median(step_s)),
-                "trus_frames": len(trus_s), "trus_ms_median": 1e3 * float(np.median(trus_s)) if trus_s else None,
+                "trus_frames": len(trus_s),
+                "trus_ms_median": 1e3 * float(np.median(trus_s)) if trus_s else None,
                 "events": events,
             }
             (tmp / "run.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")
@@ -163,7 +231,12 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({**summary, "out": str(out)}, indent=1))
     elif not args.quiet:
-        print(f"{len(rows)} steps to {args.depth:g} mm through {args.hole}: peak axial force {peak['axial_force_N']:.3f} N at "
-              f"{peak['depth_mm']:.2f} mm, {rows[-1]['contacts']} contact nodes, median step {summary['step_ms_median']:.2f} ms"
-              + (f", {len(trus_s)} TRUS frames ({summary['trus_ms_median']:.0f} ms each)" if trus_s else "") + f"; wrote {out}")
+        print(
+            f"{len(rows)} steps to {args.depth:g} mm through {args.hole}: peak axial force {peak['axial_force_N']:.3f} "
+            "N at "
+            f"{peak['depth_mm']:.2f} mm, {rows[-1]['contacts']} contact nodes, median step "
+            f"{summary['step_ms_median']:.2f} ms"
+            + (f", {len(trus_s)} TRUS frames ({summary['trus_ms_median']:.0f} ms each)" if trus_s else "")
+            + f"; wrote {out}"
+        )
     return 0

@@ -19,14 +19,26 @@ def run(args: argparse.Namespace) -> int:
     path = bundle_path(args.bundle)
     res = validate(path, checksums=not args.no_checksums)
     if args.json:
-        print(json.dumps({"path": res.path, "ok": res.ok, "violations": res.violations, "unknown": res.unknown,
-                          "summary": res.summary}, indent=1))
+        print(
+            json.dumps(
+                {
+                    "path": res.path,
+                    "ok": res.ok,
+                    "violations": res.violations,
+                    "unknown": res.unknown,
+                    "summary": res.summary,
+                },
+                indent=1,
+            )
+        )
     elif res.ok:
         if not args.quiet:
             s = res.summary
-            print(f"{path}: valid brachyprep bundle {s.get('format_version')}: {s.get('n')} nodes, {s.get('k')} tets, "
-                  f"{s.get('r')} regions, K^-1 {s.get('kinv_mode')} ({s.get('c')} nodes), {s.get('size_mb', 0):.1f} MB"
-                  + (f"; {len(res.unknown)} entries unknown to this version (ignored)" if res.unknown else ""))
+            print(
+                f"{path}: valid brachyprep bundle {s.get('format_version')}: {s.get('n')} nodes, {s.get('k')} tets, "
+                f"{s.get('r')} regions, K^-1 {s.get('kinv_mode')} ({s.get('c')} nodes), {s.get('size_mb', 0):.1f} MB"
+                + (f"; {len(res.unknown)} entries unknown to this version (ignored)" if res.unknown else "")
+            )
     else:
         print(f"brachyprep validate: {path}: {len(res.violations)} violation(s):", file=sys.stderr)
         for v in res.violations:

@@ -70,8 +70,13 @@ def inspect_patient(patient_dir: Path, scene: Scene, cull_thresholds: tuple[floa
     return {
         "patient_dir": str(patient_dir),
         "rtstruct": result.rtstruct,
-        "image_series": None if g is None else {
-            "modality": g.modality, "slices": int(len(g.slice_z)), "rows": g.rows, "columns": g.columns,
+        "image_series": None
+        if g is None
+        else {
+            "modality": g.modality,
+            "slices": int(len(g.slice_z)),
+            "rows": g.rows,
+            "columns": g.columns,
             "pixel_spacing_mm": list(g.pixel_spacing),
             "slice_z_mm": [round(float(z), 4) for z in g.slice_z],
         },

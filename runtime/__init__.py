@@ -21,6 +21,16 @@ from brachyprep.runtime.tolerances import tol
 from brachyprep.runtime.version import __version__
 
 __all__ = [
-    "BrachyprepError", "BundleFormatError", "CacheError", "ConfigError", "ContourError",
-    "DicomInputError", "FemError", "InternalError", "MeshingError", "SurfaceError", "tol", "__version__",
+    "BrachyprepError",
+    "BundleFormatError",
+    "CacheError",
+    "ConfigError",
+    "ContourError",
+    "DicomInputError",
+    "FemError",
+    "InternalError",
+    "MeshingError",
+    "SurfaceError",
+    "tol",
+    "__version__",
 ]

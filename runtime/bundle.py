@@ -32,8 +32,20 @@ import numpy as np
 from brachyprep.runtime.errors import BundleFormatError
 from brachyprep.runtime.geometry import signed_volumes
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "BUNDLE_FILE_NAME", "bundle_path", "layout", "sha256_of", "match_entry", "Dims",
-           "validate", "Validation", "Bundle", "open_bundle"]
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "BUNDLE_FILE_NAME",
+    "bundle_path",
+    "layout",
+    "sha256_of",
+    "match_entry",
+    "Dims",
+    "validate",
+    "Validation",
+    "Bundle",
+    "open_bundle",
+]
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +66,8 @@ def bundle_path(path: str | Path) -> Path:
     """A bundle file, or a build output folder holding one -> the bundle file's path."""
     path = Path(path)
     return path / BUNDLE_FILE_NAME if path.is_dir() else path
+
+
 _NUMERIC = {"float64", "float32", "int64", "int32", "uint8", "uint16", "int16", "bool"}
 
 
@@ -216,7 +230,10 @@ def validate(path: str | Path, *, checksums: bool = True, invariants: bool = Tru
         if major is None:
             v.append(f"root attribute format_version = {ver!r} is not a semver string")
         elif major != _major(FORMAT_VERSION):
-            v.append(f"format_version {ver} has major version {major}; this reader understands {_major(FORMAT_VERSION)}.x only")
+            v.append(
+                f"format_version {ver} has major version {major}; this reader understands {_major(FORMAT_VERSION)}.x "
+                "only"
+            )
             return res  # a different major may mean anything: do not interpret further
         for name, spec in layout()["root_attributes"].items():
             if spec.get("required", True) and name not in f.attrs:
@@ -262,8 +279,14 @@ def validate(path: str | Path, *, checksums: bool = True, invariants: bool = Tru
                 val = obj.attrs[aname]
                 if aspec["dtype"] == "ascii":
                     if not isinstance(val, (bytes, np.bytes_)):
-                        v.append(f"{e['path']}: attribute {aname} must be a fixed-length ASCII string (VTK rejects others)")
-                if "value" in aspec and (np.asarray(val).tolist() if not isinstance(val, (bytes, str, np.bytes_)) else _attr_str(val)) != aspec["value"]:
+                        v.append(
+                            f"{e['path']}: attribute {aname} must be a fixed-length ASCII string (VTK rejects others)"
+                        )
+                if (
+                    "value" in aspec
+                    and (np.asarray(val).tolist() if not isinstance(val, (bytes, str, np.bytes_)) else _attr_str(val))
+                    != aspec["value"]
+                ):
                     v.append(f"{e['path']}: attribute {aname} = {_attr_str(val)!r}, expected {aspec['value']!r}")
         # datasets: dtype, shape, checksum, finiteness
         for p, (obj, e) in sorted(datasets.items(), key=lambda kv: layout()["entries"].index(kv[1][1])):
@@ -286,9 +309,12 @@ def validate(path: str | Path, *, checksums: bool = True, invariants: bool = Tru
                     v.append(f"{p}: checksum mismatch (sha256 differs from the stored one)")
                 if obj.dtype.kind == "f" and not np.all(np.isfinite(data)):
                     v.append(f"{p}: {int(np.sum(~np.isfinite(data)))} NaN/inf values")
-        res.summary = {"format_version": ver, **{k: int(val) for k, val in dims.values.items()},
-                       "kinv_mode": _attr_str(f["/fem/kinv"].attrs.get("mode", "")) if "/fem/kinv" in f else None,
-                       "size_mb": path.stat().st_size / 2**20}
+        res.summary = {
+            "format_version": ver,
+            **{k: int(val) for k, val in dims.values.items()},
+            "kinv_mode": _attr_str(f["/fem/kinv"].attrs.get("mode", "")) if "/fem/kinv" in f else None,
+            "size_mb": path.stat().st_size / 2**20,
+        }
         if invariants and not any("missing" in m or "dtype" in m for m in v):
             _invariants(f, dims, v)
     return res
@@ -324,8 +350,14 @@ def _invariants(f, dims: Dims, v: list[str]) -> None:
         if np.any(vol <= 0):
             v.append(f"/VTKHDF/Connectivity: {int(np.sum(vol <= 0))} tets are not right-handed (signed volume <= 0)")
     r = dims.values.get("r", 0)
-    for p, lo, hi in (("/VTKHDF/CellData/region", 0, r), ("/fem/fixed_nodes", 0, n), ("/fem/kinv/nodes", 0, n),
-                      ("/mesh/node_elements/indices", 0, k), ("/tags/element", -1, k), ("/fem/K/indices", 0, 3 * n)):
+    for p, lo, hi in (
+        ("/VTKHDF/CellData/region", 0, r),
+        ("/fem/fixed_nodes", 0, n),
+        ("/fem/kinv/nodes", 0, n),
+        ("/mesh/node_elements/indices", 0, k),
+        ("/tags/element", -1, k),
+        ("/fem/K/indices", 0, 3 * n),
+    ):
         if p in f:
             rng(p, f[p][()], lo, hi)
     if "/mesh/interfaces" in f:
@@ -351,10 +383,15 @@ def _refuse(path: Path, f) -> None:
     fmt = _attr_str(f.attrs.get("format", ""))
     ver = _attr_str(f.attrs.get("format_version", ""))
     if fmt != FORMAT:
-        raise BundleFormatError(f"{path} is not a brachyprep bundle (format = {fmt!r})", hint="pass a bundle.vtkhdf written by brachyprep build")
+        raise BundleFormatError(
+            f"{path} is not a brachyprep bundle (format = {fmt!r})",
+            hint="pass a bundle.vtkhdf written by brachyprep build",
+        )
     if _major(ver) != _major(FORMAT_VERSION):
-        raise BundleFormatError(f"{path}: bundle format {ver} is not readable by this brachyprep (reads {_major(FORMAT_VERSION)}.x)",
-                                hint="rebuild the bundle or use a matching brachyprep version")
+        raise BundleFormatError(
+            f"{path}: bundle format {ver} is not readable by this brachyprep (reads {_major(FORMAT_VERSION)}.x)",
+            hint="rebuild the bundle or use a matching brachyprep version",
+        )
 
 
 class Bundle:
@@ -374,7 +411,9 @@ class Bundle:
         try:
             self._f = h5py.File(self.path, "r")
         except (OSError, ValueError) as exc:
-            raise BundleFormatError(f"{self.path}: cannot open the bundle ({exc})", hint="check the path; rebuild it with brachyprep build") from None
+            raise BundleFormatError(
+                f"{self.path}: cannot open the bundle ({exc})", hint="check the path; rebuild it with brachyprep build"
+            ) from None
         try:
             _refuse(self.path, self._f)
         except BundleFormatError:
@@ -383,7 +422,7 @@ class Bundle:
         self._cache: dict[str, np.ndarray] = {}
         self.format_version = _attr_str(self._f.attrs["format_version"])
 
-    def __enter__(self) -> "Bundle":
+    def __enter__(self) -> Bundle:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -396,7 +435,9 @@ class Bundle:
         return path in self._f
 
     def attrs(self, path: str = "/") -> dict:
-        return {k: (_attr_str(a) if isinstance(a, (bytes, str, np.bytes_)) else a) for k, a in self._f[path].attrs.items()}
+        return {
+            k: (_attr_str(a) if isinstance(a, (bytes, str, np.bytes_)) else a) for k, a in self._f[path].attrs.items()
+        }
 
     def dataset(self, path: str):
         if path not in self._f:
@@ -411,16 +452,21 @@ class Bundle:
             except OSError as exc:
                 raise BundleFormatError(f"{self.path}: {path} is corrupt ({exc})", hint="rebuild the bundle") from None
             if self.verify and sha256_of(data) != _attr_str(ds.attrs.get("sha256", "")):
-                raise BundleFormatError(f"{self.path}: {path} fails its checksum", hint="the file is damaged; rebuild it")
+                raise BundleFormatError(
+                    f"{self.path}: {path} fails its checksum", hint="the file is damaged; rebuild it"
+                )
             if isinstance(data, bytes):
                 data = data.decode()
             elif isinstance(data, np.ndarray) and data.dtype.kind == "O":
-                data = np.array([d.decode() if isinstance(d, bytes) else d for d in data.reshape(-1)], dtype=object).reshape(data.shape)
+                data = np.array(
+                    [d.decode() if isinstance(d, bytes) else d for d in data.reshape(-1)], dtype=object
+                ).reshape(data.shape)
             self._cache[path] = data
         return self._cache[path]
 
     def json(self, path: str) -> dict:
-        return json.loads(self.read(path))
+        raw = self.read(path)
+        return json.loads(raw.item() if isinstance(raw, np.ndarray) else raw)
 
     # convenience views (all in the scene frame, mm)
     @property
@@ -456,22 +502,29 @@ class Bundle:
         where = {int(v): j for j, v in enumerate(stored)}
         missing = [int(c) for c in cols if int(c) not in where]
         if missing:
-            raise BundleFormatError(f"{self.path}: K^-1 columns of nodes {missing[:5]} are not stored (mode "
-                                    f"{self.attrs('/fem/kinv').get('mode')})", hint="rebuild with kinv.mode = 'full' or a larger kinv.reach")
+            raise BundleFormatError(
+                f"{self.path}: K^-1 columns of nodes {missing[:5]} are not stored (mode "
+                f"{self.attrs('/fem/kinv').get('mode')})",
+                hint="rebuild with kinv.mode = 'full' or a larger kinv.reach",
+            )
         rdofs = (3 * rows[:, None] + np.arange(3)).reshape(-1)
         cdofs = (3 * np.array([where[int(c)] for c in cols])[:, None] + np.arange(3)).reshape(-1)
         uniq, inv = np.unique(rdofs, return_inverse=True)
         try:
             block = self.dataset("/fem/kinv/block")[uniq, :]  # h5py wants increasing indices
         except OSError as exc:
-            raise BundleFormatError(f"{self.path}: /fem/kinv/block is corrupt ({exc})", hint="rebuild the bundle") from None
+            raise BundleFormatError(
+                f"{self.path}: /fem/kinv/block is corrupt ({exc})", hint="rebuild the bundle"
+            ) from None
         return np.asarray(block[inv][:, cdofs], dtype=np.float64)
 
     def K(self):
         import scipy.sparse as sp
 
         shape = tuple(int(s) for s in self._f["/fem/K"].attrs["shape"])
-        return sp.csr_matrix((self.read("/fem/K/data"), self.read("/fem/K/indices"), self.read("/fem/K/indptr")), shape=shape)
+        return sp.csr_matrix(
+            (self.read("/fem/K/data"), self.read("/fem/K/indices"), self.read("/fem/K/indptr")), shape=shape
+        )
 
 
 def open_bundle(path: str | Path, *, verify: bool = True) -> Bundle:

@@ -45,7 +45,8 @@ class Contact:
 
 
 def _frames(t: np.ndarray, lateral: np.ndarray) -> np.ndarray:
-    """(w, 3, 3) right-handed local frames, columns (e1, t, e1 x t); e1 = ``lateral`` made orthogonal to each unit t (w, 3)."""
+    """(w, 3, 3) right-handed local frames, columns (e1, t, e1 x t); e1 = ``lateral`` made orthogonal to
+    each unit t (w, 3)."""
     e1 = lateral[None, :] - (t @ lateral)[:, None] * t
     e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
     return np.stack([e1, t, _cross(e1, t)], axis=2)
@@ -53,8 +54,14 @@ def _frames(t: np.ndarray, lateral: np.ndarray) -> np.ndarray:
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross product of (m, 3) arrays (np.cross costs ~20 us per call at this size)."""
-    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+    return np.stack(
+        [
+            a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
+        ],
+        axis=1,
+    )
 
 
 class _ContactSet:
@@ -117,8 +124,16 @@ class _ContactSet:
             self.remesh_seconds.append(time.perf_counter() - t0)
             if not remeshed:
                 events.append(f"node {node} could not be moved (fixed, or a tet would invert): relocated instead")
-        c = Contact(node=node, rest=rest, s=self.needle.length, stuck=True, region=reg, puncture=punct,
-                    relocation=0.0 if remeshed else moved, remeshed=remeshed)
+        c = Contact(
+            node=node,
+            rest=rest,
+            s=self.needle.length,
+            stuck=True,
+            region=reg,
+            puncture=punct,
+            relocation=0.0 if remeshed else moved,
+            remeshed=remeshed,
+        )
         self.contacts.append(c)
         self.tip_region = reg
         events.append(f"added {node} {self.region_names[reg]}" + (" (puncture)" if punct else ""))
@@ -142,8 +157,12 @@ class _ContactSet:
         s = np.array([c.s for c in self.contacts])
         P, T = self.needle.interpolate(self._knots(base, R), s)
         frames = _frames(T, R[:, 0])
-        if self.ws is None or self._frames is None or len(self._frames) != w or \
-                np.max(np.abs(frames - self._frames)) > tol.frame_update:
+        if (
+            self.ws is None
+            or self._frames is None
+            or len(self._frames) != w
+            or np.max(np.abs(frames - self._frames)) > tol.frame_update
+        ):
             self._rebuild(frames)
         switches = 0
         if reversed_:  # Alg. 5.3 line 7: the motion changed direction -> slipping nodes stick

@@ -73,8 +73,10 @@ class _NeedleCoupling:
         u = np.zeros((nd.sections + 1, 3))
         u[1:] = (rhs - H @ z).reshape(-1, 3)
         if not np.all(np.isfinite(u)):
-            raise FemError("the coupled needle-tissue system is singular for the current contact states",
-                           hint="report this bundle and needle pose")
+            raise FemError(
+                "the coupled needle-tissue system is singular for the current contact states",
+                hint="report this bundle and needle pose",
+            )
         return u
 
     def _quadratic_correction(self, R: np.ndarray, events: list) -> None:
@@ -106,7 +108,9 @@ class _NeedleCoupling:
         delta = self.gain * (target - self.u_hat)
         self.u_hat += delta
         if not np.all(np.isfinite(self.u_hat)) or np.abs(self.u_hat).max() > tol.needle_diverged * self.needle.length:
-            raise FemError(f"the damped needle-tissue coupling diverged (needle_gain {self.gain}: deflection "
-                           f"{np.abs(self.u_hat).max():.3g} mm on a {self.needle.length:g} mm needle)",
-                           hint="lower needle_gain, or use coupling='implicit' (stable for any gain)")
+            raise FemError(
+                f"the damped needle-tissue coupling diverged (needle_gain {self.gain}: deflection "
+                f"{np.abs(self.u_hat).max():.3g} mm on a {self.needle.length:g} mm needle)",
+                hint="lower needle_gain, or use coupling='implicit' (stable for any gain)",
+            )
         return float(np.abs(delta).max())

@@ -12,8 +12,17 @@ import scipy.sparse as sp
 
 from brachyprep.runtime.errors import FemError
 
-__all__ = ["node_dofs", "unit_columns", "lame", "elasticity_matrix", "shape_gradients", "element_stiffness", "assemble",
-           "assemble_stiffness", "apply_dirichlet"]
+__all__ = [
+    "node_dofs",
+    "unit_columns",
+    "lame",
+    "elasticity_matrix",
+    "shape_gradients",
+    "element_stiffness",
+    "assemble",
+    "assemble_stiffness",
+    "apply_dirichlet",
+]
 
 
 def node_dofs(nodes: np.ndarray) -> np.ndarray:
@@ -32,7 +41,9 @@ def lame(E: np.ndarray, nu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Lame constants (lambda, mu), MPa, from Young's modulus E (MPa) and Poisson's ratio nu (A.12)."""
     E, nu = np.asarray(E, float), np.asarray(nu, float)
     if np.any(E <= 0) or np.any(nu <= -1) or np.any(nu >= 0.5):
-        raise FemError(f"material out of range: E must be > 0 MPa and -1 < nu < 0.5 (got E = {E.tolist()}, nu = {nu.tolist()})")
+        raise FemError(
+            f"material out of range: E must be > 0 MPa and -1 < nu < 0.5 (got E = {E.tolist()}, nu = {nu.tolist()})"
+        )
     return E * nu / ((1 + nu) * (1 - 2 * nu)), E / (2 * (1 + nu))
 
 

@@ -32,7 +32,9 @@ def edge_lengths(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     return np.linalg.norm(p[:, EDGES[:, 1]] - p[:, EDGES[:, 0]], axis=2)
 
 
-def right_handed(points: np.ndarray, tets: np.ndarray, degenerate: float = tol.degenerate_tet) -> tuple[np.ndarray, int]:
+def right_handed(
+    points: np.ndarray, tets: np.ndarray, degenerate: float = tol.degenerate_tet
+) -> tuple[np.ndarray, int]:
     """A copy of ``tets`` with corners 3 and 4 swapped where the signed volume is negative, and how many
     were swapped.  A tet whose |volume| is at most ``degenerate`` x (mean edge length)^3 has no
     orientation: :class:`MeshingError` naming it (``degenerate = 0`` refuses only exactly flat ones)."""
@@ -53,8 +55,9 @@ def right_handed(points: np.ndarray, tets: np.ndarray, degenerate: float = tol.d
     return tets, int(neg.sum())
 
 
-def barycentric(points: np.ndarray, tets: np.ndarray, elem: np.ndarray, x: np.ndarray,
-                grads: np.ndarray | None = None) -> np.ndarray:
+def barycentric(
+    points: np.ndarray, tets: np.ndarray, elem: np.ndarray, x: np.ndarray, grads: np.ndarray | None = None
+) -> np.ndarray:
     """(m, 4) barycentric coordinates of x (m, 3, mm) in tets[elem] (m,).
 
     grads : optional (k, 4, 3) shape-function gradients of *all* tets (1/mm, from

@@ -46,9 +46,27 @@ log = logging.getLogger(__name__)
 
 #: Outer diameter (mm) by Stubs needle gauge (ISO 9626 nominal).
 GAUGE_DIAMETER_MM = {
-    10: 3.404, 11: 3.048, 12: 2.769, 13: 2.413, 14: 2.108, 15: 1.829, 16: 1.651, 17: 1.473,
-    18: 1.270, 19: 1.067, 20: 0.908, 21: 0.819, 22: 0.718, 23: 0.642, 24: 0.566, 25: 0.515,
-    26: 0.464, 27: 0.413, 28: 0.362, 29: 0.337, 30: 0.312,
+    10: 3.404,
+    11: 3.048,
+    12: 2.769,
+    13: 2.413,
+    14: 2.108,
+    15: 1.829,
+    16: 1.651,
+    17: 1.473,
+    18: 1.270,
+    19: 1.067,
+    20: 0.908,
+    21: 0.819,
+    22: 0.718,
+    23: 0.642,
+    24: 0.566,
+    25: 0.515,
+    26: 0.464,
+    27: 0.413,
+    28: 0.362,
+    29: 0.337,
+    30: 0.312,
 }
 
 
@@ -57,8 +75,10 @@ def needle_diameter(gauge: int) -> float:
     try:
         return GAUGE_DIAMETER_MM[int(gauge)]
     except KeyError:
-        raise ConfigError(f"needle gauge {gauge} is not known; gauges {min(GAUGE_DIAMETER_MM)}-{max(GAUGE_DIAMETER_MM)}",
-                          hint="set needle.gauge in the scene") from None
+        raise ConfigError(
+            f"needle gauge {gauge} is not known; gauges {min(GAUGE_DIAMETER_MM)}-{max(GAUGE_DIAMETER_MM)}",
+            hint="set needle.gauge in the scene",
+        ) from None
 
 
 def _polygon_radius(diameter: float, ring: int) -> float:
@@ -66,7 +86,7 @@ def _polygon_radius(diameter: float, ring: int) -> float:
     a = 2 * math.pi / ring
     # I of a regular n-gon with circumradius r about a centroidal axis: n r^4 sin(a) (2 + cos a) / 24
     unit = ring * math.sin(a) * (2 + math.cos(a)) / 24
-    return (math.pi * diameter ** 4 / 64 / unit) ** 0.25
+    return (math.pi * diameter**4 / 64 / unit) ** 0.25
 
 
 def section_mesh(diameter: float, length: float, sections: int, layers: int, ring: int = 8):
@@ -89,14 +109,14 @@ def section_mesh(diameter: float, length: float, sections: int, layers: int, rin
     for k in range(nl + 1):
         b = k * per_iface
         pts[b, 2] = z[k]
-        pts[b + 1:b + per_iface, :2] = ring_xy
-        pts[b + 1:b + per_iface, 2] = z[k]
+        pts[b + 1 : b + per_iface, :2] = ring_xy
+        pts[b + 1 : b + per_iface, 2] = z[k]
     for k in range(nl):
         b = n_if + k * per_layer
         zm = 0.5 * (z[k] + z[k + 1])
         pts[b, 2] = zm
-        pts[b + 1:b + per_layer, :2] = face_xy
-        pts[b + 1:b + per_layer, 2] = zm
+        pts[b + 1 : b + per_layer, :2] = face_xy
+        pts[b + 1 : b + per_layer, 2] = zm
     j = np.arange(ring)
     j1 = (j + 1) % ring
     tets = []
@@ -143,11 +163,21 @@ class NeedleModel:
     @property
     def second_moment(self) -> float:
         """Second moment of area of the round shaft, mm^4."""
-        return math.pi * self.diameter ** 4 / 64
+        return math.pi * self.diameter**4 / 64
 
     @classmethod
-    def build(cls, *, length: float, diameter: float, youngs_modulus: float, poissons_ratio: float,
-              sections: int, ring: int = 8, layer_length: float | None = None, calibrate: bool = True) -> "NeedleModel":
+    def build(
+        cls,
+        *,
+        length: float,
+        diameter: float,
+        youngs_modulus: float,
+        poissons_ratio: float,
+        sections: int,
+        ring: int = 8,
+        layer_length: float | None = None,
+        calibrate: bool = True,
+    ) -> NeedleModel:
         """Mesh, assemble, clamp the base interface and condense onto the knots.
 
         layer_length : target mesh layer length (mm); default ``tol.needle_layer_diameters`` diameters.
@@ -178,22 +208,47 @@ class NeedleModel:
             f[3 * tip + 2] = x / np.sum(x * x)  # unit moment, N mm
             u = lu.solve(f)
             rot = np.sum(u[3 * tip + 2] * x) / np.sum(x * x)  # end rotation, rad (best-fit plane)
-            I = math.pi * diameter ** 4 / 64
+            I = math.pi * diameter**4 / 64
             rot_eb = length / (youngs_modulus * I)
             scale = rot / rot_eb
             C = C / scale  # modulus x scale  ->  compliance / scale
         knot_z = np.linspace(0.0, length, sections + 1)
-        log.debug("needle: %d nodes, %d tets, %d layers/section, bending scale %.3f", len(pts), len(tets), layers, scale)
+        log.debug(
+            "needle: %d nodes, %d tets, %d layers/section, bending scale %.3f", len(pts), len(tets), layers, scale
+        )
         g, vol = fem.shape_gradients(pts, tets)
         lam, mu = fem.lame(np.array([youngs_modulus * scale]), np.array([poissons_ratio]))
-        mesh = {"points": pts, "tets": tets, "grad": g, "vol": vol, "lam": float(lam[0]), "mu": float(mu[0]),
-                "lu": lu, "scale": scale, "interfaces": ifc, "fixed": ifc[0]}
-        return cls(length=float(length), diameter=float(diameter), youngs_modulus=float(youngs_modulus),
-                   poissons_ratio=float(poissons_ratio), sections=int(sections), layers=layers, ring=ring,
-                   C=C, knot_z=knot_z, bending_scale=float(scale), nodes=len(pts), elements=len(tets), _mesh=mesh)
+        mesh = {
+            "points": pts,
+            "tets": tets,
+            "grad": g,
+            "vol": vol,
+            "lam": float(lam[0]),
+            "mu": float(mu[0]),
+            "lu": lu,
+            "scale": scale,
+            "interfaces": ifc,
+            "fixed": ifc[0],
+        }
+        return cls(
+            length=float(length),
+            diameter=float(diameter),
+            youngs_modulus=float(youngs_modulus),
+            poissons_ratio=float(poissons_ratio),
+            sections=int(sections),
+            layers=layers,
+            ring=ring,
+            C=C,
+            knot_z=knot_z,
+            bending_scale=float(scale),
+            nodes=len(pts),
+            elements=len(tets),
+            _mesh=mesh,
+        )
 
     def deflect(self, knot_forces: np.ndarray) -> np.ndarray:
-        """(s + 1, 3) knot displacements (mm, needle frame; row 0 the clamped base = 0) for (s + 1, 3) knot forces (N)."""
+        """(s + 1, 3) knot displacements (mm, needle frame; row 0 the clamped base = 0) for (s + 1, 3) knot
+        forces (N)."""
         F = np.asarray(knot_forces, float)
         u = np.zeros((self.sections + 1, 3))
         u[1:] = (self.C @ F[1:].ravel()).reshape(-1, 3)
@@ -281,14 +336,23 @@ class NeedleModel:
         FFt = np.einsum("kij,klj->kil", Fd, Fd)
         gg = np.einsum("kai,kbi->kab", g, g)
         gSg = np.einsum("kai,kij,kbj->kab", g, S, g)
-        Ke = (lam * np.einsum("kai,kbj->kaibj", Fg, Fg)
-              + mu * (np.einsum("kij,kab->kaibj", FFt, gg) + np.einsum("kbi,kaj->kaibj", Fg, Fg))
-              + np.einsum("kab,ij->kaibj", gSg, np.eye(3))) * vol[:, None, None, None, None]
+        Ke = (
+            lam * np.einsum("kai,kbj->kaibj", Fg, Fg)
+            + mu * (np.einsum("kij,kab->kaibj", FFt, gg) + np.einsum("kbi,kaj->kaibj", Fg, Fg))
+            + np.einsum("kab,ij->kaibj", gSg, np.eye(3))
+        ) * vol[:, None, None, None, None]
         K = fem.assemble(Ke.reshape(len(tets), 12, 12), tets, len(m["points"]))
         return spla.splu(fem.apply_dirichlet(K, m["fixed"]).tocsc())
 
-    def deflect_newton(self, knot_forces: np.ndarray, u0: np.ndarray | None = None, *, load_steps: int = 1,
-                       max_iterations: int | None = None, tolerance: float | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    def deflect_newton(
+        self,
+        knot_forces: np.ndarray,
+        u0: np.ndarray | None = None,
+        *,
+        load_steps: int = 1,
+        max_iterations: int | None = None,
+        tolerance: float | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, dict]:
         """Knot displacements under quadratic strain by Newton's method on the tangent stiffness (material +
         geometric), the load applied in ``load_steps`` increments (halved again where one fails).
         u0 : a mesh displacement to start from (e.g. the last step's), with the whole load at once.
@@ -335,9 +399,16 @@ class NeedleModel:
         f.reshape(-1, 3)[m["fixed"]] = 0.0
         return m["lu"].solve(f) / m["scale"]
 
-    def deflect_quadratic(self, knot_forces: np.ndarray, u0: np.ndarray | None = None, *, gain: float = 1.0,
-                          max_iterations: int | None = None, tolerance: float | None = None,
-                          fallback: str = "newton") -> tuple[np.ndarray, np.ndarray, dict]:
+    def deflect_quadratic(
+        self,
+        knot_forces: np.ndarray,
+        u0: np.ndarray | None = None,
+        *,
+        gain: float = 1.0,
+        max_iterations: int | None = None,
+        tolerance: float | None = None,
+        fallback: str = "newton",
+    ) -> tuple[np.ndarray, np.ndarray, dict]:
         """Knot displacements (s + 1, 3) under quadratic strain by the iteration (2.31),
         u_{i+1} = u_i + gain (K_l^-1 [f - f_q(u_i)] - u_i).
 

@@ -50,7 +50,7 @@ class _ExactRemeshing:
         if self._fixed_dof[3 * node]:
             return False
         ptr, idx = self._node_el
-        els = idx[ptr[node]:ptr[node + 1]]
+        els = idx[ptr[node] : ptr[node + 1]]
         trial = self.nominal.copy()
         trial[node] = target
         try:

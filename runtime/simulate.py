@@ -72,8 +72,6 @@ __all__ = ["Simulator", "StepResult", "Contact"]
 log = logging.getLogger(__name__)
 
 
-
-
 @dataclass
 class StepResult:
     """One simulation step (scene frame, mm, N, N mm).
@@ -109,10 +107,6 @@ class StepResult:
         return float(-self.force[2])
 
 
-
-
-
-
 class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
     """Needle insertion into the tissue of a bundle.
 
@@ -135,9 +129,18 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         option); where that does not converge the step says so and stays linear.
     """
 
-    def __init__(self, bundle: str | Path | Bundle, *, needle: str = "flexible", coupling: str = "implicit",
-                 needle_gain: float = 0.5, coupling_iterations: int = 1, remesh: str = "relocate",
-                 needle_strain: str = "linear", needle_model: NeedleModel | None = None):
+    def __init__(
+        self,
+        bundle: str | Path | Bundle,
+        *,
+        needle: str = "flexible",
+        coupling: str = "implicit",
+        needle_gain: float = 0.5,
+        coupling_iterations: int = 1,
+        remesh: str = "relocate",
+        needle_strain: str = "linear",
+        needle_model: NeedleModel | None = None,
+    ):
         self.bundle = bundle if isinstance(bundle, Bundle) else open_bundle(bundle)
         if needle not in ("flexible", "rigid"):
             raise ConfigError(f"needle must be 'flexible' or 'rigid' (got {needle!r})")
@@ -167,9 +170,12 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         na = b.attrs("/needle")
         self.needle_kind = needle
         self.needle = needle_model or NeedleModel.build(
-            length=float(na["length"]), diameter=needle_diameter(int(na["gauge"])),
-            youngs_modulus=float(na["youngs_modulus"]), poissons_ratio=float(na["poissons_ratio"]),
-            sections=int(na["sections"]))
+            length=float(na["length"]),
+            diameter=needle_diameter(int(na["gauge"])),
+            youngs_modulus=float(na["youngs_modulus"]),
+            poissons_ratio=float(na["poissons_ratio"]),
+            sections=int(na["sections"]),
+        )
         self._knot_nominal = np.zeros((self.needle.sections + 1, 3))  # the straight needle, needle frame
         self._knot_nominal[:, 2] = self.needle.knot_z
         self.gain = float(needle_gain)
@@ -195,21 +201,20 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         self._tube_p0 = self.points[self.tets[self._tube, 0]]
         self._tube_pos = np.full(len(self.tets), -1, np.int64)
         self._tube_pos[self._tube] = np.arange(len(self._tube))
-        self._node_el = (self.bundle.read("/mesh/node_elements/indptr"), self.bundle.read("/mesh/node_elements/indices"))
+        self._node_el = (
+            self.bundle.read("/mesh/node_elements/indptr"),
+            self.bundle.read("/mesh/node_elements/indices"),
+        )
         self._rings: dict[int, np.ndarray] = {}
 
     def _ring(self, e: int) -> np.ndarray:
         """Tube positions of tet e and the tube tets sharing a node with it (cached)."""
         if e not in self._rings:
             ptr, idx = self._node_el
-            around = np.unique(np.concatenate([idx[ptr[v]:ptr[v + 1]] for v in self.tets[e]]))
+            around = np.unique(np.concatenate([idx[ptr[v] : ptr[v + 1]] for v in self.tets[e]]))
             pos = self._tube_pos[around]
             self._rings[e] = np.concatenate([[self._tube_pos[e]], pos[(pos >= 0) & (around != e)]])
         return self._rings[e]
-
-
-
-
 
     def nominal_points(self) -> np.ndarray:
         """(n, 3) the nominal mesh as the simulation uses it (mm): remeshed nodes moved ("exact"), or the
@@ -252,8 +257,11 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         names = [str(n) for n in self.bundle.read("/template/hole_names")]
         key = str(hole).strip()
         if key not in names:
-            raise ConfigError(f"template hole '{hole}' is not in this bundle's template",
-                              hint=f"holes over the target: {' '.join(str(h) for h in self.bundle.read('/template/holes_over_target'))}")
+            raise ConfigError(
+                f"template hole '{hole}' is not in this bundle's template",
+                hint="holes over the target: "
+                f"{' '.join(str(h) for h in self.bundle.read('/template/holes_over_target'))}",
+            )
         return self.bundle.read("/template/hole_xy")[names.index(key)]
 
     def pose(self, hole: str, depth: float) -> tuple[np.ndarray, np.ndarray]:
@@ -267,10 +275,10 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
     def _node_rows(self, node: int) -> np.ndarray:
         if node not in self._rows:
             if self._block is not None:
-                self._rows[node] = self._block[3 * node:3 * node + 3]
+                self._rows[node] = self._block[3 * node : 3 * node + 3]
             else:
                 ds = self.bundle.dataset("/fem/kinv/block")
-                self._rows[node] = np.asarray(ds[3 * node:3 * node + 3, :], dtype=np.float64)
+                self._rows[node] = np.asarray(ds[3 * node : 3 * node + 3, :], dtype=np.float64)
         return self._rows[node]
 
     def _prefetch(self, point: np.ndarray, axis: np.ndarray) -> None:
@@ -287,7 +295,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         rows = fem.node_dofs(sorted(want))
         block = np.asarray(self.bundle.dataset("/fem/kinv/block")[rows, :], dtype=np.float64)
         for k, v in enumerate(sorted(want)):
-            self._rows[v] = block[3 * k:3 * k + 3]
+            self._rows[v] = block[3 * k : 3 * k + 3]
 
     def _cols(self, nodes) -> np.ndarray:
         return fem.node_dofs([self._col[int(n)] for n in nodes])
@@ -325,7 +333,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         return np.vstack([self._node_rows(int(n))[:, cols] @ f for n in nodes]).reshape(-1, 3)
 
     # ------------------------------------------------------------------ geometry
-    def locate(self, x: np.ndarray, near: int = -1) -> tuple[int, np.ndarray]:
+    def locate(self, x: np.ndarray, near: int = -1) -> tuple[int, np.ndarray | None]:
         """The tet (of those near the template paths) containing nominal point x, and its weights; (-1, None) if none.
 
         near : a tet to try first with the tets sharing a node with it (neighbour coherence: the tip
@@ -348,7 +356,9 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         return int(self._tube[among][i]), w[i]
 
     # ------------------------------------------------------------------ the step
-    def step(self, base: np.ndarray, rotation: np.ndarray | None = None, *, nodes=None, depth: float = float("nan")) -> StepResult:
+    def step(
+        self, base: np.ndarray, rotation: np.ndarray | None = None, *, nodes=None, depth: float = float("nan")
+    ) -> StepResult:
         """One iteration for the needle base at ``base`` (3,) mm with ``rotation`` (3, 3) needle -> scene."""
         R = np.eye(3) if rotation is None else np.asarray(rotation, float)
         base = np.asarray(base, float)
@@ -384,22 +394,31 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         if self.needle_strain == "quadratic":
             self._quadratic_correction(R, events)
         knots = self._knots(base, R)
-        kf = self.needle.distribute(np.array([c.s for c in self.contacts]), (-fs) @ R) if self.contacts else np.zeros((self.needle.sections + 1, 3))
+        kf = (
+            self.needle.distribute(np.array([c.s for c in self.contacts]), (-fs) @ R)
+            if self.contacts
+            else np.zeros((self.needle.sections + 1, 3))
+        )
         kf_scene = kf @ R.T
         force = kf_scene.sum(axis=0)
         torque = _cross(knots - base, kf_scene).sum(axis=0)
         disp = self.displacements(nodes) if nodes is not None else None
-        return StepResult(depth=depth, tip=knots[-1].copy(), force=force, torque=torque, knots=knots,
-                          nodes=np.array([c.node for c in self.contacts], np.int64),
-                          stuck=np.array([c.stuck for c in self.contacts], bool),
-                          positions=self._last_pos.copy(), forces=fs, displacements=disp, events=events,
-                          relocation=max((c.relocation for c in self.contacts), default=0.0),
-                          coupling_change=change, switches=switches)
-
-
-
-
-
+        return StepResult(
+            depth=depth,
+            tip=knots[-1].copy(),
+            force=force,
+            torque=torque,
+            knots=knots,
+            nodes=np.array([c.node for c in self.contacts], np.int64),
+            stuck=np.array([c.stuck for c in self.contacts], bool),
+            positions=self._last_pos.copy(),
+            forces=fs,
+            displacements=disp,
+            events=events,
+            relocation=max((c.relocation for c in self.contacts), default=0.0),
+            coupling_change=change,
+            switches=switches,
+        )
 
     # ------------------------------------------------------------------ convenience
     def insert(self, hole: str, depth: float, speed: float = 1.0, *, start: float = 0.0, nodes=None):

@@ -22,7 +22,8 @@ __all__ = ["TemplateGrid"]
 
 @dataclass(frozen=True)
 class TemplateGrid:
-    """columns, rows : hole labels in order; spacing : mm; row1_xy : scene x, y (mm) of hole <center_column><rows[0]>."""
+    """columns, rows : hole labels in order; spacing : mm; row1_xy : scene x, y (mm) of hole
+    <center_column><rows[0]>."""
 
     columns: tuple[str, ...]
     rows: tuple[str, ...]

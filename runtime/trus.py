@@ -51,8 +51,10 @@ class TrusSynthesizer:
 
     def __init__(self, bundle: Bundle, *, threads: int | None = None):
         if "/images/pixels" not in bundle or "/tags/element" not in bundle:
-            raise BundleFormatError(f"{bundle.path}: the bundle has no image series or voxel tags",
-                                    hint="build it from a patient directory with an image series (tag stage)")
+            raise BundleFormatError(
+                f"{bundle.path}: the bundle has no image series or voxel tags",
+                hint="build it from a patient directory with an image series (tag stage)",
+            )
         self.bundle = bundle
         self.points = bundle.points
         self.tets = bundle.tets
@@ -78,10 +80,19 @@ class TrusSynthesizer:
         # coordinates, and the per-element tables can give them directly (no conversion per pixel).
         dz = np.diff(self.slice_z)
         self._grid = None
-        if len(dz) and np.ptp(dz) <= tol.uniform_spacing * abs(dz.mean()) and \
-                np.ptp(self.offset, axis=0).max() <= tol.pixel_spacing_match:
-            self._grid = (float(self.slice_z[0]), float(dz.mean()), float(self.offset[0, 0]), float(self.offset[0, 1]),
-                          float(self.spacing[0]), float(self.spacing[1]))
+        if (
+            len(dz)
+            and np.ptp(dz) <= tol.uniform_spacing * abs(dz.mean())
+            and np.ptp(self.offset, axis=0).max() <= tol.pixel_spacing_match
+        ):
+            self._grid = (
+                float(self.slice_z[0]),
+                float(dz.mean()),
+                float(self.offset[0, 0]),
+                float(self.offset[0, 1]),
+                float(self.spacing[0]),
+                float(self.spacing[1]),
+            )
 
     def _pool(self):
         if self._executor is None:
@@ -117,12 +128,19 @@ class TrusSynthesizer:
         if s not in self._tags:
             el = np.asarray(self.tag_element[s], np.int64)
             if self.stride > 1:
-                el = np.repeat(np.repeat(el, self.stride, 0), self.stride, 1)[:self.shape[0], :self.shape[1]]
+                el = np.repeat(np.repeat(el, self.stride, 0), self.stride, 1)[: self.shape[0], : self.shape[1]]
             self._tags[s] = el
         return self._tags[s]
 
-    def nominal_positions(self, z: float, displacements: np.ndarray | None, rows: slice = slice(None), *,
-                          stride: int = 1, dtype=np.float32) -> tuple[np.ndarray, dict]:
+    def nominal_positions(
+        self,
+        z: float,
+        displacements: np.ndarray | None,
+        rows: slice = slice(None),
+        *,
+        stride: int = 1,
+        dtype=np.float32,
+    ) -> tuple[np.ndarray, dict]:
         """(r, C, 3) nominal positions X (mm) of the plane-z pixels (image rows ``rows``) under node
         displacements (n, 3) mm.
 
@@ -135,7 +153,9 @@ class TrusSynthesizer:
         """
         return self._map_rows(self._tables(z, displacements, dtype=dtype), rows, stride)
 
-    def _tables(self, z: float, displacements: np.ndarray | None, dtype=np.float32, nominal: np.ndarray | None = None) -> dict:
+    def _tables(
+        self, z: float, displacements: np.ndarray | None, dtype=np.float32, nominal: np.ndarray | None = None
+    ) -> dict:
         """Per element, the affine maps of the deformed tet restricted to plane z, in float32 about the
         image centre (pixel gathers are memory-bound; 1e-5 mm resolution):
         weights w = Tx x + Ty y + Tc and nominal X = Ax x + Ay y + Ac.  Element k (one past the last)
@@ -149,11 +169,20 @@ class TrusSynthesizer:
             return tb
         k = len(self.tets)
         P = self.points if nominal is None else np.asarray(nominal, float)
-        tb.update(k=k, P=P - origin, D=P + np.asarray(displacements, float) - origin, lock=threading.Lock(),
-                  have=np.zeros(k + 1, bool),
-                  Ax=np.zeros((k + 1, 3), dtype), Ay=np.zeros((k + 1, 3), dtype), Ac=np.zeros((k + 1, 3), dtype),
-                  Tx=np.zeros((k + 1, 4), dtype), Ty=np.zeros((k + 1, 4), dtype), Tc=np.zeros((k + 1, 4), dtype),
-                  bound=np.full(k + 1, -np.inf, np.float32))
+        tb.update(
+            k=k,
+            P=P - origin,
+            D=P + np.asarray(displacements, float) - origin,
+            lock=threading.Lock(),
+            have=np.zeros(k + 1, bool),
+            Ax=np.zeros((k + 1, 3), dtype),
+            Ay=np.zeros((k + 1, 3), dtype),
+            Ac=np.zeros((k + 1, 3), dtype),
+            Tx=np.zeros((k + 1, 4), dtype),
+            Ty=np.zeros((k + 1, 4), dtype),
+            Tc=np.zeros((k + 1, 4), dtype),
+            bound=np.full(k + 1, -np.inf, np.float32),
+        )
         tb["Ax"][k, 0] = tb["Ay"][k, 1] = 1.0
         tb["Ac"][k] = origin
         tb["Tc"][k, 0] = 1.0
@@ -262,11 +291,20 @@ class TrusSynthesizer:
             return None
         key = ("margin", s)
         if key not in self._tags:
-            self._tags[key] = np.asarray(self.bundle.dataset("/tags/weights")[s], np.float64).min(axis=-1).astype(np.float32)
+            self._tags[key] = (
+                np.asarray(self.bundle.dataset("/tags/weights")[s], np.float64).min(axis=-1).astype(np.float32)
+            )
         return self._tags[key]
 
-    def _map_pixels(self, tb: dict, X: np.ndarray, Y: np.ndarray, start: np.ndarray,
-                    margin: np.ndarray | None = None, elements: bool = False):
+    def _map_pixels(
+        self,
+        tb: dict,
+        X: np.ndarray,
+        Y: np.ndarray,
+        start: np.ndarray,
+        margin: np.ndarray | None = None,
+        elements: bool = False,
+    ):
         """Map pixels (any shape) directly: (nominal positions (..., 3), stats[, final elements (...)])."""
         shape = X.shape
         stats = {"pixels": X.size, "walked": 0, "walk_steps": 0, "outside": 0}
@@ -281,8 +319,9 @@ class TrusSynthesizer:
             return out.reshape(*shape, 3), stats, e.reshape(shape)
         return out.reshape(*shape, 3), stats
 
-    def _walk(self, tb: dict, X: np.ndarray, Y: np.ndarray, start: np.ndarray, margin: np.ndarray | None,
-              stats: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _walk(
+        self, tb: dict, X: np.ndarray, Y: np.ndarray, start: np.ndarray, margin: np.ndarray | None, stats: dict
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Each pixel's deformed element (flat; k = outside), and its x, y about the image centre."""
         k, Tx, Ty, Tc = tb["k"], tb["Tx"], tb["Ty"], tb["Tc"]
         origin = tb["origin"]
@@ -395,9 +434,18 @@ class TrusSynthesizer:
         lo += (hi - lo) * fz
         return lo
 
-    def image(self, z: float, displacements: np.ndarray | None = None, *, order: str = "linear",
-              needle: np.ndarray | None = None, needle_diameter: float = 1.27, comet_tail: bool = True,
-              map_stride: int = 1, nominal: np.ndarray | None = None) -> np.ndarray:
+    def image(
+        self,
+        z: float,
+        displacements: np.ndarray | None = None,
+        *,
+        order: str = "linear",
+        needle: np.ndarray | None = None,
+        needle_diameter: float = 1.27,
+        comet_tail: bool = True,
+        map_stride: int = 1,
+        nominal: np.ndarray | None = None,
+    ) -> np.ndarray:
         """(R, C) uint8 B-mode image of plane z (mm) with the tissue deformed by ``displacements`` (n, 3) mm.
 
         order : "nearest", "linear" or "cubic" interpolation of the acquired slices.
@@ -451,8 +499,11 @@ class TrusSynthesizer:
         c, t = hit
         s = self.slice_index(z)
         X, Y = self.pixel_xy(s)
-        probe = self.probe_xy if self.probe_xy is not None else np.array([c[0], self.offset[s, 1] + self.shape[0] * self.spacing[0]
-                                                                            + tol.probe_below_image])
+        probe = (
+            self.probe_xy
+            if self.probe_xy is not None
+            else np.array([c[0], self.offset[s, 1] + self.shape[0] * self.spacing[0] + tol.probe_below_image])
+        )
         radial = c[:2] - probe
         dist = float(np.linalg.norm(radial))
         radial = radial / dist if dist > 0 else np.array([0.0, -1.0])

@@ -107,11 +107,13 @@ class WorkingSystem:
         self.KW = working_matrix(self.C, self.force_known)
         self.refreshes += 1
         if not np.all(np.isfinite(self.KW)):
-            raise FemError("the working system is singular for the current stick/slip states",
-                           hint="a contact node has every dof force-known while the others are free; check the contact set")
+            raise FemError(
+                "the working system is singular for the current stick/slip states",
+                hint="a contact node has every dof force-known while the others are free; check the contact set",
+            )
 
     @classmethod
-    def in_frames(cls, C_scene: np.ndarray, frames: np.ndarray, force_known: np.ndarray | None = None) -> "WorkingSystem":
+    def in_frames(cls, C_scene: np.ndarray, frames: np.ndarray, force_known: np.ndarray | None = None) -> WorkingSystem:
         """A working system whose dofs are each node's local axes (see :func:`local_compliance`)."""
         return cls(local_compliance(C_scene, frames), force_known)
 

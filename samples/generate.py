@@ -75,6 +75,7 @@ def sample_dir() -> Path:
 
 # ----------------------------------------------------------------------------- anatomy
 
+
 def _profile(k: int, spec: SampleSpec) -> float:
     """Relative prostate size on slice k: small at apex, largest a little above mid-gland."""
     k0, k1 = spec.prostate_slices
@@ -184,6 +185,7 @@ def contours(spec: SampleSpec) -> dict[str, dict[int, np.ndarray]]:
 
 # ----------------------------------------------------------------------------- images
 
+
 def _inside(px: np.ndarray, py: np.ndarray, poly: np.ndarray) -> np.ndarray:
     from matplotlib.path import Path as MPath
 
@@ -243,6 +245,7 @@ def images(spec: SampleSpec, cont: dict[str, dict[int, np.ndarray]]) -> np.ndarr
 
 
 # ----------------------------------------------------------------------------- DICOM
+
 
 def _uid(*parts: object) -> str:
     return uid("brachyprep-sample", *parts)

@@ -5,15 +5,14 @@ stability section both build from these.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 
 from brachyprep.samples.dicomwriter import RTSTRUCT_STORAGE, US_IMAGE_STORAGE, file_dataset, uid
 
 __all__ = ["circle", "make_patient"]
-
 
 
 def circle(cx: float, cy: float, r: float, n: int = 24, phase: float = 0.0) -> np.ndarray:

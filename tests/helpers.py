@@ -10,17 +10,18 @@ from brachyprep.samples.synthetic import (  # the synthetic cases live in the pa
     make_patient,
 )
 
-__all__ = ["REPO", "SHARED", "testdata", "copy_case", "pydicom_rtstruct", "circle", "make_patient"]
+__all__ = ["REPO", "TESTDATA", "testdata", "copy_case", "pydicom_rtstruct", "circle", "make_patient"]
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
+#: the real vendors' RTSTRUCT files, in the repository (origin, licence and SHA-256 beside them)
+TESTDATA = REPO / "tests" / "data" / "rtstruct"
 
 
 def testdata(*parts: str) -> Path:
-    """Path inside ``../shared/data/rtstruct`` (the real vendors' files)."""
-    path = SHARED.joinpath("data", "rtstruct", *parts)
+    """Path inside ``tests/data/rtstruct`` (the real vendors' files)."""
+    path = TESTDATA.joinpath(*parts)
     if not path.exists():
-        raise FileNotFoundError(f"shared test data missing: {path} (the repo expects ../shared beside it)")
+        raise FileNotFoundError(f"test data missing: {path} (it is part of the repository: check the clone)")
     return path
 
 

@@ -43,9 +43,15 @@ def test_round_trip_matches_the_stage_artifacts(built):
         assert np.array_equal(b.region, m.region) and b.region_names == list(m.region_names)
         assert np.array_equal(np.nonzero(b.read("/VTKHDF/PointData/fixed"))[0], np.sort(m.fixed))
         assert abs(b.K() - k.K).max() == 0
-        assert np.array_equal(b.dataset("/fem/kinv/block")[:], k.block) and np.array_equal(b.read("/fem/kinv/nodes"), k.nodes)
+        assert np.array_equal(b.dataset("/fem/kinv/block")[:], k.block) and np.array_equal(
+            b.read("/fem/kinv/nodes"), k.nodes
+        )
         ka = b.attrs("/fem/kinv")
-        assert ka["mode"] == "needle" and ka["dtype"] == "float64" and ka["residual"] == pytest.approx(k.checks["residual"])
+        assert (
+            ka["mode"] == "needle"
+            and ka["dtype"] == "float64"
+            and ka["residual"] == pytest.approx(k.checks["residual"])
+        )
         assert np.array_equal(b.read("/tags/element"), t.element) and np.array_equal(b.read("/tags/weights"), t.weights)
         assert np.array_equal(b.read("/images/pixels"), cs.images.pixels)
         assert np.array_equal(b.read("/frames/patient_from_scene"), cs.patient_from_scene)
@@ -55,7 +61,11 @@ def test_round_trip_matches_the_stage_artifacts(built):
         assert "D4" in list(b.read("/template/hole_names")) and len(b.read("/template/holes_over_target")) > 10
         assert b.json("/quality/report_json")["overall"]["tets"] == len(m.tets)
         prov = b.json("/provenance/record_json")
-        assert prov["scene"]["sha256"] == b.attrs()["scene_sha256"] and set(prov["stages"]) >= {"extract", "kinv", "tag"}
+        assert prov["scene"]["sha256"] == b.attrs()["scene_sha256"] and set(prov["stages"]) >= {
+            "extract",
+            "kinv",
+            "tag",
+        }
         assert all(set(e) == {"sha256", "size"} for e in prov["inputs"])  # no paths
         # the culled contours rebuild the cull stage's loops
         st = a["tile"].contours.structure("prostate")
@@ -70,13 +80,22 @@ def test_the_writer_writes_only_what_the_layout_describes_and_everything_validat
     assert res.unknown == []
     s = res.summary
     m = built.artifacts["renumber"]
-    assert (s["n"], s["k"], s["c"], s["s"], s["R"], s["C"]) == (len(m.points), len(m.tets), len(built.artifacts["kinv"].nodes), 12, 480, 640)
+    assert (s["n"], s["k"], s["c"], s["s"], s["R"], s["C"]) == (
+        len(m.points),
+        len(m.tets),
+        len(built.artifacts["kinv"].nodes),
+        12,
+        480,
+        640,
+    )
     # every required entry of the layout is present, and every dataset carries a checksum
     with h5py.File(built.outdir / BUNDLE_FILE_NAME, "r") as f:
         for e in layout()["entries"]:
             if "{" not in e["path"] and e.get("required", True):
                 assert e["path"] in f, e["path"]
-        f.visititems(lambda name, o: isinstance(o, h5py.Dataset) and (len(o.attrs.get("sha256", "")) == 64 or pytest.fail(name)))
+        f.visititems(
+            lambda name, o: isinstance(o, h5py.Dataset) and (len(o.attrs.get("sha256", "")) == 64 or pytest.fail(name))
+        )
         assert f["/fem/kinv/block"].fletcher32 and f["/tags/weights"].compression == "gzip"
 
 
@@ -137,18 +156,21 @@ def _flip_byte(path: Path, ds_path: str, at: int = 100) -> None:
         fh.write(bytes([b[0] ^ 0xFF]))
 
 
-@pytest.mark.parametrize("case, expect", [
-    ("flip-contiguous", "/VTKHDF/Points: checksum mismatch"),
-    ("flip-chunked", "/fem/kinv/block: cannot be read"),
-    ("drop", "/fem/K/data: required dataset is missing"),
-    ("drop-in-optional-group", "/images/slice_z: missing although /images is present"),
-    ("major", "major version 2"),
-    ("nan", "/fem/kinv/block: 1 NaN/inf values"),
-    ("left-handed", "not right-handed"),
-    ("index", "/fem/fixed_nodes: index out of range"),
-    ("dtype", "/VTKHDF/Types: dtype int32"),
-    ("type-attr", "fixed-length ASCII"),
-])
+@pytest.mark.parametrize(
+    "case, expect",
+    [
+        ("flip-contiguous", "/VTKHDF/Points: checksum mismatch"),
+        ("flip-chunked", "/fem/kinv/block: cannot be read"),
+        ("drop", "/fem/K/data: required dataset is missing"),
+        ("drop-in-optional-group", "/images/slice_z: missing although /images is present"),
+        ("major", "major version 2"),
+        ("nan", "/fem/kinv/block: 1 NaN/inf values"),
+        ("left-handed", "not right-handed"),
+        ("index", "/fem/fixed_nodes: index out of range"),
+        ("dtype", "/VTKHDF/Types: dtype int32"),
+        ("type-attr", "fixed-length ASCII"),
+    ],
+)
 def test_the_validator_catches_each_corruption(copy, case, expect):
     if case == "flip-contiguous":
         _flip_byte(copy, "/VTKHDF/Points")
@@ -187,7 +209,11 @@ def test_validate_cli_exit_codes_and_listing(copy, capsys):
         del f["/regions/names"]
     assert main(["validate", str(copy)]) == 2
     err = capsys.readouterr().err
-    assert "2 violation(s)" in err and "/regions/names: required dataset is missing" in err and "/VTKHDF/Points: checksum" in err
+    assert (
+        "2 violation(s)" in err
+        and "/regions/names: required dataset is missing" in err
+        and "/VTKHDF/Points: checksum" in err
+    )
     assert main(["validate", str(copy.parent / "missing.vtkhdf")]) == 2
 
 
@@ -228,11 +254,13 @@ def test_no_patient_identity_in_the_bundle(tmp_path):
     raw = path.read_bytes()
     texts = [raw]
     with h5py.File(path, "r") as f:  # compressed datasets and attributes, decoded
+
         def grab(name, o):
             for v in o.attrs.values():
                 texts.append(str(v).encode())
             if isinstance(o, h5py.Dataset) and o.dtype.kind in "OS":
                 texts.append(str(o[()]).encode())
+
         f.visititems(grab)
         texts.extend(str(v).encode() for v in f.attrs.values())
         study = f.attrs["study_hash"]
@@ -258,9 +286,20 @@ def test_an_interrupted_write_leaves_the_previous_bundle_and_no_partial_file(bui
             raise KeyboardInterrupt  # e.g. Ctrl-C halfway through
 
     with pytest.raises(KeyboardInterrupt):
-        bundle_mod.write_bundle(target, mesh=a["renumber"], contours=a["extract"], surfaces=a["tile"], kinv=a["kinv"],
-                                tags=a["tag"], quality=a["report"], placement=a["template"], scene=_scene(),
-                                scene_sha256="x", provenance={}, progress=boom)
+        bundle_mod.write_bundle(
+            target,
+            mesh=a["renumber"],
+            contours=a["extract"],
+            surfaces=a["tile"],
+            kinv=a["kinv"],
+            tags=a["tag"],
+            quality=a["report"],
+            placement=a["template"],
+            scene=_scene(),
+            scene_sha256="x",
+            provenance={},
+            progress=boom,
+        )
     assert target.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == [BUNDLE_FILE_NAME]
 
@@ -271,11 +310,12 @@ def _scene():
     return load_scene(sample_dir() / "scene.toml").data
 
 
+@pytest.mark.slow
 def test_a_killed_build_keeps_the_old_bundle_and_the_next_build_cleans_up(built, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(built.outdir, out)
     before = (out / BUNDLE_FILE_NAME).read_bytes()
-    code = textwrap.dedent('''
+    code = textwrap.dedent("""
         import sys, time
         from pathlib import Path
         from brachyprep.pipeline.stages import bundle as b
@@ -289,8 +329,10 @@ def test_a_killed_build_keeps_the_old_bundle_and_the_next_build_cleans_up(built,
             return real(*a, **{**k, "progress": progress})
         b.write_bundle = slow
         build(Path(sys.argv[1]), outdir=Path(sys.argv[2]), force=True)
-    ''')
-    proc = subprocess.Popen([sys.executable, "-c", code, str(sample_dir()), str(out)], stdout=subprocess.PIPE, text=True)
+    """)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, str(sample_dir()), str(out)], stdout=subprocess.PIPE, text=True
+    )
     try:
         assert proc.stdout.readline().strip() == "WRITING"
         tmps = list(out.glob(f".{BUNDLE_FILE_NAME}.*.tmp"))

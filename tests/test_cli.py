@@ -134,18 +134,41 @@ def test_version_and_help(capsys):
 
 def test_build_the_eclipse_phantom_end_to_end_and_refuse_touching_structures(tmp_path, capsys):
     scene = tmp_path / "scene.toml"
-    scene.write_text('[structures.prostate]\naliases = ["PTV"]\n[structures.rectum]\naliases = ["Rectum"]\nrequired = false\n')
-    assert main(["build", str(testdata("eclipse_prostate_phantom")), "--scene", str(scene), "-o", str(tmp_path / "o"), "--json"]) == 0
+    scene.write_text(
+        '[structures.prostate]\naliases = ["PTV"]\n[structures.rectum]\naliases = ["Rectum"]\nrequired = false\n'
+    )
+    assert (
+        main(
+            [
+                "build",
+                str(testdata("eclipse_prostate_phantom")),
+                "--scene",
+                str(scene),
+                "-o",
+                str(tmp_path / "o"),
+                "--json",
+            ]
+        )
+        == 0
+    )
     out = json.loads(capsys.readouterr().out)  # the mesher's own chatter must not reach stdout
     assert out["status"] == "ok" and out["stages"]["report"]["status"] == "ran"
     quality = json.loads((tmp_path / "o" / "quality.json").read_text())
     assert quality["overall"]["inverted"] == 0 and all(c["conforming"] for c in quality["conformity"].values())
     assert any("no image series" in w for w in out["warnings"])
-    # culled at the thesis's 5 mm, the clinical surfaces leave poor tets: said in the build's own output and in the report
+    # culled at the thesis's 5 mm, the clinical surfaces leave poor tets: said in the build's own output and in
+    # the report
     poor = [w for w in out["warnings"] if "tets are still outside the repair window" in w]
-    assert len(poor) == 1 and "lower cull.threshold" in poor[0] and poor[0].removeprefix("mesh: ") in quality["warnings"]
-    scene.write_text(scene.read_text() + '[structures.bladder]\naliases = ["Bladder"]\nmaterial = "tissue"\nrequired = false\n')
-    assert main(["build", str(testdata("eclipse_prostate_phantom")), "--scene", str(scene), "-o", str(tmp_path / "o2")]) == 2
+    assert (
+        len(poor) == 1 and "lower cull.threshold" in poor[0] and poor[0].removeprefix("mesh: ") in quality["warnings"]
+    )
+    scene.write_text(
+        scene.read_text() + '[structures.bladder]\naliases = ["Bladder"]\nmaterial = "tissue"\nrequired = false\n'
+    )
+    assert (
+        main(["build", str(testdata("eclipse_prostate_phantom")), "--scene", str(scene), "-o", str(tmp_path / "o2")])
+        == 2
+    )
     line = _one_line(capsys.readouterr().err)
     assert "structures 'prostate' and 'bladder' touch" in line and "fix: leave 'bladder' out of the scene" in line
 
@@ -156,8 +179,26 @@ def test_simulate_writes_the_force_log_plot_and_trus_frames(sample_bundle, tmp_p
     import matplotlib.image as mpimg
 
     run = tmp_path / "run"
-    assert main(["simulate", str(sample_bundle.parent), "--hole", "D4", "--depth", "30", "--speed", "0.5",
-                 "--trus-every", "20", "-o", str(run), "-q"]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                str(sample_bundle.parent),
+                "--hole",
+                "D4",
+                "--depth",
+                "30",
+                "--speed",
+                "0.5",
+                "--trus-every",
+                "20",
+                "-o",
+                str(run),
+                "-q",
+            ]
+        )
+        == 0
+    )
     rows = list(csv.DictReader((run / "forces.csv").open()))
     assert len(rows) == 60 and float(rows[-1]["depth_mm"]) == 30.0
     assert rows[0]["events"].startswith("added") and any("punctured prostate" in r["events"] for r in rows)
@@ -176,11 +217,14 @@ def test_simulate_writes_the_force_log_plot_and_trus_frames(sample_bundle, tmp_p
     assert not (run / "trus").exists() and len(list(csv.DictReader((run / "forces.csv").open()))) == 20
 
 
-@pytest.mark.parametrize("args, match", [
-    (["--hole", "Q7", "--depth", "10"], "template hole 'Q7'"),
-    (["--hole", "D4", "--depth", "-3"], "--depth must be > 0"),
-    (["--hole", "D4", "--depth", "10", "--speed", "0"], "--speed must be > 0"),
-])
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--hole", "Q7", "--depth", "10"], "template hole 'Q7'"),
+        (["--hole", "D4", "--depth", "-3"], "--depth must be > 0"),
+        (["--hole", "D4", "--depth", "10", "--speed", "0"], "--speed must be > 0"),
+    ],
+)
 def test_simulate_bad_arguments_are_one_line_and_exit_2(sample_bundle, tmp_path, capsys, args, match):
     run = tmp_path / "run"
     assert main(["simulate", str(sample_bundle), *args, "-o", str(run)]) == 2
@@ -189,6 +233,7 @@ def test_simulate_bad_arguments_are_one_line_and_exit_2(sample_bundle, tmp_path,
     assert not run.exists() and not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_bench_quick_writes_the_report_with_real_numbers(tmp_path, capsys):
     out = tmp_path / "bench"
     assert main(["bench", "--quick", "--repeats", "1", "-o", str(out), "-q"]) == 0
@@ -206,20 +251,29 @@ def test_bench_quick_writes_the_report_with_real_numbers(tmp_path, capsys):
     assert (k64["dtype"], k32["dtype"]) == ("float64", "float32") and k32["block_mb"] < 0.6 * k64["block_mb"]
     assert 0 < k32["displacement_error"] < 1e-5  # float32 K^-1 moves the simulated tissue by < 1e-5 relative
     t1, t2 = data["tags"]
-    assert t2["bundle_mb"] < 0.6 * t1["bundle_mb"] and t2["grey_difference_max"] <= 1.0  # the TRUS map: within one grey level
+    assert (
+        t2["bundle_mb"] < 0.6 * t1["bundle_mb"] and t2["grey_difference_max"] <= 1.0
+    )  # the TRUS map: within one grey level
     # growth exponents are timings: only their presence is checked here (the numbers live in the report)
     assert set(data["growth"]) >= {"mesh", "kinv"} and np.isfinite(data["growth"]["kinv"]["exponent"])
     assert data["growth"]["kinv"]["peak_mb_large"] > 50  # MiB, measured per stage on Linux
     # the box grading: the uniform 14 mm box against a 60 mm far size (--quick's two rows)
     uniform, graded = data["box_grading"]
     assert (uniform["far_element_mm"], graded["far_element_mm"]) == (14.0, 60.0)
-    assert graded["mesh_nodes"] < 0.7 * uniform["mesh_nodes"] and graded["fem_error_rel_l2"] > uniform["fem_error_rel_l2"] > 0
+    assert (
+        graded["mesh_nodes"] < 0.7 * uniform["mesh_nodes"]
+        and graded["fem_error_rel_l2"] > uniform["fem_error_rel_l2"] > 0
+    )
     assert uniform["pareto"] and graded["pareto"]
     # the mesher comparison: the default meets the mesh quality targets (its node budget takes the 60 mm far
     # box, see test_mesh), the same mesh without the repair does not
     default, bare = data["meshers"]
     assert "(default)" in default["mesher"] and default["nodes"] <= 700 and default["interface_kept"] == 1.0
-    assert default["dihedral_min_deg"] >= 15.0 and default["dihedral_max_deg"] <= 150.0 and default["aspect_ratio_max"] <= 10.0
+    assert (
+        default["dihedral_min_deg"] >= 15.0
+        and default["dihedral_max_deg"] <= 150.0
+        and default["aspect_ratio_max"] <= 10.0
+    )
     assert bare["dihedral_min_deg"] < 15.0 and bare["interface_kept"] == 1.0
     geo = {r["case"]: r for r in data["geometry_stability"]}
     assert len(geo) == 4 and all(r["outcome"] == "built" and r["conforming"] for r in geo.values())
@@ -247,7 +301,9 @@ def test_grid_field_interpolates_a_linear_field_exactly():
     from brachyprep.benchmarks.report import _grid_field
 
     rng = np.random.default_rng(3)
-    pts = np.vstack([np.stack(np.meshgrid(*[[0.0, 10.0]] * 3, indexing="ij"), -1).reshape(-1, 3), rng.uniform(1, 9, (40, 3))])
+    pts = np.vstack(
+        [np.stack(np.meshgrid(*[[0.0, 10.0]] * 3, indexing="ij"), -1).reshape(-1, 3), rng.uniform(1, 9, (40, 3))]
+    )
     from brachyprep.pipeline.stages.renumber import right_handed
 
     tets, _ = right_handed(pts, scipy.spatial.Delaunay(pts).simplices)  # as in every bundle
@@ -255,7 +311,9 @@ def test_grid_field_interpolates_a_linear_field_exactly():
     u = pts @ A.T + [1.0, 2.0, 3.0]
     target = np.array([[1.0, 1.0, 1.0], [12.0, 9.0, 9.0]])  # the grid runs past the cube along x
     [field], el = _grid_field(u[None], pts, tets, target)  # one load
-    grid = np.stack(np.meshgrid(np.arange(1, 12.1, 2.0), np.arange(1, 9.1, 2.0), np.arange(1, 9.1, 2.0), indexing="ij"), -1).reshape(-1, 3)
+    grid = np.stack(
+        np.meshgrid(np.arange(1, 12.1, 2.0), np.arange(1, 9.1, 2.0), np.arange(1, 9.1, 2.0), indexing="ij"), -1
+    ).reshape(-1, 3)
     inside = grid[:, 0] <= 10.0
     assert np.array_equal(el >= 0, inside)
     assert np.allclose(field[inside], grid[inside] @ A.T + [1.0, 2.0, 3.0], atol=1e-12)

@@ -69,7 +69,9 @@ def test_culling_never_self_intersects_a_narrow_concave_loop(method):
 def test_a_removal_whose_chord_would_cross_the_loop_falls_back_to_the_other_node():
     # Closest pair (a, k); the rule prefers removing k, but the chord a-b would cut the
     # channel (v, w) that reaches into triangle a-k-b; so a goes instead.
-    xy = np.array([(0, 0), (0.5, 0), (0.5, 4), (-3, 4), (-3, 1), (0.4, 1), (0.4, 0.3), (-3, 0.3), (-3, -6), (0, -6)], float)
+    xy = np.array(
+        [(0, 0), (0.5, 0), (0.5, 4), (-3, 4), (-3, 1), (0.4, 1), (0.4, 0.3), (-3, 0.3), (-3, -6), (0, -6)], float
+    )
     assert Polygon(xy).is_valid
     keep = cull_loop(xy, CullConfig(threshold=0.6, min_nodes=3))
     assert keep.tolist() == [1, 2, 3, 4, 5, 6, 7, 8, 9]
@@ -124,8 +126,14 @@ def test_cull_stage_reports_deviation_and_keeps_loops_valid(sample_contours):
 
 
 def test_real_eclipse_structures_cull_cleanly():
-    scene = scene_from_mapping({"structures": {"ptv": {"aliases": ["PTV"], "material": "prostate"},
-                                               "bladder": {"aliases": ["Bladder"], "material": "tissue"}}})
+    scene = scene_from_mapping(
+        {
+            "structures": {
+                "ptv": {"aliases": ["PTV"], "material": "prostate"},
+                "bladder": {"aliases": ["Bladder"], "material": "tissue"},
+            }
+        }
+    )
     cs = extract(PatientDir(testdata("eclipse_prostate_phantom")).load(), extract_cfg(scene))
     res = cull(cs, CullConfig(threshold=5.0))
     for name in ("ptv", "bladder"):

@@ -33,7 +33,18 @@ TOUCHES = {
     "brachyprep.runtime.fem": {"kinv", "tag", "bundle"},
     "brachyprep.runtime.template": {"template", "mesh", "renumber", "kinv", "report", "tag", "bundle"},
     "brachyprep.runtime.bundle": {"report", "bundle"},
-    "brachyprep.runtime.tolerances": {"extract", "cull", "template", "tile", "mesh", "renumber", "kinv", "report", "tag", "bundle"},
+    "brachyprep.runtime.tolerances": {
+        "extract",
+        "cull",
+        "template",
+        "tile",
+        "mesh",
+        "renumber",
+        "kinv",
+        "report",
+        "tag",
+        "bundle",
+    },
 }
 
 

@@ -20,10 +20,12 @@ from brachyprep.samples.generate import sample_dir
 def run(root, structures=None, strictness="warn", required=None, **inp):
     structures = structures or {"prostate": ["Prostate"]}
     req = {} if required is None else {"required": required}
-    scene = scene_from_mapping({
-        "structures": {n: {"aliases": a, "material": "prostate", **req} for n, a in structures.items()},
-        "input": {"strictness": strictness, **inp},
-    })
+    scene = scene_from_mapping(
+        {
+            "structures": {n: {"aliases": a, "material": "prostate", **req} for n, a in structures.items()},
+            "input": {"strictness": strictness, **inp},
+        }
+    )
     return extract(PatientDir(root).load(), configure(scene))
 
 
@@ -33,12 +35,17 @@ def disc_planes(zs, r=10.0, cx=40.0, cy=40.0, n=24):
 
 # ----------------------------------------------------------------------------- real files
 
+
 def test_eclipse_phantom_planes_and_spacing():
-    scene = scene_from_mapping({"structures": {
-        "ptv": {"aliases": ["PTV"], "material": "prostate"},
-        "rectum": {"aliases": ["Rectum"]},
-        "bladder": {"aliases": ["Bladder"], "material": "tissue"},
-    }})
+    scene = scene_from_mapping(
+        {
+            "structures": {
+                "ptv": {"aliases": ["PTV"], "material": "prostate"},
+                "rectum": {"aliases": ["Rectum"]},
+                "bladder": {"aliases": ["Bladder"], "material": "tissue"},
+            }
+        }
+    )
     cs = extract(PatientDir(testdata("eclipse_prostate_phantom")).load(), configure(scene))
     counts = {s.name: len(s.planes) for s in cs.structures}
     assert counts == {"ptv": 20, "rectum": 40, "bladder": 21}
@@ -119,6 +126,7 @@ def test_sample_patient_extracts_in_the_documented_frame():
 
 # ----------------------------------------------------------------------------- frames
 
+
 def test_oblique_acquisition_keeps_shapes_and_puts_planes_on_slices(tmp_path):
     a = np.radians(20.0)
     iop = (1, 0, 0, 0, np.cos(a), np.sin(a))  # tilted 20 degrees about patient x
@@ -160,9 +168,12 @@ def test_rtstruct_only_uses_contour_normal_and_warns(tmp_path):
 
 # ----------------------------------------------------------------------------- validation rules
 
+
 def test_missing_or_empty_roi_lists_the_rois_that_exist(tmp_path):
     make_patient(tmp_path, {"Prostate": disc_planes([0.0]), "Bladder": {}})
-    with pytest.raises(ContourError, match=r"structure 'gland' is not in the structure set.*ROIs: 'Prostate', 'Bladder' \(empty\)"):
+    with pytest.raises(
+        ContourError, match=r"structure 'gland' is not in the structure set.*ROIs: 'Prostate', 'Bladder' \(empty\)"
+    ):
         run(tmp_path, {"gland": ["gland"]})
     with pytest.raises(ContourError, match=r"structure 'bladder' is empty"):
         run(tmp_path, {"bladder": ["Bladder"]})
@@ -171,9 +182,18 @@ def test_missing_or_empty_roi_lists_the_rois_that_exist(tmp_path):
 @pytest.mark.parametrize(
     "loops, match",
     [
-        ([np.array([[30.0, 30.0], [35.0, 30.0]])], r"contour 3 \(z = 5.00 mm\): 2 distinct point\(s\), a closed contour needs 3; dropped"),
-        ([np.array([[30.0, 30.0], [45.0, 30.0], [30.0, 40.0], [40.0, 42.0]])], r"contour 3 \(z = 5.00 mm\): self-intersecting contour .* repaired"),
-        ([np.array([[30.0, 30.0], [40.0, 30.0], [50.0, 30.0]])], r"contour 3 \(z = 5.00 mm\): zero-area contour; dropped"),
+        (
+            [np.array([[30.0, 30.0], [35.0, 30.0]])],
+            r"contour 3 \(z = 5.00 mm\): 2 distinct point\(s\), a closed contour needs 3; dropped",
+        ),
+        (
+            [np.array([[30.0, 30.0], [45.0, 30.0], [30.0, 40.0], [40.0, 42.0]])],
+            r"contour 3 \(z = 5.00 mm\): self-intersecting contour .* repaired",
+        ),
+        (
+            [np.array([[30.0, 30.0], [40.0, 30.0], [50.0, 30.0]])],
+            r"contour 3 \(z = 5.00 mm\): zero-area contour; dropped",
+        ),
     ],
 )
 def test_bad_loops_warn_or_raise(tmp_path, loops, match):
@@ -194,7 +214,9 @@ def test_nan_coordinates(tmp_path):
 
 
 def test_far_outside_the_image_and_off_slice_planes(tmp_path):
-    make_patient(tmp_path, {"Prostate": {0.0: [circle(40, 40, 10)], 2.5: [circle(40, 40, 10)], 5.0: [circle(300, 40, 10)]}})
+    make_patient(
+        tmp_path, {"Prostate": {0.0: [circle(40, 40, 10)], 2.5: [circle(40, 40, 10)], 5.0: [circle(300, 40, 10)]}}
+    )
     w = run(tmp_path).warnings
     assert any("1 of 3 contour planes are not on an image slice (worst z = 2.50 mm, 2.50 mm" in x for x in w), w
     assert any("1 of 3 contour planes lie outside the reference image" in x for x in w), w
@@ -222,7 +244,9 @@ def test_exact_and_near_duplicates(tmp_path):
 def test_gaps_are_reported(tmp_path):
     zs = [0.0, 5.0, 10.0, 15.0, 20.0]
     make_patient(tmp_path, {"Prostate": disc_planes([0.0, 5.0, 20.0])}, slice_z=zs)
-    assert any("gap between z = 5.00 and 20.00 mm (15.00 mm, 3.0x the 5.00 mm spacing)" in w for w in run(tmp_path).warnings)
+    assert any(
+        "gap between z = 5.00 and 20.00 mm (15.00 mm, 3.0x the 5.00 mm spacing)" in w for w in run(tmp_path).warnings
+    )
 
 
 def test_damaged_sequences(tmp_path):
@@ -258,7 +282,9 @@ def test_discovery_two_rtstructs_non_dicom_and_no_rtstruct(tmp_path):
     make_patient(tmp_path / "p", {"Prostate": disc_planes([0.0, 5.0])})
     (tmp_path / "p" / "notes.txt").write_text("not dicom")
     shutil.copy(tmp_path / "p" / "RS.dcm", tmp_path / "p" / "RS_copy.dcm")
-    with pytest.raises(DicomInputError, match=r"2 RTSTRUCTs found: RS\.dcm .*RS_copy\.dcm.*fix: name one in scene\.toml"):
+    with pytest.raises(
+        DicomInputError, match=r"2 RTSTRUCTs found: RS\.dcm .*RS_copy\.dcm.*fix: name one in scene\.toml"
+    ):
         run(tmp_path / "p")
     cs = run(tmp_path / "p", rtstruct="RS_copy.dcm")
     assert cs.rtstruct == "RS_copy.dcm"
@@ -267,7 +293,9 @@ def test_discovery_two_rtstructs_non_dicom_and_no_rtstruct(tmp_path):
         run(tmp_path / "p", rtstruct="nope.dcm")
     (tmp_path / "p" / "RS.dcm").unlink()
     (tmp_path / "p" / "RS_copy.dcm").unlink()
-    with pytest.raises(DicomInputError, match=r"no RTSTRUCT found \(5 DICOM files, modalities: US; 1 non-DICOM files skipped\)"):
+    with pytest.raises(
+        DicomInputError, match=r"no RTSTRUCT found \(5 DICOM files, modalities: US; 1 non-DICOM files skipped\)"
+    ):
         run(tmp_path / "p")
 
 

@@ -7,7 +7,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from brachyprep.pipeline.engine.build import build
 from brachyprep.pipeline.stages.kinv import _components_without_fixed, dense_inverse, solve_columns
 from brachyprep.pipeline.stages.renumber import TetMesh, node_elements, right_handed
 from brachyprep.runtime import fem
@@ -67,6 +66,7 @@ def test_uniaxial_bar_matches_hooke():
     f = np.zeros(K.shape[0])
     on_top = np.isin(tets, top)
     faces = [t[on_top[i]] for i, t in enumerate(tets) if on_top[i].sum() == 3]  # the mesh's own top triangles
+
     def area(t):
         return 0.5 * np.linalg.norm(np.cross(pts[t[1]] - pts[t[0]], pts[t[2]] - pts[t[0]]))
 
@@ -81,9 +81,22 @@ def test_uniaxial_bar_matches_hooke():
 
 
 def _mesh(pts, tets, region, fixed, names=("box", "prostate")):
-    return TetMesh(points=pts, tets=tets, region=region, region_names=names, region_materials=names, fixed=fixed,
-                   interfaces=(), box=np.stack([pts.min(0), pts.max(0)]), node_elements=node_elements(len(pts), tets),
-                   perm=np.arange(len(pts)), flipped=0, bandwidth_before=0, bandwidth_after=0, conformity={})
+    return TetMesh(
+        points=pts,
+        tets=tets,
+        region=region,
+        region_names=names,
+        region_materials=names,
+        fixed=fixed,
+        interfaces=(),
+        box=np.stack([pts.min(0), pts.max(0)]),
+        node_elements=node_elements(len(pts), tets),
+        perm=np.arange(len(pts)),
+        flipped=0,
+        bandwidth_before=0,
+        bandwidth_after=0,
+        conformity={},
+    )
 
 
 def test_a_floating_region_is_named():
@@ -122,8 +135,10 @@ def test_too_few_constraints_are_an_error_naming_the_region():
 @pytest.mark.parametrize("nu", [0.45, 0.49, 0.499, 0.4999])
 def test_nearly_incompressible_materials_stay_accurate(nu):
     pts, tets = block_mesh(jitter=0.3)
-    K = fem.apply_dirichlet(fem.assemble_stiffness(pts, tets, np.full(len(tets), 0.06), np.full(len(tets), nu)),
-                            np.nonzero(pts[:, 2] == 0)[0])
+    K = fem.apply_dirichlet(
+        fem.assemble_stiffness(pts, tets, np.full(len(tets), 0.06), np.full(len(tets), nu)),
+        np.nonzero(pts[:, 2] == 0)[0],
+    )
     nodes = np.arange(0, len(pts), 7)
     X, _ = solve_columns(K, nodes)
     cols = (3 * nodes[:, None] + np.arange(3)).ravel()
@@ -139,7 +154,9 @@ def test_stiff_inclusion(ratio):
     cen = pts[tets].mean(axis=1)
     Evals = np.where(np.linalg.norm(cen - cen.mean(0), axis=1) < 2.5, 0.06 * ratio, 0.06)  # stiffness ratio
     assert 20 < np.sum(Evals > 1) < len(tets) / 2
-    K = fem.apply_dirichlet(fem.assemble_stiffness(pts, tets, Evals, np.full(len(tets), 0.45)), np.nonzero(pts[:, 2] == 0)[0])
+    K = fem.apply_dirichlet(
+        fem.assemble_stiffness(pts, tets, Evals, np.full(len(tets), 0.45)), np.nonzero(pts[:, 2] == 0)[0]
+    )
     X, _ = solve_columns(K, np.arange(len(pts)))
     R = K @ X - np.eye(K.shape[0])
     relative = np.linalg.norm(R) / np.sqrt(K.shape[0])
@@ -175,8 +192,10 @@ def test_an_element_with_a_small_dihedral_angle(angle):
 
 def test_dense_full_inverse_matches_sparse_columns_and_is_symmetric():
     pts, tets = block_mesh(jitter=0.3)
-    K = fem.apply_dirichlet(fem.assemble_stiffness(pts, tets, np.full(len(tets), 0.06), np.full(len(tets), 0.45)),
-                            np.nonzero(pts[:, 2] == 0)[0])
+    K = fem.apply_dirichlet(
+        fem.assemble_stiffness(pts, tets, np.full(len(tets), 0.06), np.full(len(tets), 0.45)),
+        np.nonzero(pts[:, 2] == 0)[0],
+    )
     X = dense_inverse(K)
     assert np.array_equal(X, X.T)
     assert np.linalg.norm(K @ X - np.eye(K.shape[0])) / np.sqrt(K.shape[0]) < 1e-10
@@ -191,20 +210,24 @@ def test_dense_inverse_single_thread_guard_and_non_positive_definite(caplog):
     from brachyprep.runtime.errors import FemError
 
     pts, tets = block_mesh(nx=3, ny=3, nz=4)
-    K = fem.apply_dirichlet(fem.assemble_stiffness(pts, tets, np.full(len(tets), 0.06), np.full(len(tets), 0.3)),
-                            np.nonzero(pts[:, 2] == 0)[0])
+    K = fem.apply_dirichlet(
+        fem.assemble_stiffness(pts, tets, np.full(len(tets), 0.06), np.full(len(tets), 0.3)),
+        np.nonzero(pts[:, 2] == 0)[0],
+    )
     X1 = dense_inverse(K)
     with caplog.at_level(logging.INFO, logger="brachyprep.pipeline.stages.kinv"):
         X2 = dense_inverse(K, max_threaded_rows=10)  # force the one-thread route
     assert "one BLAS thread" in caplog.text
     assert np.abs(X2 - X1).max() < 1e-12 * np.abs(X1).max()
     with pytest.raises(FemError, match="not positive definite"):
-        dense_inverse(fem.assemble_stiffness(pts, tets, np.full(len(tets), 0.06), np.full(len(tets), 0.3)))  # unconstrained
+        dense_inverse(
+            fem.assemble_stiffness(pts, tets, np.full(len(tets), 0.06), np.full(len(tets), 0.3))
+        )  # unconstrained
 
 
 @pytest.fixture(scope="module")
-def sample(tmp_path_factory):
-    return build(sample_dir(), outdir=tmp_path_factory.mktemp("kinv"))
+def sample(sample_build):
+    return sample_build
 
 
 def test_sample_kinv_needle_mode(sample):
@@ -247,6 +270,7 @@ def test_full_mode_on_the_sample_agrees_with_needle_mode(sample):
     assert needle.checks["condition_estimate"] <= full.checks["condition_estimate"] * (1 + 1e-9)
 
 
+@pytest.mark.slow
 def test_needle_mode_on_a_10000_node_mesh_stays_small(tmp_path):
     """~10,000 nodes, the columns of the nodes within 3 mm of two needle paths: residual and peak memory."""
     import json
@@ -254,7 +278,7 @@ def test_needle_mode_on_a_10000_node_mesh_stays_small(tmp_path):
     import sys
     import textwrap
 
-    code = textwrap.dedent('''
+    code = textwrap.dedent("""
         import json, resource, sys
         import numpy as np
         sys.path.insert(0, sys.argv[1])
@@ -272,9 +296,10 @@ def test_needle_mode_on_a_10000_node_mesh_stays_small(tmp_path):
         X, _ = solve_columns(K, nodes)
         cols = (3 * nodes[:, None] + np.arange(3)).ravel()
         E = np.zeros_like(X); E[cols, np.arange(len(cols))] = 1
-        print(json.dumps({"nodes": len(pts), "columns": len(cols), "residual": float(np.linalg.norm(K @ X - E) / np.linalg.norm(E)),
+        print(json.dumps({"nodes": len(pts), "columns": len(cols),
+                          "residual": float(np.linalg.norm(K @ X - E) / np.linalg.norm(E)),
                           "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
-    ''')
+    """)
     import pathlib
 
     here = str(pathlib.Path(__file__).resolve().parent)

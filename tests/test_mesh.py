@@ -23,6 +23,7 @@ CORNER = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
 
 # ----------------------------------------------------------------------------- quality metrics
 
+
 def test_regular_tetrahedron_metrics():
     m = quality.metrics(REGULAR, np.array([[0, 2, 1, 3]]))
     assert m["aspect_ratio"][0] == pytest.approx(np.sqrt(6))  # 2.449...
@@ -65,6 +66,7 @@ def test_face_owners_and_conformity_on_two_tets():
 
 
 # ----------------------------------------------------------------------------- renumbering
+
 
 def _grid_mesh(n=4):
     import scipy.spatial
@@ -110,14 +112,10 @@ def test_rcm_reduces_bandwidth_and_node_elements_csr():
     indptr, idx = node_elements(len(pts), new)
     for node in (0, 17, len(pts) - 1):
         expect = np.nonzero((new == node).any(axis=1))[0]
-        assert idx[indptr[node]:indptr[node + 1]].tolist() == expect.tolist()
+        assert idx[indptr[node] : indptr[node + 1]].tolist() == expect.tolist()
 
 
 # ----------------------------------------------------------------------------- the sample
-
-@pytest.fixture(scope="module")
-def sample_build(tmp_path_factory):
-    return build(sample_dir(), outdir=tmp_path_factory.mktemp("mesh"))
 
 
 def test_sample_mesh_meets_the_quality_targets(sample_build):
@@ -130,7 +128,7 @@ def test_sample_mesh_meets_the_quality_targets(sample_build):
     assert all(c["conforming"] for c in m.conformity.values())
     v = quality.signed_volumes(m.points, m.tets)
     L = quality.edge_lengths(m.points, m.tets).mean(axis=1)
-    assert np.all(v > tol.degenerate_tet * L ** 3)  # right-handed, none degenerate
+    assert np.all(v > tol.degenerate_tet * L**3)  # right-handed, none degenerate
     s = quality.summary(m.points, m.tets)
     assert len(m.points) <= 700  # measured 679; the uniform 14 mm box of the thesis gives 1026
     assert s["dihedral_min_deg"] >= 15.0 and s["dihedral_max_deg"] <= 150.0
@@ -168,7 +166,9 @@ def test_the_prostate_alone_falls_back_to_delaunay_and_meets_the_targets(tmp_pat
     assert len(m.points) <= 570  # the thesis's count for this case
     assert s["dihedral_min_deg"] >= 15.0 and s["dihedral_max_deg"] <= 150.0 and s["aspect_ratio_max"] <= 10.0
     assert all(c["conforming"] for c in m.conformity.values())
-    none = build(sample_dir(), outdir=tmp_path / "none", until="mesh", scene_overrides={**over, "mesh": {"fallback": "none"}})
+    none = build(
+        sample_dir(), outdir=tmp_path / "none", until="mesh", scene_overrides={**over, "mesh": {"fallback": "none"}}
+    )
     assert "fallback" not in none.artifacts["mesh"].surface_report
     assert none.artifacts["mesh"].surface_report["repair"]["bad_after"] > 0
 
@@ -191,7 +191,9 @@ def test_repair_leaves_surfaces_regions_and_volumes_alone(tmp_path):
     surf = np.unique(np.concatenate([t.ravel() for t in tris]))
     assert np.array_equal(P[surf], m.points[surf])  # structure surfaces never move
     on_box = np.unique(box_tris)
-    assert np.all(np.any(np.isclose(P[on_box], m.box[0]) | np.isclose(P[on_box], m.box[1]), axis=1))  # box nodes stay on faces
+    assert np.all(
+        np.any(np.isclose(P[on_box], m.box[0]) | np.isclose(P[on_box], m.box[1]), axis=1)
+    )  # box nodes stay on faces
     for i in range(len(m.region_names)):
         v0 = np.abs(quality.signed_volumes(m.points, m.tets[m.region == i])).sum()
         assert np.abs(quality.signed_volumes(P, T[R == i])).sum() == pytest.approx(v0, rel=1e-9)
@@ -216,7 +218,7 @@ def test_fast_repair_angles_match_the_quality_module():
     d = quality.dihedral_angles(pts, tets)
     aspect = quality.metrics(pts, tets)["aspect_ratio"]
     for k in range(0, 200, 7):
-        lo, hi, asp = meshrepair._worst_of(p[k:k + 1], parts=True)
+        lo, hi, asp = meshrepair._worst_of(p[k : k + 1], parts=True)
         assert lo == pytest.approx(d[k].min() - tol.repair_min_dihedral, abs=1e-9)
         assert hi == pytest.approx(tol.repair_max_dihedral - d[k].max(), abs=1e-9)
         assert asp == pytest.approx(tol.repair_aspect_weight * (tol.repair_max_aspect - aspect[k]), rel=1e-9)
@@ -227,7 +229,9 @@ def test_box_is_graded_and_grown_for_clearance(sample_build):
     rectum = sample_build.artifacts["tile"].surface("rectum").vertices
     # the rectum lies 5 mm above the image's bottom edge: the box grows to keep 7.5 mm
     assert m.box[1, 1] == pytest.approx(rectum[:, 1].max() + 7.5)
-    assert m.surface_report["box_grown_mm"] == {"ymax": pytest.approx(m.box[1, 1] - sample_build.artifacts["extract"].images.geometry.bounds()[1, 1])}
+    assert m.surface_report["box_grown_mm"] == {
+        "ymax": pytest.approx(m.box[1, 1] - sample_build.artifacts["extract"].images.geometry.bounds()[1, 1])
+    }
     tris = _box_triangles(m)
     e = np.linalg.norm(m.points[tris] - m.points[np.roll(tris, 1, axis=1)], axis=2).max(axis=1)
     c = m.points[tris].mean(axis=1)
@@ -280,7 +284,9 @@ def test_sample_box_and_fixed_patch(sample_build):
 
 def test_box_faces_fixed_method(sample_build):
     mesh = sample_build.artifacts["mesh"]
-    cfg = MeshConfig(sizes=(), surfaces=(), materials=(), inside=(), fixed_method="box_faces", box_faces=("zmin", "ymin"))
+    cfg = MeshConfig(
+        sizes=(), surfaces=(), materials=(), inside=(), fixed_method="box_faces", box_faces=("zmin", "ymin")
+    )
     f = fixed_nodes(mesh.points, dict(mesh.interfaces), mesh.box, cfg, "prostate")
     on = (np.isclose(mesh.points[f, 2], mesh.box[0, 2])) | (np.isclose(mesh.points[f, 1], mesh.box[0, 1]))
     assert np.all(on) and len(f) > 20
@@ -298,6 +304,7 @@ def test_a_structure_crossing_the_box_is_an_error(sample_build):
     assert warnings == []
 
 
+@pytest.mark.slow
 def test_needle_corridor_refines_only_inside_the_prostate(tmp_path):
     base = (sample_dir() / "scene.toml").read_text()
     plain = tmp_path / "plain.toml"
@@ -330,7 +337,10 @@ def test_needle_corridor_refines_only_inside_the_prostate(tmp_path):
 def test_too_few_fixed_nodes_is_an_error(sample_build):
     mesh = sample_build.artifacts["mesh"]
     cfg = MeshConfig(sizes=(), surfaces=(), materials=(), inside=(), patch_radius=0.01)
-    with pytest.raises(MeshingError, match=r"fixed.method = prostate_patch: only 1 fixed node\(s\), not enough .*fix: enlarge fixed.patch_radius"):
+    with pytest.raises(
+        MeshingError,
+        match=r"fixed.method = prostate_patch: only 1 fixed node\(s\), not enough .*fix: enlarge fixed.patch_radius",
+    ):
         fixed_nodes(mesh.points, dict(mesh.interfaces), mesh.box, cfg, "prostate")
 
 
@@ -345,8 +355,12 @@ def test_remeshed_surfaces_keep_their_volume_and_report_their_deviation(tmp_path
         assert 0 < rep["hausdorff_mm"] < 3.5, name
         assert abs(rep["volume_change_pct"]) <= 2.0, name
     assert not any("remeshing changed its volume" in w for w in m.warnings)
-    assert all(quality.conformity(m.tets, m.region, dict(m.interfaces), {"prostate": 1, "urethra": 2, "rectum": 3})[n]["conforming"]
-               for n in ("prostate", "urethra", "rectum"))
+    assert all(
+        quality.conformity(m.tets, m.region, dict(m.interfaces), {"prostate": 1, "urethra": 2, "rectum": 3})[n][
+            "conforming"
+        ]
+        for n in ("prostate", "urethra", "rectum")
+    )
 
 
 def test_a_surface_gmsh_cannot_parametrise_is_one_line_naming_the_structure(tmp_path):
@@ -354,20 +368,27 @@ def test_a_surface_gmsh_cannot_parametrise_is_one_line_naming_the_structure(tmp_
     its remeshing fails inside gmsh (measured: 'Wrong topology of boundary mesh for parametrization').
     That is a MeshingError naming the structure and the way out, not an internal failure."""
     scene = tmp_path / "scene.toml"
-    scene.write_text('[structures.prostate]\naliases = ["PTV"]\n[structures.rectum]\naliases = ["Rectum"]\n'
-                     'required = false\nsurface = "remesh"\n')
-    with pytest.raises(MeshingError, match=r"structure 'rectum': surface = \"remesh\": gmsh could not parametrise") as exc:
+    scene.write_text(
+        '[structures.prostate]\naliases = ["PTV"]\n[structures.rectum]\naliases = ["Rectum"]\n'
+        'required = false\nsurface = "remesh"\n'
+    )
+    with pytest.raises(
+        MeshingError, match=r"structure 'rectum': surface = \"remesh\": gmsh could not parametrise"
+    ) as exc:
         build(testdata("eclipse_prostate_phantom"), scene_file=scene, outdir=tmp_path / "o", until="mesh")
     assert exc.value.hint == 'set structures.rectum.surface = "keep" (the tiled triangles)'
 
 
+@pytest.mark.slow
 def test_the_eclipse_phantom_culled_at_2_mm_meets_every_quality_target(tmp_path):
     """Clinical contours (PTV and rectum 1.3 mm apart).  At the thesis's 5 mm culling 51 tets stay poor,
     mostly between a kept surface and its neighbour or a box face (measured: 10 span the gap); at 2 mm the
     surfaces have the nodes the space needs, and the repaired mesh meets every mesh quality target."""
     scene = tmp_path / "scene.toml"
-    scene.write_text('[structures.prostate]\naliases = ["PTV"]\n[structures.rectum]\naliases = ["Rectum"]\n'
-                     'required = false\n[cull]\nthreshold = 2.0\n')
+    scene.write_text(
+        '[structures.prostate]\naliases = ["PTV"]\n[structures.rectum]\naliases = ["Rectum"]\n'
+        "required = false\n[cull]\nthreshold = 2.0\n"
+    )
     res = build(testdata("eclipse_prostate_phantom"), scene_file=scene, outdir=tmp_path / "o", until="renumber")
     m = res.artifacts["renumber"]
     s = quality.summary(m.points, m.tets)
@@ -387,7 +408,15 @@ def test_a_three_node_patch_and_left_poor_tets_are_warned(tmp_path):
     [patch] = [w for w in m.warnings if "near-point support" in w]
     assert "only 3 surface nodes of 'prostate'" in patch and "enlarge fixed.patch_radius" in patch
     [poor] = [w for w in m.warnings if "repair window" in w]
-    assert poor.startswith("1 tet is still outside") and "aspect ratio up to 10.5" in poor and "lower cull.threshold" in poor
-    res = build(sample_dir(), outdir=tmp_path / "c6r", until="mesh",
-                scene_overrides={"cull": {"threshold": 6.0}, "fixed": {"patch_radius": 10.0}})
+    assert (
+        poor.startswith("1 tet is still outside")
+        and "aspect ratio up to 10.5" in poor
+        and "lower cull.threshold" in poor
+    )
+    res = build(
+        sample_dir(),
+        outdir=tmp_path / "c6r",
+        until="mesh",
+        scene_overrides={"cull": {"threshold": 6.0}, "fixed": {"patch_radius": 10.0}},
+    )
     assert len(res.artifacts["mesh"].fixed) >= 4 and not any("near-point" in w for w in res.artifacts["mesh"].warnings)

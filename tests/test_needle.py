@@ -15,12 +15,13 @@ E_STEEL = 200000.0  # MPa
 
 @pytest.fixture(scope="module")
 def needle():
-    return NeedleModel.build(length=200.0, diameter=needle_diameter(18), youngs_modulus=E_STEEL,
-                             poissons_ratio=0.3, sections=40)
+    return NeedleModel.build(
+        length=200.0, diameter=needle_diameter(18), youngs_modulus=E_STEEL, poissons_ratio=0.3, sections=40
+    )
 
 
 def _eb_tip(force, length, E, I):
-    return force * length ** 3 / (3 * E * I)
+    return force * length**3 / (3 * E * I)
 
 
 def test_gauge_table_and_errors():
@@ -36,7 +37,9 @@ def test_symmetric_sections_are_right_handed_and_conforming():
     assert (vol > 0).all()
     assert ifc.shape == (5, 9) and np.allclose(pts[ifc[:, 0], 2], [0, 5, 10, 15, 20])
     # conforming: every interior face is shared by exactly two tets, boundary faces lie on the hull
-    faces = np.sort(np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 2, 3]], tets[:, [0, 1, 3]], tets[:, [0, 1, 2]]]), axis=1)
+    faces = np.sort(
+        np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 2, 3]], tets[:, [0, 1, 3]], tets[:, [0, 1, 2]]]), axis=1
+    )
     _, counts = np.unique(faces, axis=0, return_counts=True)
     assert counts.max() == 2
     assert math.isclose(vol.sum(), 20.0 * 8 / 2 * (pts[ifc[0, 1], 0] ** 2) * math.sin(2 * math.pi / 8), rel_tol=1e-12)
@@ -52,25 +55,28 @@ def test_cantilever_tip_force_matches_euler_bernoulli_within_5_percent(needle, a
     assert abs(u[-1, axis] / eb - 1) < 0.01  # measured 0.05 %
     # and the whole deflection line follows EB: w(z) = F z^2 (3L - z) / (6 E I)
     z = needle.knot_z
-    line = 0.1 * z ** 2 * (3 * needle.length - z) / (6 * E_STEEL * needle.second_moment)
+    line = 0.1 * z**2 * (3 * needle.length - z) / (6 * E_STEEL * needle.second_moment)
     assert np.max(np.abs(u[:, axis] - line)) < 0.02 * eb
 
 
 def test_load_cases_other_than_the_calibration_match_euler_bernoulli():
     """The bending calibration uses an end moment; a mid-span force and a shorter needle are independent checks."""
-    nd = NeedleModel.build(length=120.0, diameter=needle_diameter(17), youngs_modulus=E_STEEL, poissons_ratio=0.3, sections=24)
+    nd = NeedleModel.build(
+        length=120.0, diameter=needle_diameter(17), youngs_modulus=E_STEEL, poissons_ratio=0.3, sections=24
+    )
     I = nd.second_moment
     a = nd.knot_z[12]
     F = np.zeros((nd.sections + 1, 3))
     F[12, 1] = 0.2
     u = nd.deflect(F)
-    eb = 0.2 * a ** 2 * (3 * nd.length - a) / (6 * E_STEEL * I)
+    eb = 0.2 * a**2 * (3 * nd.length - a) / (6 * E_STEEL * I)
     assert abs(u[-1, 1] / eb - 1) < 0.05
     assert 0.4 < nd.bending_scale < 0.8  # TET4 over one ring locks: the mesh alone is 1.3-2.5x too stiff
 
 
 def test_lateral_force_rotating_around_the_tip_deflects_along_it(needle):
-    """The symmetric section design: orthogonal deflection < 2 % (the thesis's simple mesh: 2:3), isotropic magnitude."""
+    """The symmetric section design: orthogonal deflection < 2 % (the thesis's simple mesh: 2:3), isotropic
+    magnitude."""
     mags, ortho = [], []
     for ang in np.radians(np.arange(0, 360, 15)):
         d = np.array([math.cos(ang), math.sin(ang), 0.0])
@@ -129,7 +135,9 @@ def _elastica(alpha):
 
 @pytest.fixture(scope="module")
 def long_needle():
-    return NeedleModel.build(length=160.0, diameter=needle_diameter(18), youngs_modulus=E_STEEL, poissons_ratio=0.3, sections=32)
+    return NeedleModel.build(
+        length=160.0, diameter=needle_diameter(18), youngs_modulus=E_STEEL, poissons_ratio=0.3, sections=32
+    )
 
 
 @pytest.mark.parametrize("alpha", [1.0, 3.0])
@@ -139,7 +147,7 @@ def test_quadratic_needle_matches_the_elastica_at_large_deflection(long_needle, 
     nd = long_needle
     EI = E_STEEL * nd.second_moment
     F = np.zeros((nd.sections + 1, 3))
-    F[-1, 0] = alpha * EI / nd.length ** 2
+    F[-1, 0] = alpha * EI / nd.length**2
     knots, u, info = nd.deflect_newton(F, load_steps=2)
     assert info["converged"]
     dv, dh = _elastica(alpha)
@@ -152,7 +160,7 @@ def test_quadratic_needle_matches_the_elastica_at_large_deflection(long_needle, 
 def test_the_fixed_point_iteration_2_31_diverges_on_a_slender_needle_and_says_so(long_needle):
     nd = long_needle
     F = np.zeros((nd.sections + 1, 3))
-    F[-1, 1] = 0.1 * E_STEEL * nd.second_moment / nd.length ** 2
+    F[-1, 1] = 0.1 * E_STEEL * nd.second_moment / nd.length**2
     knots, u, info = nd.deflect_quadratic(F, fallback="linear")
     assert not info["converged"] and "diverging" in info["reason"] and info["fallback"] == "linear"
     assert np.all(np.isfinite(knots)) and np.allclose(knots, nd.deflect(F), rtol=1e-9, atol=1e-6)  # mm; 5 mm deflection
@@ -174,9 +182,9 @@ def test_needle_materials_from_50_to_250_GPa_and_nu_0_2_to_0_45(E, nu):
     nd = NeedleModel.build(length=100.0, diameter=needle_diameter(18), youngs_modulus=E, poissons_ratio=nu, sections=20)
     EI = E * nd.second_moment
     F = np.zeros((nd.sections + 1, 3))
-    F[-1, 0] = 1.0 * EI / nd.length ** 2
+    F[-1, 0] = 1.0 * EI / nd.length**2
     u = nd.deflect(F)
-    assert abs(u[-1, 0] / (F[-1, 0] * nd.length ** 3 / (3 * EI)) - 1) < 0.05
+    assert abs(u[-1, 0] / (F[-1, 0] * nd.length**3 / (3 * EI)) - 1) < 0.05
     assert abs(u[-1, 1]) < 0.02 * abs(u[-1, 0])
     knots, _, info = nd.deflect_quadratic(F)
     assert info["converged"] and np.all(np.isfinite(knots))

@@ -13,7 +13,19 @@ from pathlib import Path
 import pytest
 from helpers import REPO
 
-HEAVY = ("gmsh", "pydicom", "pyvista", "vtk", "trimesh", "manifold3d", "meshio", "matplotlib", "shapely", "rich", "jsonschema")
+HEAVY = (
+    "gmsh",
+    "pydicom",
+    "pyvista",
+    "vtk",
+    "trimesh",
+    "manifold3d",
+    "meshio",
+    "matplotlib",
+    "shapely",
+    "rich",
+    "jsonschema",
+)
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +33,8 @@ def wheel(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("wheel")
     subprocess.run(
         [sys.executable, "-m", "pip", "wheel", str(REPO), "--no-deps", "--no-build-isolation", "-q", "-w", str(out)],
-        check=True, cwd=out,
+        check=True,
+        cwd=out,
     )
     (whl,) = out.glob("brachyprep-*.whl")
     return whl
@@ -89,6 +102,10 @@ def test_runtime_imports_with_only_numpy_scipy_h5py():
 
 
 def test_the_blocker_really_blocks():
-    code = "import sys\nclass B:\n    def find_spec(self, n, p=None, t=None):\n        if n.split('.')[0] == 'pydicom': raise ImportError(n)\nsys.meta_path.insert(0, B())\nimport brachyprep.pipeline.adapters.dicomio as d\nd.PatientDir('.').load()"
+    code = (
+        "import sys\nclass B:\n    def find_spec(self, n, p=None, t=None):\n"
+        "        if n.split('.')[0] == 'pydicom': raise ImportError(n)\nsys.meta_path.insert(0, B())\n"
+        "import brachyprep.pipeline.adapters.dicomio as d\nd.PatientDir('.').load()"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
     assert proc.returncode != 0 and "ImportError" in proc.stderr

@@ -25,6 +25,7 @@ def test_ci_runs_exactly_the_readme_install_and_test_commands():
     assert test == "python -m pytest -n 2"
     assert f"python -m {install}" in ci
     assert test in ci
+    assert f"{test} -m slow" in ci  # the slow cases run in CI too
 
 
 def test_readme_main_job_runs(tmp_path, monkeypatch, capsys):
@@ -36,7 +37,18 @@ def test_readme_main_job_runs(tmp_path, monkeypatch, capsys):
     assert main(argv[1:]) == 0
     record = json.loads((tmp_path / "brachyprep-out" / "trus_phantom" / "build.json").read_text())
     assert record["status"] == "ok"
-    assert set(record["stages"]) == {"extract", "cull", "template", "tile", "mesh", "renumber", "report", "kinv", "tag", "bundle"}
+    assert set(record["stages"]) == {
+        "extract",
+        "cull",
+        "template",
+        "tile",
+        "mesh",
+        "renumber",
+        "report",
+        "kinv",
+        "tag",
+        "bundle",
+    }
     # the README's validate command accepts what the main job wrote
     assert main(["validate", "brachyprep-out/trus_phantom/bundle.vtkhdf"]) == 0
 

@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 
 from brachyprep.cli.main import main
-from brachyprep.pipeline.engine.build import build
 from brachyprep.pipeline.stages.report import build_report, load_mesh_npz
-from brachyprep.samples.generate import sample_dir
 
 
 @pytest.fixture(scope="module")
-def out(tmp_path_factory):
-    d = tmp_path_factory.mktemp("report")
-    build(sample_dir(), outdir=d)
+def out(sample_build, tmp_path_factory):
+    import shutil
+
+    d = tmp_path_factory.mktemp("report") / "out"
+    shutil.copytree(sample_build.outdir, d)  # the session build's outputs, in a folder this module may change
     return d
 
 
@@ -32,7 +32,9 @@ def test_report_files_and_content(out):
     assert all(c["conforming"] for c in data["conformity"].values())
     assert data["thesis"]["nodes"] == 570
     page = (out / "quality.html").read_text()
-    assert "thesis Table 3.1(a)" in page and "Cumulative histograms" in page and page.count("data:image/png;base64,") >= 1
+    assert (
+        "thesis Table 3.1(a)" in page and "Cumulative histograms" in page and page.count("data:image/png;base64,") >= 1
+    )
     assert (out / "quality.html").stat().st_mode & 0o044  # readable by others, not mkstemp's 0600
 
 

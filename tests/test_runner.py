@@ -51,12 +51,18 @@ def _toy_dag(calls: list[str], sleep: float = 0.0) -> dict[str, dag.Stage]:
         def configure(scene: Scene):
             return Cfg(scene.subset(keys))
 
-        return dag.Stage(name=name, func=run, inputs=inputs, configure=configure, version="1", summary=name, code_hash="x")
+        return dag.Stage(
+            name=name, func=run, inputs=inputs, configure=configure, version="1", summary=name, code_hash="x"
+        )
 
     return {
         "extract": stage("extract", (dag.SOURCE,), ["input"], lambda src, cfg: sum(src)),
-        "mesh": stage("mesh", ("extract",), ["structures", "box.element_size"], lambda x, cfg: x * cfg.value["box.element_size"]),
-        "kinv": stage("kinv", ("mesh",), ["materials"], lambda m, cfg: m + cfg.value["materials"]["prostate"]["youngs_modulus"]),
+        "mesh": stage(
+            "mesh", ("extract",), ["structures", "box.element_size"], lambda x, cfg: x * cfg.value["box.element_size"]
+        ),
+        "kinv": stage(
+            "kinv", ("mesh",), ["materials"], lambda m, cfg: m + cfg.value["materials"]["prostate"]["youngs_modulus"]
+        ),
         "tag": stage("tag", ("mesh", "extract"), ["tag"], lambda m, e, cfg: m - e),
         "bundle": stage("bundle", ("kinv", "tag"), [], lambda k, t, cfg: (k, t)),
     }
@@ -73,7 +79,9 @@ def test_second_run_is_all_cache_hits_and_material_change_reruns_only_kinv_and_b
     second = run_build(src, scene_from_mapping({}), tmp_path, stages=stages)
     assert second.cached == ["extract", "mesh", "kinv", "tag", "bundle"] and calls == []
     assert src.loads == 1  # the source is not even parsed on a full cache hit
-    third = run_build(src, scene_from_mapping({"materials": {"prostate": {"youngs_modulus": 0.5}}}), tmp_path, stages=stages)
+    third = run_build(
+        src, scene_from_mapping({"materials": {"prostate": {"youngs_modulus": 0.5}}}), tmp_path, stages=stages
+    )
     assert third.ran == ["kinv", "bundle"]
     assert third.cached == ["extract", "mesh", "tag"]
     assert third.artifacts["bundle"] == (84.5, 78)
@@ -161,7 +169,10 @@ def test_stage_errors_are_recorded_and_bugs_become_internal_errors(tmp_path):
     def bug(src, cfg):
         return 1 / 0
 
-    for func, exc, match in ((bad_input, ContourError, "ROI 'x'"), (bug, InternalError, "stage 'a' failed: ZeroDivisionError")):
+    for func, exc, match in (
+        (bad_input, ContourError, "ROI 'x'"),
+        (bug, InternalError, "stage 'a' failed: ZeroDivisionError"),
+    ):
         stages = {"a": dag.Stage("a", func, (dag.SOURCE,), lambda s: Cfg(None), "1", "a", code_hash="x")}
         with pytest.raises(exc, match=match):
             run_build(ListSource([1]), scene_from_mapping({}), tmp_path, stages=stages)
@@ -194,7 +205,9 @@ def test_sample_build_caches_and_reruns_only_what_a_change_touches(tmp_path):
     assert second.cached == ALL_STAGES and second.ran == []
     # A material change re-runs only kinv (the only stage that reads Young's moduli) and the bundle.
     scene = tmp_path / "material.toml"
-    scene.write_text((sample_dir() / "scene.toml").read_text().replace("youngs_modulus = 0.06", "youngs_modulus = 0.09"))
+    scene.write_text(
+        (sample_dir() / "scene.toml").read_text().replace("youngs_modulus = 0.06", "youngs_modulus = 0.09")
+    )
     changed = build(sample_dir(), outdir=out, scene_file=scene)
     assert changed.ran == ["kinv", "bundle"] and len(changed.cached) == 8
     # A culling change re-runs cull and what depends on it.
@@ -209,4 +222,8 @@ def test_stage_order_does_not_depend_on_import_order():
     calls: list[str] = []
     stages = _toy_dag(calls)
     reversed_registration = dict(reversed(list(stages.items())))
-    assert dag.stage_order(reversed_registration) == dag.stage_order(stages) == ["extract", "mesh", "kinv", "tag", "bundle"]
+    assert (
+        dag.stage_order(reversed_registration)
+        == dag.stage_order(stages)
+        == ["extract", "mesh", "kinv", "tag", "bundle"]
+    )

@@ -59,7 +59,12 @@ def _contours(rs):
 
 def test_rtstruct_references_the_slices_and_has_the_three_structures(series, rtstruct):
     sops = {ds.SOPInstanceUID for ds in series}
-    refs = {ci.ReferencedSOPInstanceUID for rc in rtstruct.ROIContourSequence for c in rc.ContourSequence for ci in c.ContourImageSequence}
+    refs = {
+        ci.ReferencedSOPInstanceUID
+        for rc in rtstruct.ROIContourSequence
+        for c in rc.ContourSequence
+        for ci in c.ContourImageSequence
+    }
     assert refs <= sops
     c = _contours(rtstruct)
     assert {k: len(v) for k, v in c.items()} == {"Prostate": 11, "Urethra": 11, "Rectum": 12}

@@ -47,13 +47,31 @@ def test_digest_changes_with_content():
         ({"cull": {"threshold": -1}}, r"cull\.threshold: -1 is less than the minimum of 0"),
         ({"cull": {"method": "greedy"}}, r"cull\.method: 'greedy' is not one of \['thesis', 'bounded'\]"),
         ({"cul": {}}, r"<top level>: Additional properties.*'cul'.*allowed keys: .*cull"),
-        ({"materials": {"prostate": {"poissons_ratio": 0.5}}}, r"materials\.prostate\.poissons_ratio: 0\.5 is greater than or equal to the maximum of 0\.5"),
+        (
+            {"materials": {"prostate": {"poissons_ratio": 0.5}}},
+            r"materials\.prostate\.poissons_ratio: 0\.5 is greater than or equal to the maximum of 0\.5",
+        ),
         ({"structures": {"Prostate": {"aliases": ["p"]}}}, r"structures: 'Prostate' does not match"),
-        ({"structures": {"prostate": {"aliases": ["p"], "material": "bone"}}}, r"structures\.prostate\.material: 'bone' is not a defined material; defined: prostate, rectum, tissue, urethra"),
-        ({"structures": {"u": {"aliases": ["u"], "material": "urethra", "inside": "gland"}}}, r"structures\.u\.inside: 'gland' is not a scene structure"),
+        (
+            {"structures": {"prostate": {"aliases": ["p"], "material": "bone"}}},
+            r"structures\.prostate\.material: 'bone' is not a defined material; defined: prostate, rectum, tissue, "
+            r"urethra",
+        ),
+        (
+            {"structures": {"u": {"aliases": ["u"], "material": "urethra", "inside": "gland"}}},
+            r"structures\.u\.inside: 'gland' is not a scene structure",
+        ),
         ({"box": {"material": "air"}}, r"box\.material: 'air'"),
         ({"template": {"center_column": "Z"}}, r"template\.center_column: 'Z'"),
-        ({"structures": {"a": {"aliases": ["Prostate"], "material": "prostate"}, "b": {"aliases": ["prostate "], "material": "prostate"}}}, r"'prostate ' is also an alias of structure 'a'"),
+        (
+            {
+                "structures": {
+                    "a": {"aliases": ["Prostate"], "material": "prostate"},
+                    "b": {"aliases": ["prostate "], "material": "prostate"},
+                }
+            },
+            r"'prostate ' is also an alias of structure 'a'",
+        ),
         ({"structures": {}}, r"at least one structure"),
     ],
 )

@@ -142,7 +142,7 @@ def test_retraction_reverses_friction_and_releases_every_node(bundle):
     assert res[-1].axial_force > 0.2
     back = [sim.step(*sim.pose("D4", float(d))) for d in np.arange(29.5, -2.01, -0.5)]
     assert sum("released" in e for r in back for e in r.events) == len(res[-1].nodes)
-    assert all(r.axial_force < 0 for r in back[2:len(back) // 2])  # friction now pulls the needle in
+    assert all(r.axial_force < 0 for r in back[2 : len(back) // 2])  # friction now pulls the needle in
     assert len(back[-1].nodes) == 0 and not np.any(back[-1].force)
 
 

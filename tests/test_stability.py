@@ -54,14 +54,24 @@ def test_a_2_mm_urethra_meshed_at_7_mm_stays_a_conforming_region(tmp_path):
     vol = np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0]) / 6
     assert (vol > 0).all()
     surf = r.artifacts["tile"].surface("urethra")
-    tiled = abs(float(np.einsum("ij,ij->i", surf.vertices[surf.faces[:, 0]],
-                                np.cross(surf.vertices[surf.faces[:, 1]], surf.vertices[surf.faces[:, 2]])).sum() / 6))
+    tiled = abs(
+        float(
+            np.einsum(
+                "ij,ij->i",
+                surf.vertices[surf.faces[:, 0]],
+                np.cross(surf.vertices[surf.faces[:, 1]], surf.vertices[surf.faces[:, 2]]),
+            ).sum()
+            / 6
+        )
+    )
     assert vol.sum() == pytest.approx(tiled, rel=0.02)  # the meshed urethra keeps its tiled volume
 
 
 def test_structures_0_5_mm_apart_on_a_plane_mesh_without_overlap(tmp_path):
-    rois = {"prostate": {z: [circle(40, 40, 15)] for z in ZS},
-            "rectum": {z: [circle(40, 40 + 15 + 0.5 + 6, 6)] for z in ZS}}
+    rois = {
+        "prostate": {z: [circle(40, 40, 15)] for z in ZS},
+        "rectum": {z: [circle(40, 40 + 15 + 0.5 + 6, 6)] for z in ZS},
+    }
     r = _build(tmp_path, rois)
     cons = r.records["tile"].summary["consistency"]["prostate / rectum"]
     assert cons["overlap_mm3"] == 0.0 and cons["min_gap_mm"] > 0.0

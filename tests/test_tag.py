@@ -5,14 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from brachyprep.pipeline.engine.build import build
 from brachyprep.pipeline.stages.tag import TagConfig, barycentric, pixel_positions, tag
-from brachyprep.samples.generate import sample_dir
 
 
 @pytest.fixture(scope="module")
-def sample(tmp_path_factory):
-    return build(sample_dir(), outdir=tmp_path_factory.mktemp("tag"), until="renumber")
+def sample(sample_build):
+    return sample_build
 
 
 def test_tags_reconstruct_every_voxel_with_valid_weights(sample):
@@ -29,7 +27,10 @@ def test_tags_reconstruct_every_voxel_with_valid_weights(sample):
     # the tagged element's region agrees with the contours: the prostate centre is prostate tissue
     k = 5
     c = cs.structure("prostate").planes[k].loops[0].points.mean(axis=0)
-    i, j = int(round(c[1] / cs.images.geometry.pixel_spacing[0] / 4)), int(round(c[0] / cs.images.geometry.pixel_spacing[1] / 4))
+    i, j = (
+        int(round(c[1] / cs.images.geometry.pixel_spacing[0] / 4)),
+        int(round(c[0] / cs.images.geometry.pixel_spacing[1] / 4)),
+    )
     assert m.region_names[m.region[t.element[k, i, j]]] in ("prostate", "urethra")
     assert t.summary()["outside"] == int((~inside).sum())
 

@@ -12,8 +12,13 @@ from brachyprep.runtime.errors import ConfigError
 from brachyprep.runtime.template import TemplateGrid
 from brachyprep.samples.generate import sample_dir
 
-GRID = TemplateGrid(columns=tuple("AaBbCcDdEeFfG"), rows=tuple(f"{r / 2:g}" for r in range(2, 14)), spacing=5.0,
-                    center_column="D", row1_xy=(50.0, 70.0))
+GRID = TemplateGrid(
+    columns=tuple("AaBbCcDdEeFfG"),
+    rows=tuple(f"{r / 2:g}" for r in range(2, 14)),
+    spacing=5.0,
+    center_column="D",
+    row1_xy=(50.0, 70.0),
+)
 
 
 def test_hole_positions_follow_the_clinical_naming():

@@ -25,11 +25,18 @@ CFG = TileConfig()
 
 
 def S(planes, name="s") -> Structure:
-    return Structure(name, name, 1, tuple(Plane(float(z), tuple(Loop(np.asarray(l, float), h) for l, h in loops)) for z, loops in planes))
+    return Structure(
+        name,
+        name,
+        1,
+        tuple(Plane(float(z), tuple(Loop(np.asarray(l, float), h) for l, h in loops)) for z, loops in planes),
+    )
 
 
 def contour_set(*structures) -> ContourSet:
-    return ContourSet(structures=tuple(structures), patient_from_scene=np.eye(4), images=None, rtstruct="x", roi_names=())
+    return ContourSet(
+        structures=tuple(structures), patient_from_scene=np.eye(4), images=None, rtstruct="x", roi_names=()
+    )
 
 
 def as_cull(cs: ContourSet) -> CullResult:
@@ -43,6 +50,7 @@ def ok(surf):
 
 
 # ----------------------------------------------------------------------------- primitives
+
 
 def test_optimal_strip_of_two_squares_is_minimal_and_offset_invariant():
     sq = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
@@ -75,10 +83,17 @@ CASES = {
     "stack": [(z, [(circle(0, 0, 10, 20), False)]) for z in (0, 5, 10)],
     "one-to-two (bilobed base)": [(0, big), (5, big), (10, lob), (15, lob)],
     "two-to-one": [(0, lob), (5, big)],
-    "one-to-three": [(0, [(circle(0, 0, 14, 36), False)]), (5, [(circle(-9, 0, 4, 12), False), (circle(0, 3, 4, 12), False), (circle(9, 0, 4, 12), False)])],
+    "one-to-three": [
+        (0, [(circle(0, 0, 14, 36), False)]),
+        (5, [(circle(-9, 0, 4, 12), False), (circle(0, 3, 4, 12), False), (circle(9, 0, 4, 12), False)]),
+    ],
     "hole tube": [(z, [(circle(0, 0, 12, 30), False), (circle(0, 0, 4, 12)[::-1], True)]) for z in (0, 5, 10)],
     "hole on one plane": [(0, big), (5, big + [(circle(0, 0, 4, 12)[::-1], True)]), (10, big)],
-    "very different sizes": [(0, [(circle(0, 0, 2, 6), False)]), (5, [(circle(0, 0, 15, 40), False)]), (10, [(circle(3, 2, 6, 16), False)])],
+    "very different sizes": [
+        (0, [(circle(0, 0, 2, 6), False)]),
+        (5, [(circle(0, 0, 15, 40), False)]),
+        (10, [(circle(3, 2, 6, 16), False)]),
+    ],
     "C-shaped": [(z, [(C_SHAPE, False)]) for z in (0, 5, 10)],
     "non-uniform spacing": [(z, [(circle(0, 0, 10, 20), False)]) for z in (0, 2, 7, 15)],
 }
@@ -102,7 +117,10 @@ def test_a_gap_caps_both_sides_and_warns():
     s = S([(z, [(circle(0, 0, 10, 20), False)]) for z in (0, 5, 20, 25)])
     surf, warnings = tile_structure(s, CFG, slice_z=np.arange(0, 26, 5.0))
     assert ok(surf).n_bodies == 2
-    assert warnings == ["structure 's' between z = 5.00 and 20.00 mm: gap of 15.00 mm (missing slices); both sides capped, not tiled across"]
+    assert warnings == [
+        "structure 's' between z = 5.00 and 20.00 mm: gap of 15.00 mm (missing slices); both sides capped, not tiled "
+        "across"
+    ]
 
 
 def test_dome_and_flat_caps_and_extra_cap_nodes():
@@ -115,7 +133,7 @@ def test_dome_and_flat_caps_and_extra_cap_nodes():
     assert flat.vertices[:, 2].min() == 0 and flat.vertices[:, 2].max() == 10
     assert surfcheck.volume(dome.vertices, dome.faces) > surfcheck.volume(flat.vertices, flat.faces)
     # apex (z = 0) and base (z = 10) caps carry at least the requested extra nodes
-    interior = dome.vertices[dome.n_contour_nodes:]
+    interior = dome.vertices[dome.n_contour_nodes :]
     assert np.sum(interior[:, 2] < 0) >= 4 and np.sum(interior[:, 2] > 10) >= 5
     # quality triangulation, not a fan: cap triangles keep a decent minimum angle
     caps = np.all(np.isin(flat.faces, np.nonzero(np.isin(flat.vertices[:, 2], [0.0, 10.0]))[0]), axis=1)
@@ -131,7 +149,9 @@ def test_many_to_many_falls_back_to_levelset_or_raises():
     ok(surf)
     assert any("level-set surface used" in w for w in res.warnings)
     assert res.accuracy["s"]["mean_original_mm"] < 0.5
-    with pytest.raises(SurfaceError, match=r"structure 's' between z = 0\.00 and 5\.00 mm: 2 loops branch into 2 \(many-to-many\)"):
+    with pytest.raises(
+        SurfaceError, match=r"structure 's' between z = 0\.00 and 5\.00 mm: 2 loops branch into 2 \(many-to-many\)"
+    ):
         tile(as_cull(contour_set(s)), dataclasses.replace(CFG, method="optimal"))
 
 
@@ -167,11 +187,15 @@ def test_inside_structure_is_checked_and_clipped():
 
 # ----------------------------------------------------------------------------- real data
 
+
 @pytest.fixture(scope="module")
 def sample_surfaces():
     scene = load_scene(sample_dir() / "scene.toml")
     cs = extract(PatientDir(sample_dir()).load(), extract_cfg(scene))
-    return {m: tile(cull(cs, CullConfig(method=m, threshold=5.0, max_deviation=1.0)), tile_cfg(scene)) for m in ("thesis", "bounded")}
+    return {
+        m: tile(cull(cs, CullConfig(method=m, threshold=5.0, max_deviation=1.0)), tile_cfg(scene))
+        for m in ("thesis", "bounded")
+    }
 
 
 def test_sample_surfaces_are_optimal_watertight_and_accurate(sample_surfaces):
@@ -188,7 +212,10 @@ def test_sample_surfaces_are_optimal_watertight_and_accurate(sample_surfaces):
     assert 2.0 < res.accuracy["prostate"]["hausdorff_original_mm"] < 3.0
     assert abs(res.accuracy["prostate"]["volume_error_pct"]) < 10
     assert res.consistency["urethra in prostate"]["min_clearance_mm"] > 0.5
-    assert res.consistency["prostate / rectum"]["overlap_mm3"] == 0 and res.consistency["prostate / rectum"]["min_gap_mm"] > 2
+    assert (
+        res.consistency["prostate / rectum"]["overlap_mm3"] == 0
+        and res.consistency["prostate / rectum"]["min_gap_mm"] > 2
+    )
 
 
 def test_sample_meets_the_original_contour_target_with_bounded_culling(sample_surfaces):
@@ -209,8 +236,14 @@ def test_eclipse_structures(roi):
 
 
 def test_eclipse_ptv_bladder_overlap_is_resolved():
-    scene = scene_from_mapping({"structures": {"ptv": {"aliases": ["PTV"], "material": "prostate"},
-                                               "bladder": {"aliases": ["Bladder"], "material": "tissue"}}})
+    scene = scene_from_mapping(
+        {
+            "structures": {
+                "ptv": {"aliases": ["PTV"], "material": "prostate"},
+                "bladder": {"aliases": ["Bladder"], "material": "tissue"},
+            }
+        }
+    )
     cs = extract(PatientDir(testdata("eclipse_prostate_phantom")).load(), extract_cfg(scene))
     res = tile(cull(cs, CullConfig()), tile_cfg(scene))
     assert 0.5 < res.consistency["ptv / bladder"]["overlap_mm3"] < 5.0

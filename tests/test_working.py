@@ -5,16 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from brachyprep.pipeline.engine.build import build
 from brachyprep.runtime.fem import node_dofs
 from brachyprep.runtime.working import WorkingSystem, sweep, working_matrix
 from brachyprep.samples.generate import sample_dir
 
 
 @pytest.fixture(scope="module")
-def compliance(tmp_path_factory):
+def compliance(sample_build):
     """C = (K^-1)_11 of 12 sample nodes along the needle path of template hole D4 (real K^-1, mm/N)."""
-    r = build(sample_dir(), outdir=tmp_path_factory.mktemp("working"), until="kinv")
+    r = sample_build
     k, m = r.artifacts["kinv"], r.artifacts["renumber"]
     from brachyprep.pipeline.engine.scene import load_scene
     from brachyprep.pipeline.geometry.template import place_template
@@ -99,7 +98,9 @@ def test_rotating_the_whole_scene_rotates_the_results():
     y = rng.normal(size=12)
     out = []
     for P, R in ((pts, frames), (pts @ Q.T, Q @ frames)):
-        K = fem.apply_dirichlet(fem.assemble_stiffness(P, tets, np.full(len(tets), 0.06), np.full(len(tets), 0.45)), fixed)
+        K = fem.apply_dirichlet(
+            fem.assemble_stiffness(P, tets, np.full(len(tets), 0.06), np.full(len(tets), 0.45)), fixed
+        )
         X, _ = solve_columns(K, nodes)
         C = X[node_dofs(nodes)]
         w = WorkingSystem.in_frames(0.5 * (C + C.T), R)

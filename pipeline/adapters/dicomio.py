@@ -48,7 +48,9 @@ class PatientDir:
     def __init__(self, root: Path):
         self.root = Path(root)
         if not self.root.exists():
-            raise DicomInputError(f"patient directory {self.root} does not exist", hint="check the PATIENT_DIR argument")
+            raise DicomInputError(
+                f"patient directory {self.root} does not exist", hint="check the PATIENT_DIR argument"
+            )
         if not self.root.is_dir():
             raise DicomInputError(f"{self.root} is not a directory", hint="pass the folder that holds the DICOM files")
         self._manifest: list[dict[str, Any]] | None = None

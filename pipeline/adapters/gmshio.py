@@ -9,14 +9,23 @@ from __future__ import annotations
 
 import contextlib
 import threading
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Iterator, Sequence
 
 import numpy as np
 
 from brachyprep.runtime.errors import MeshingError
 
-__all__ = ["session", "remesh_surface", "Grading", "box_surface", "VolumeSpec", "Corridor", "mesh_regions", "ALGORITHMS_3D"]
+__all__ = [
+    "session",
+    "remesh_surface",
+    "Grading",
+    "box_surface",
+    "VolumeSpec",
+    "Corridor",
+    "mesh_regions",
+    "ALGORITHMS_3D",
+]
 
 _LOCK = threading.Lock()
 
@@ -77,11 +86,15 @@ def _add_discrete_surface(gmsh, vertices: np.ndarray, faces: np.ndarray) -> int:
     ntags = np.arange(start, start + len(vertices), dtype=np.int64)
     gmsh.model.mesh.addNodes(2, tag, ntags, np.asarray(vertices, float).ravel())
     e0 = int(gmsh.model.mesh.getMaxElementTag()) + 1
-    gmsh.model.mesh.addElementsByType(tag, 2, np.arange(e0, e0 + len(faces), dtype=np.int64), ntags[np.asarray(faces)].ravel())
+    gmsh.model.mesh.addElementsByType(
+        tag, 2, np.arange(e0, e0 + len(faces), dtype=np.int64), ntags[np.asarray(faces)].ravel()
+    )
     return tag
 
 
-def _collect(gmsh, dim: int, elem_type: int, entities: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray, list]:
+def _collect(
+    gmsh, dim: int, elem_type: int, entities: Sequence[int] | None = None
+) -> tuple[np.ndarray, np.ndarray, list]:
     """All nodes (compacted) and the elements of one type, per entity."""
     tags, coords, _ = gmsh.model.mesh.getNodes()
     order = np.argsort(tags)
@@ -98,7 +111,9 @@ def _collect(gmsh, dim: int, elem_type: int, entities: Sequence[int] | None = No
     return coords[used].copy(), remap, [remap[p] for p in per_entity]
 
 
-def remesh_surface(vertices: np.ndarray, faces: np.ndarray, size: float, feature_angle: float = 40.0) -> tuple[np.ndarray, np.ndarray]:
+def remesh_surface(
+    vertices: np.ndarray, faces: np.ndarray, size: float, feature_angle: float = 40.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Remesh a closed triangle surface to a target edge length (mm) with gmsh (Frontal-Delaunay 2D)."""
     with session("remesh") as gmsh:
         _add_discrete_surface(gmsh, vertices, faces)
@@ -173,7 +188,9 @@ def box_surface(box: np.ndarray, grading: Grading) -> tuple[np.ndarray, np.ndarr
         pts, _, parts = _collect(gmsh, 2, 2, faces)
     tris = np.concatenate(parts)
     p = pts[tris]
-    outward = np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p.mean(axis=1) - 0.5 * (lo + hi)) > 0
+    outward = (
+        np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p.mean(axis=1) - 0.5 * (lo + hi)) > 0
+    )
     return pts, np.where(outward[:, None], tris, tris[:, ::-1])
 
 
@@ -206,8 +223,8 @@ def mesh_regions(
     algorithm: str = "frontal",
     optimize: bool = True,
     size_max: float,
-    corridor: "Corridor | None" = None,
-    grading: "Grading | None" = None,
+    corridor: Corridor | None = None,
+    grading: Grading | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
     """Tetrahedralise regions bounded by closed triangle surfaces, keeping the surface triangles.
 
@@ -252,7 +269,9 @@ def mesh_regions(
             gmsh.model.geo.synchronize()
             fd = gmsh.model.mesh.field.add("Distance")
             gmsh.model.mesh.field.setNumbers(fd, "CurvesList", curves)
-            gmsh.model.mesh.field.setNumber(fd, "Sampling", max(20, int((corridor.z1 - corridor.z0) / (0.5 * corridor.size))))
+            gmsh.model.mesh.field.setNumber(
+                fd, "Sampling", max(20, int((corridor.z1 - corridor.z0) / (0.5 * corridor.size)))
+            )
             ft = gmsh.model.mesh.field.add("Threshold")
             gmsh.model.mesh.field.setNumber(ft, "InField", fd)
             gmsh.model.mesh.field.setNumber(ft, "SizeMin", corridor.size)
@@ -276,8 +295,11 @@ def mesh_regions(
         try:
             gmsh.model.mesh.generate(3)
         except Exception as exc:
-            raise MeshingError(f"gmsh could not mesh the volume ({algorithm}): {exc}",
-                               hint="check the surfaces (brachyprep build --until tile writes them) or try mesh.algorithm = \"delaunay\"") from None
+            raise MeshingError(
+                f"gmsh could not mesh the volume ({algorithm}): {exc}",
+                hint="check the surfaces (brachyprep build --until tile writes them) or try mesh.algorithm = "
+                '"delaunay"',
+            ) from None
         pts, remap, parts = _collect(gmsh, 3, 4, vtags)
         tets = np.concatenate(parts)
         region = np.concatenate([np.full(len(p), i, np.int32) for i, p in enumerate(parts)])

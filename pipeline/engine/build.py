@@ -81,6 +81,14 @@ def build(
     stages = load_stages()
     out = Path(outdir) if outdir is not None else default_outdir(source.root)
     return run_build(
-        source, scene, out, cache_dir=cache_dir, force=force, until=until, jobs=jobs, hooks=hooks, stages=stages,
+        source,
+        scene,
+        out,
+        cache_dir=cache_dir,
+        force=force,
+        until=until,
+        jobs=jobs,
+        hooks=hooks,
+        stages=stages,
         extra_record={"patient_dir": str(source.root)},
     )

@@ -154,5 +154,7 @@ class ArtifactStore:
                     pass
                 raise
         except OSError as exc:
-            raise CacheError(f"cannot write cache entry {path}: {exc}", hint="use --cache-dir on a writable disk") from None
+            raise CacheError(
+                f"cannot write cache entry {path}: {exc}", hint="use --cache-dir on a writable disk"
+            ) from None
         return CachedArtifact(value=value, digest=digest.hex())

@@ -14,18 +14,31 @@ import functools
 import hashlib
 import heapq
 import importlib.util
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from brachyprep.runtime.errors import ConfigError
 from brachyprep.runtime.version import package_version
 
-__all__ = ["Stage", "register_stage", "STAGES", "SOURCE", "stage_order", "ancestors", "descendants", "code_hash", "module_closure", "package_version"]
+__all__ = [
+    "Stage",
+    "register_stage",
+    "STAGES",
+    "SOURCE",
+    "stage_order",
+    "ancestors",
+    "descendants",
+    "code_hash",
+    "module_closure",
+    "package_version",
+]
 
 #: Name of the DAG's source node: the patient directory's files.
 SOURCE = "patient"
+
 
 @dataclass(frozen=True)
 class Stage:
@@ -87,7 +100,11 @@ def _imported_modules(name: str, tree: ast.AST, is_package: bool) -> tuple[set[s
             for alias in node.names:
                 add(alias.name)
         elif isinstance(node, ast.ImportFrom):
-            base = importlib.util.resolve_name("." * node.level + (node.module or ""), package) if node.level else node.module
+            base = (
+                importlib.util.resolve_name("." * node.level + (node.module or ""), package)
+                if node.level
+                else node.module
+            )
             if not base:
                 continue
             add(base)
@@ -137,7 +154,7 @@ def module_closure(root: str, sources: dict[str, bytes] | None = None) -> tuple[
     return seen, others
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _distribution_versions() -> dict[str, str]:
     """Top-level import name -> "distribution version" for the installed distributions."""
     out: dict[str, str] = {}

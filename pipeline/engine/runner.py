@@ -26,10 +26,11 @@ import logging
 import platform
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 from brachyprep.pipeline.engine import dag
 from brachyprep.pipeline.engine.cache import ArtifactStore
@@ -48,8 +49,19 @@ BUILD_JSON = "build.json"
 CACHE_DIR_NAME = ".cache"
 
 _VERSIONED_PACKAGES = (
-    "brachyprep", "numpy", "scipy", "h5py", "pydicom", "gmsh", "meshio",
-    "trimesh", "manifold3d", "pyvista", "vtk", "jsonschema", "shapely",
+    "brachyprep",
+    "numpy",
+    "scipy",
+    "h5py",
+    "pydicom",
+    "gmsh",
+    "meshio",
+    "trimesh",
+    "manifold3d",
+    "pyvista",
+    "vtk",
+    "jsonschema",
+    "shapely",
 )
 
 
@@ -224,8 +236,9 @@ def run_build(
                 before = dag.ancestors(name, stages)
                 with lock:
                     done = {n: dataclasses.asdict(r) for n, r in records.items() if n in before}
-                kwargs["ctx"] = BuildContext(outdir=outdir, key=rec.key, scene=scene, manifest=manifest,
-                                             stages=done, versions=package_versions())
+                kwargs["ctx"] = BuildContext(
+                    outdir=outdir, key=rec.key, scene=scene, manifest=manifest, stages=done, versions=package_versions()
+                )
             try:
                 value = stage.func(*args, cfg, **kwargs)
             except BrachyprepError:

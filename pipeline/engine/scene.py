@@ -23,9 +23,10 @@ import hashlib
 import json
 import logging
 import sys
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 import jsonschema
 
@@ -116,7 +117,9 @@ def load_scene(path: Path | None) -> Scene:
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"scene file {path} is not valid TOML: {exc}", hint="see the scene example in README.md") from None
+        raise ConfigError(
+            f"scene file {path} is not valid TOML: {exc}", hint="see the scene example in README.md"
+        ) from None
     return scene_from_mapping(raw, source=str(path))
 
 
@@ -197,18 +200,22 @@ def _check_references(data: Mapping[str, Any], source: str) -> None:
     names = sorted(materials)
     structures = data["structures"]
     if not structures:
-        raise ConfigError(f"{source}: structures: at least one structure is needed", hint="list e.g. [structures.prostate]")
+        raise ConfigError(
+            f"{source}: structures: at least one structure is needed", hint="list e.g. [structures.prostate]"
+        )
     for sname, s in structures.items():
         mat = s.setdefault("material", sname)
         if mat not in materials:
             raise ConfigError(
-                f"{source}: structures.{sname}.material: '{mat}' is not a defined material; defined: {', '.join(names)}",
+                f"{source}: structures.{sname}.material: '{mat}' is not a defined material; defined: "
+                f"{', '.join(names)}",
                 hint=f"add [materials.{mat}] or use one of the defined names",
             )
         inside = s.get("inside")
         if inside is not None and inside not in structures:
             raise ConfigError(
-                f"{source}: structures.{sname}.inside: '{inside}' is not a scene structure; structures: {', '.join(sorted(structures))}"
+                f"{source}: structures.{sname}.inside: '{inside}' is not a scene structure; structures: "
+                f"{', '.join(sorted(structures))}"
             )
     box = data["box"]
     box_mat = box["material"]
@@ -217,7 +224,8 @@ def _check_references(data: Mapping[str, Any], source: str) -> None:
     if box["far_element_size"] < box["element_size"]:
         raise ConfigError(
             f"{source}: box.far_element_size = {box['far_element_size']:g} mm is below box.element_size = "
-            f"{box['element_size']:g} mm (the box's size grows from element_size near the structures to far_element_size)",
+            f"{box['element_size']:g} mm (the box's size grows from element_size near the structures to "
+            "far_element_size)",
             hint=f"set box.far_element_size >= {box['element_size']:g} (equal: a uniform box)",
         )
     start, end = box["grading_distance"]

@@ -33,7 +33,7 @@ class Issues:
     def repairable(self, message: str, error: type[BrachyprepError] = ContourError, hint: str | None = None) -> None:
         """A problem brachyprep can repair (drop a point, fix winding, ...)."""
         if self.strictness == "raise":
-            raise error(message, hint=hint or "set input.strictness = \"warn\" to repair it and go on")
+            raise error(message, hint=hint or 'set input.strictness = "warn" to repair it and go on')
         if self.strictness == "warn":
             self.warnings.append(message)
         else:

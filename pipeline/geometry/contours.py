@@ -9,7 +9,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["by_name", "Loop", "Plane", "Structure", "ImageGeometry", "ReferenceImages", "ContourSet", "signed_area", "perimeter"]
+__all__ = [
+    "by_name",
+    "Loop",
+    "Plane",
+    "Structure",
+    "ImageGeometry",
+    "ReferenceImages",
+    "ContourSet",
+    "signed_area",
+    "perimeter",
+]
 
 
 def by_name(items, name: str):
@@ -199,7 +209,9 @@ class ContourSet:
     def summary(self) -> dict:
         return {
             "rtstruct": self.rtstruct,
-            "image_series": None if self.images is None else {
+            "image_series": None
+            if self.images is None
+            else {
                 "modality": self.images.geometry.modality,
                 "slices": int(len(self.images.geometry.slice_z)),
                 "rows": self.images.geometry.rows,

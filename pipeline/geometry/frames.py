@@ -39,7 +39,9 @@ def frame_from_orientation(iop: np.ndarray, origin: np.ndarray, where: str = "")
         raise DicomInputError(f"{where}ImageOrientationPatient {iop.tolist()} is not made of unit vectors")
     ex, ey = ex / nx, ey / ny
     if abs(float(ex @ ey)) > tol.orientation_orthonormal:
-        raise DicomInputError(f"{where}ImageOrientationPatient {iop.tolist()}: row and column directions are not orthogonal")
+        raise DicomInputError(
+            f"{where}ImageOrientationPatient {iop.tolist()}: row and column directions are not orthogonal"
+        )
     ey = ey - (ex @ ey) * ex
     ey /= np.linalg.norm(ey)
     ez = np.cross(ex, ey)
@@ -81,8 +83,10 @@ def newell_normal(points: np.ndarray) -> np.ndarray:
     """Unnormalised Newell normal of a closed polygon (n, 3); its length is twice the area."""
     p = np.asarray(points, dtype=np.float64)
     q = np.roll(p, -1, axis=0)
-    return np.array([
-        np.sum((p[:, 1] - q[:, 1]) * (p[:, 2] + q[:, 2])),
-        np.sum((p[:, 2] - q[:, 2]) * (p[:, 0] + q[:, 0])),
-        np.sum((p[:, 0] - q[:, 0]) * (p[:, 1] + q[:, 1])),
-    ])
+    return np.array(
+        [
+            np.sum((p[:, 1] - q[:, 1]) * (p[:, 2] + q[:, 2])),
+            np.sum((p[:, 2] - q[:, 2]) * (p[:, 0] + q[:, 0])),
+            np.sum((p[:, 0] - q[:, 0]) * (p[:, 1] + q[:, 1])),
+        ]
+    )

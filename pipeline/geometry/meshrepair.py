@@ -56,8 +56,13 @@ def _badness(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     ratio above the aim counts tol.repair_aspect_weight degrees per unit."""
     d = quality.dihedral_angles(points, tets)
     aspect = quality.edge_lengths(points, tets).max(axis=1) / (2.0 * quality.inradius(points, tets))
-    return np.maximum.reduce([tol.repair_min_dihedral - d.min(axis=1), d.max(axis=1) - tol.repair_max_dihedral,
-                              tol.repair_aspect_weight * (aspect - tol.repair_max_aspect)])
+    return np.maximum.reduce(
+        [
+            tol.repair_min_dihedral - d.min(axis=1),
+            d.max(axis=1) - tol.repair_max_dihedral,
+            tol.repair_aspect_weight * (aspect - tol.repair_max_aspect),
+        ]
+    )
 
 
 #: For each edge of _EDGES, the two faces (opposite the other two vertices) that meet at it.
@@ -79,15 +84,23 @@ def _worst_of(p: np.ndarray, parts: bool = False):
     test compares them)."""
     E = p[:, _EB] - p[:, _EA]  # (m, 6, 3)
     a, b = E[:, _NA], E[:, _NB]
-    n = np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                  a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)  # (m, 4, 3) outward, |n| = 2 area
+    n = np.stack(
+        [
+            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
+        ],
+        axis=-1,
+    )  # (m, 4, 3) outward, |n| = 2 area
     vol = -np.einsum("mi,mi->m", E[:, 2], n[:, 3]) / 6.0
     L = np.sqrt(np.einsum("mei,mei->me", E, E))
     if np.any(vol <= tol.degenerate_tet * (L.sum(axis=1) / 6.0) ** 3):
         return (-np.inf,) * 3 if parts else -np.inf
     nn = np.sqrt(np.einsum("mki,mki->mk", n, n))
     aspect = L.max(axis=1) * nn.sum(axis=1) / (12.0 * vol)  # longest edge / (2 * 3V / total face area)
-    c = -np.einsum("mki,mki->mk", n[:, _EDGE_FACES[0]], n[:, _EDGE_FACES[1]]) / (nn[:, _EDGE_FACES[0]] * nn[:, _EDGE_FACES[1]])
+    c = -np.einsum("mki,mki->mk", n[:, _EDGE_FACES[0]], n[:, _EDGE_FACES[1]]) / (
+        nn[:, _EDGE_FACES[0]] * nn[:, _EDGE_FACES[1]]
+    )
     lo = np.degrees(np.arccos(min(c.max(), 1.0))) - tol.repair_min_dihedral
     hi = tol.repair_max_dihedral - np.degrees(np.arccos(max(c.min(), -1.0)))
     asp = tol.repair_aspect_weight * (tol.repair_max_aspect - aspect.max())
@@ -107,9 +120,17 @@ class _Budget:
         if self.runs <= 0:
             return None
         self.runs -= 1
-        return minimize(score, x0, method="Nelder-Mead",
-                        options={"xatol": tol.repair_position, "fatol": tol.repair_angle, "maxiter": tol.repair_iterations,
-                                 "initial_simplex": simplex})
+        return minimize(
+            score,
+            x0,
+            method="Nelder-Mead",
+            options={
+                "xatol": tol.repair_position,
+                "fatol": tol.repair_angle,
+                "maxiter": tol.repair_iterations,
+                "initial_simplex": simplex,
+            },
+        )
 
 
 def _simplex(x0: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -123,8 +144,7 @@ def _simplex(x0: np.ndarray, p: np.ndarray) -> np.ndarray:
 def _acceptable(old: tuple, new: tuple) -> bool:
     """A change is kept if the worst margin improves and no part (min dihedral, max dihedral,
     aspect ratio) that was already outside its window gets worse, nor leaves it."""
-    return (min(new) > min(old) + tol.repair_angle
-            and all(n >= min(o, 0.0) for o, n in zip(old, new)))
+    return min(new) > min(old) + tol.repair_angle and all(n >= min(o, 0.0) for o, n in zip(old, new))
 
 
 def _split_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: set, budget: _Budget) -> tuple | None:
@@ -132,7 +152,7 @@ def _split_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: 
     -1 for the new node) for the first split that improves the worst tet around the edge, else None."""
     tet = T[k]
     L = np.linalg.norm(P[tet[_EB]] - P[tet[_EA]], axis=1)
-    for e in np.argsort(-L)[:tol.repair_edges]:
+    for e in np.argsort(-L)[: tol.repair_edges]:
         a, b = int(tet[_EDGES[e][0]]), int(tet[_EDGES[e][1]])
         if (min(a, b), max(a, b)) in surf_edges:
             continue
@@ -158,8 +178,9 @@ def _split_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: 
         if res is not None and np.isfinite(res.fun):
             Q = np.vstack([P, res.x[None, :]])
             c = np.where(children < 0, len(P), children)
-            if (_acceptable(_worst_of(P[T[star]], parts=True), _worst_of(Q[c], parts=True))
-                    and np.sum(_badness(Q, c) > 0) <= np.sum(_badness(P, T[star]) > 0)):
+            if _acceptable(_worst_of(P[T[star]], parts=True), _worst_of(Q[c], parts=True)) and np.sum(
+                _badness(Q, c) > 0
+            ) <= np.sum(_badness(P, T[star]) > 0):
                 return res.x, star, children
     return None
 
@@ -175,7 +196,9 @@ def _free_axes(P: np.ndarray, fixed: np.ndarray, box: np.ndarray | None, on_box:
     return free
 
 
-def _relocate_one(P: np.ndarray, T: np.ndarray, k: int, free: np.ndarray, budget: _Budget) -> tuple[int, np.ndarray] | None:
+def _relocate_one(
+    P: np.ndarray, T: np.ndarray, k: int, free: np.ndarray, budget: _Budget
+) -> tuple[int, np.ndarray] | None:
     """Move one corner of tet k along its free coordinates to where the worst tet around it is best;
     return (node, new position) if that improves on the current worst, else None."""
     for v in T[k]:
@@ -199,15 +222,23 @@ def _relocate_one(P: np.ndarray, T: np.ndarray, k: int, free: np.ndarray, budget
             x[axes] = res.x
             Q = P.copy()
             Q[v] = x
-            if (_acceptable(_worst_of(P[star], parts=True), _worst_of(Q[star], parts=True))
-                    and np.sum(_badness(Q, star) > 0) <= np.sum(_badness(P, star) > 0)):
+            if _acceptable(_worst_of(P[star], parts=True), _worst_of(Q[star], parts=True)) and np.sum(
+                _badness(Q, star) > 0
+            ) <= np.sum(_badness(P, star) > 0):
                 return int(v), x
     return None
 
 
-def repair(points: np.ndarray, tets: np.ndarray, region: np.ndarray, surface_tris: list[np.ndarray],
-           *, box: np.ndarray | None = None, box_tris: np.ndarray | None = None,
-           max_nodes: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, RepairReport]:
+def repair(
+    points: np.ndarray,
+    tets: np.ndarray,
+    region: np.ndarray,
+    surface_tris: list[np.ndarray],
+    *,
+    box: np.ndarray | None = None,
+    box_tris: np.ndarray | None = None,
+    max_nodes: int | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, RepairReport]:
     """Improve poor tets (see module docstring) by moving free nodes and splitting interior edges.
 
     surface_tris : the triangles (t, 3) of every kept surface; their nodes never move.
@@ -220,7 +251,11 @@ def repair(points: np.ndarray, tets: np.ndarray, region: np.ndarray, surface_tri
     T, _ = right_handed(P, tets, degenerate=0.0)  # degenerate tets are renumber's error, not ours
     R = np.asarray(region).copy()
     all_tris = list(surface_tris) + ([box_tris] if box_tris is not None else [])
-    fixed = np.unique(np.concatenate([np.asarray(t).ravel() for t in surface_tris])) if surface_tris else np.zeros(0, np.int64)
+    fixed = (
+        np.unique(np.concatenate([np.asarray(t).ravel() for t in surface_tris]))
+        if surface_tris
+        else np.zeros(0, np.int64)
+    )
     on_box = np.unique(np.asarray(box_tris).ravel()) if box_tris is not None else np.zeros(0, np.int64)
     surf_edges = set()
     for tri in all_tris:
@@ -264,12 +299,25 @@ def repair(points: np.ndarray, tets: np.ndarray, region: np.ndarray, surface_tri
     bad1 = _badness(P, T)
     d1 = quality.dihedral_angles(P, T)
     report = RepairReport(
-        bad_before=int((bad0 > 0).sum()), bad_after=int((bad1 > 0).sum()), nodes_added=added, nodes_moved=moved,
+        bad_before=int((bad0 > 0).sum()),
+        bad_after=int((bad1 > 0).sum()),
+        nodes_added=added,
+        nodes_moved=moved,
         budget_exhausted=bool(budget.runs <= 0 and np.any((badv > 0) & ~hopeless)),
-        min_dihedral_before=float(d0.min()), min_dihedral_after=float(d1.min()),
-        max_dihedral_before=float(d0.max()), max_dihedral_after=float(d1.max()),
+        min_dihedral_before=float(d0.min()),
+        min_dihedral_after=float(d1.min()),
+        max_dihedral_before=float(d0.max()),
+        max_dihedral_after=float(d1.max()),
     )
-    log.info("mesh repair: %d poor tets -> %d, %d nodes added, %d moves, dihedral %.2f..%.2f -> %.2f..%.2f deg",
-             report.bad_before, report.bad_after, added, moved, report.min_dihedral_before, report.max_dihedral_before,
-             report.min_dihedral_after, report.max_dihedral_after)
+    log.info(
+        "mesh repair: %d poor tets -> %d, %d nodes added, %d moves, dihedral %.2f..%.2f -> %.2f..%.2f deg",
+        report.bad_before,
+        report.bad_after,
+        added,
+        moved,
+        report.min_dihedral_before,
+        report.max_dihedral_before,
+        report.min_dihedral_after,
+        report.max_dihedral_after,
+    )
     return P, T, R, report

@@ -14,8 +14,18 @@ import numpy as np
 
 from brachyprep.runtime.geometry import EDGES, FACES, edge_lengths, signed_volumes
 
-__all__ = ["signed_volumes", "edge_lengths", "dihedral_angles", "inradius", "circumradius", "metrics",
-           "ASPECT_BINS", "RADIUS_EDGE_BINS", "histogram_table", "summary"]
+__all__ = [
+    "signed_volumes",
+    "edge_lengths",
+    "dihedral_angles",
+    "inradius",
+    "circumradius",
+    "metrics",
+    "ASPECT_BINS",
+    "RADIUS_EDGE_BINS",
+    "histogram_table",
+    "summary",
+]
 
 #: face k is opposite vertex k
 
@@ -56,9 +66,11 @@ def inradius(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
 def circumradius(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     p = points[tets]
     a, b, c = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
-    num = (np.einsum("ij,ij->i", a, a)[:, None] * np.cross(b, c)
-           + np.einsum("ij,ij->i", b, b)[:, None] * np.cross(c, a)
-           + np.einsum("ij,ij->i", c, c)[:, None] * np.cross(a, b))
+    num = (
+        np.einsum("ij,ij->i", a, a)[:, None] * np.cross(b, c)
+        + np.einsum("ij,ij->i", b, b)[:, None] * np.cross(c, a)
+        + np.einsum("ij,ij->i", c, c)[:, None] * np.cross(a, b)
+    )
     den = 2.0 * np.einsum("ij,ij->i", a, np.cross(b, c))
     return np.linalg.norm(num, axis=1) / np.maximum(np.abs(den), 1e-300)
 
@@ -130,7 +142,9 @@ def face_owners(tets: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return out
 
 
-def conformity(tets: np.ndarray, region: np.ndarray, interfaces: dict[str, np.ndarray], inner_region: dict[str, int]) -> dict:
+def conformity(
+    tets: np.ndarray, region: np.ndarray, interfaces: dict[str, np.ndarray], inner_region: dict[str, int]
+) -> dict:
     """Check every interface triangle is a face of exactly one tet inside and one outside its structure."""
     out = {}
     for name, tris in interfaces.items():
@@ -139,6 +153,10 @@ def conformity(tets: np.ndarray, region: np.ndarray, interfaces: dict[str, np.nd
         rin = inner_region[name]
         regs = np.where(own >= 0, region[np.maximum(own, 0)], -1)
         one_inside = np.sum(regs == rin, axis=1) == 1
-        out[name] = {"triangles": int(len(tris)), "two_sided": int(both.sum()), "one_inside_one_outside": int((both & one_inside).sum()),
-                     "conforming": bool(np.all(both & one_inside))}
+        out[name] = {
+            "triangles": int(len(tris)),
+            "two_sided": int(both.sum()),
+            "one_inside_one_outside": int((both & one_inside).sum()),
+            "conforming": bool(np.all(both & one_inside)),
+        }
     return out

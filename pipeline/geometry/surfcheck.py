@@ -18,8 +18,17 @@ import numpy as np
 
 from brachyprep.runtime.tolerances import tol
 
-__all__ = ["SurfaceCheck", "check_surface", "self_intersections", "to_manifold", "from_manifold",
-           "triangle_min_angles", "boolean", "volume", "clearance_inside"]
+__all__ = [
+    "SurfaceCheck",
+    "check_surface",
+    "self_intersections",
+    "to_manifold",
+    "from_manifold",
+    "triangle_min_angles",
+    "boolean",
+    "volume",
+    "clearance_inside",
+]
 
 _EPS = 1e-9  # relative parameter tolerance for "strictly inside" in the edge-triangle test
 
@@ -53,7 +62,9 @@ class SurfaceCheck:
 def _trimesh(vertices: np.ndarray, faces: np.ndarray):
     import trimesh
 
-    return trimesh.Trimesh(vertices=np.asarray(vertices, float), faces=np.asarray(faces, np.int64), process=False, validate=False)
+    return trimesh.Trimesh(
+        vertices=np.asarray(vertices, float), faces=np.asarray(faces, np.int64), process=False, validate=False
+    )
 
 
 def volume(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -118,7 +129,10 @@ def _candidate_pairs(cen: np.ndarray, rad: np.ndarray) -> np.ndarray:
     small = rad <= r_small
     pairs = [tree.query_pairs(2.0 * r_small, output_type="ndarray")]
     for i in np.nonzero(~small)[0]:
-        js = np.asarray(tree.query_ball_point(cen[i], float(rad[i]) + float(rad.max() if not small.all() else r_small)), dtype=np.int64)
+        js = np.asarray(
+            tree.query_ball_point(cen[i], float(rad[i]) + float(rad.max() if not small.all() else r_small)),
+            dtype=np.int64,
+        )
         js = js[js != i]
         pairs.append(np.c_[np.full(len(js), i), js])
     p = np.concatenate([q for q in pairs if len(q)]) if any(len(q) for q in pairs) else np.zeros((0, 2), np.int64)
@@ -178,7 +192,10 @@ def to_manifold(vertices: np.ndarray, faces: np.ndarray):
 
     # float64 throughout: float32 rounding at patient coordinates (~600 mm) is ~6e-5 mm,
     # enough to fold the near-degenerate triangles booleans produce.
-    mesh = m3.Mesh64(vert_properties=np.array(vertices, dtype=np.float64, order="C"), tri_verts=np.array(faces, dtype=np.uint64, order="C"))
+    mesh = m3.Mesh64(
+        vert_properties=np.array(vertices, dtype=np.float64, order="C"),
+        tri_verts=np.array(faces, dtype=np.uint64, order="C"),
+    )
     return m3.Manifold(mesh)
 
 
@@ -187,7 +204,9 @@ def from_manifold(man) -> tuple[np.ndarray, np.ndarray]:
     return np.array(mesh.vert_properties[:, :3], dtype=np.float64, order="C"), np.array(mesh.tri_verts, dtype=np.int64)
 
 
-def boolean(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], op: str) -> tuple[np.ndarray, np.ndarray]:
+def boolean(
+    a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], op: str
+) -> tuple[np.ndarray, np.ndarray]:
     """``op`` in {"union", "difference", "intersection"} of two closed surfaces."""
     ma, mb = to_manifold(*a), to_manifold(*b)
     out = {"union": ma + mb, "difference": ma - mb, "intersection": ma ^ mb}[op]

@@ -41,8 +41,13 @@ def place_template(tcfg: dict, contours: ContourSet) -> TemplateGrid:
     else:
         axis = probe_axis(tcfg, contours)
         row1 = (float(axis[0]), float(axis[1] - tcfg["row1_height_above_probe"]))
-    return TemplateGrid(columns=tuple(tcfg["columns"]), rows=tuple(tcfg["rows"]), spacing=float(tcfg["hole_spacing"]),
-                        center_column=tcfg["center_column"], row1_xy=row1)
+    return TemplateGrid(
+        columns=tuple(tcfg["columns"]),
+        rows=tuple(tcfg["rows"]),
+        spacing=float(tcfg["hole_spacing"]),
+        center_column=tcfg["center_column"],
+        row1_xy=row1,
+    )
 
 
 def holes_over(tcfg: dict, contours: ContourSet, structure: str) -> dict[str, np.ndarray]:

@@ -24,7 +24,7 @@ def tri_area(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 def tri_edge2(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     """Sums of squared edge lengths of triangles, mm^2 (small for compact, well-shaped triangles)."""
-    return (np.sum((b - a) ** 2, axis=-1) + np.sum((c - b) ** 2, axis=-1) + np.sum((a - c) ** 2, axis=-1))
+    return np.sum((b - a) ** 2, axis=-1) + np.sum((c - b) ** 2, axis=-1) + np.sum((a - c) ** 2, axis=-1)
 
 
 #: Tiling objectives: "area" = Fuchs-Kedem-Uselton's minimum area; "edge" = minimum sum of
@@ -104,9 +104,7 @@ def optimal_strip(p: np.ndarray, q: np.ndarray, cost: str = "edge") -> tuple[lis
     raise ValueError(f"no tiling between loops of {m} and {n} nodes avoids reusing a span edge")
 
 
-def split_loop(
-    xy: np.ndarray, groups: tuple[np.ndarray, np.ndarray]
-) -> tuple[int, int] | None:
+def split_loop(xy: np.ndarray, groups: tuple[np.ndarray, np.ndarray]) -> tuple[int, int] | None:
     """Pick a chord (c1, c2) of loop ``xy`` (m, 2) separating two groups of points.
 
     The chord is taken along the perpendicular bisector of the closest pair of

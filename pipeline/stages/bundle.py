@@ -28,10 +28,10 @@ import logging
 import os
 import platform
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -67,8 +67,12 @@ class BundleConfig:
 
 def configure(scene: Scene) -> BundleConfig:
     salt = os.environ.get(SALT_ENV)
-    return BundleConfig(scene=scene.data, scene_sha256=scene.digest, compression=str(scene.get("bundle.compression")),
-                        salt_id=hashlib.sha256(salt.encode()).hexdigest() if salt else "default")
+    return BundleConfig(
+        scene=scene.data,
+        scene_sha256=scene.digest,
+        compression=str(scene.get("bundle.compression")),
+        salt_id=hashlib.sha256(salt.encode()).hexdigest() if salt else "default",
+    )
 
 
 @dataclass(frozen=True)
@@ -84,8 +88,13 @@ class BundleInfo:
     warnings: tuple[str, ...] = ()
 
     def summary(self) -> dict:
-        return {"file": self.file, "size_mb": self.size_bytes / 2**20, "write_seconds": self.write_seconds,
-                "datasets": self.datasets, "sizes_mb": self.sizes_mb}
+        return {
+            "file": self.file,
+            "size_mb": self.size_bytes / 2**20,
+            "write_seconds": self.write_seconds,
+            "datasets": self.datasets,
+            "sizes_mb": self.sizes_mb,
+        }
 
 
 def study_hash(uids, salt: bytes | None = None) -> tuple[str, str]:
@@ -143,7 +152,9 @@ class _Writer:
         elif arr.ndim >= 1 and arr.nbytes >= tol.bundle_chunk_min_bytes:
             kw["chunks"] = _chunks(path, arr)
             kw["fletcher32"] = True
-            if self.compression == "gzip" and path != "/fem/kinv/block":  # K^-1 is read row by row; it barely compresses
+            if (
+                self.compression == "gzip" and path != "/fem/kinv/block"
+            ):  # K^-1 is read row by row; it barely compresses
                 kw.update(compression="gzip", compression_opts=tol.bundle_gzip_level, shuffle=True)
         ds = self.f.create_dataset(path, data=arr, **kw)
         ds.attrs["sha256"] = sha256_of(check)
@@ -171,10 +182,23 @@ def _materials(scene: dict, m: TetMesh) -> dict[str, np.ndarray]:
     return {k: np.array([float(mats[name][k]) for name in m.region_materials]) for k in keys}
 
 
-def write_bundle(path: Path, *, mesh: TetMesh, contours: ContourSet, surfaces: SurfaceSet, kinv: KinvResult,
-                 tags: VoxelTags, quality: QualityReport, placement: TemplatePlacement, scene: dict, scene_sha256: str, provenance: dict,
-                 build_key: str = "", compression: str = "gzip",
-                 progress: Callable[[str], None] | None = None) -> tuple[int, dict]:
+def write_bundle(
+    path: Path,
+    *,
+    mesh: TetMesh,
+    contours: ContourSet,
+    surfaces: SurfaceSet,
+    kinv: KinvResult,
+    tags: VoxelTags,
+    quality: QualityReport,
+    placement: TemplatePlacement,
+    scene: dict,
+    scene_sha256: str,
+    provenance: dict,
+    build_key: str = "",
+    compression: str = "gzip",
+    progress: Callable[[str], None] | None = None,
+) -> tuple[int, dict]:
     """Write the bundle atomically to ``path``; returns (datasets written, MB per top-level group)."""
     import h5py
 
@@ -232,9 +256,15 @@ def write_bundle(path: Path, *, mesh: TetMesh, contours: ContourSet, surfaces: S
             w.put("/fem/K/indptr", K.indptr.astype(np.int64))
             w.put("/fem/fixed_nodes", np.asarray(kinv.fixed, np.int64))
             c = kinv.checks
-            kattrs = dict(mode=kinv.mode, dtype=str(kinv.block.dtype), method=str(c.get("method", "")),
-                          residual=float(c["residual"]), symmetry_error=float(c["symmetry_error"]),
-                          condition_estimate=float(c["condition_estimate"]), positive_definite=bool(c["positive_definite"]))
+            kattrs = dict(
+                mode=kinv.mode,
+                dtype=str(kinv.block.dtype),
+                method=str(c.get("method", "")),
+                residual=float(c["residual"]),
+                symmetry_error=float(c["symmetry_error"]),
+                condition_estimate=float(c["condition_estimate"]),
+                positive_definite=bool(c["positive_definite"]),
+            )
             if "float32_relative_error" in c:
                 kattrs["float32_relative_error"] = float(c["float32_relative_error"])
             w.group("/fem/kinv", **kattrs)
@@ -258,16 +288,27 @@ def write_bundle(path: Path, *, mesh: TetMesh, contours: ContourSet, surfaces: S
             # template and needle
             grid = placement.grid
             holes = grid.holes()
-            w.group("/template", spacing=float(grid.spacing), center_column=grid.center_column,
-                    row1_xy=np.asarray(grid.row1_xy, np.float64), probe_xy=np.asarray(placement.probe_xy, np.float64))
+            w.group(
+                "/template",
+                spacing=float(grid.spacing),
+                center_column=grid.center_column,
+                row1_xy=np.asarray(grid.row1_xy, np.float64),
+                probe_xy=np.asarray(placement.probe_xy, np.float64),
+            )
             w.put("/template/columns", list(grid.columns))
             w.put("/template/rows", list(grid.rows))
             w.put("/template/hole_names", list(holes))
             w.put("/template/hole_xy", np.array(list(holes.values()), np.float64).reshape(-1, 2))
             w.put("/template/holes_over_target", list(placement.target_holes))
             nd = scene["needle"]
-            w.group("/needle", gauge=int(nd["gauge"]), length=float(nd["length"]), youngs_modulus=float(nd["youngs_modulus"]),
-                    poissons_ratio=float(nd["poissons_ratio"]), sections=int(nd["sections"]))
+            w.group(
+                "/needle",
+                gauge=int(nd["gauge"]),
+                length=float(nd["length"]),
+                youngs_modulus=float(nd["youngs_modulus"]),
+                poissons_ratio=float(nd["poissons_ratio"]),
+                sections=int(nd["sections"]),
+            )
             # surfaces and culled contours
             w.group("/surfaces")
             for s in surfaces.surfaces:
@@ -300,6 +341,7 @@ def write_bundle(path: Path, *, mesh: TetMesh, contours: ContourSet, surfaces: S
                     nonlocal tot
                     if isinstance(o, h5py.Dataset):
                         tot += o.id.get_storage_size()
+
                 if isinstance(obj, h5py.Group):
                     obj.visititems(add)
                 sizes[name] = tot / 2**20
@@ -350,21 +392,53 @@ def provenance_record(ctx) -> dict:
     }
 
 
-@register_stage("bundle", inputs=("extract", "tile", "renumber", "kinv", "tag", "report", "template"), configure=configure,
-                version="2", sink=True, intact=intact)
-def bundle(contours: ContourSet, surfaces: SurfaceSet, m: TetMesh, kinv: KinvResult, tags: VoxelTags,
-           quality: QualityReport, placement: TemplatePlacement, cfg: BundleConfig, *, ctx) -> BundleInfo:
+@register_stage(
+    "bundle",
+    inputs=("extract", "tile", "renumber", "kinv", "tag", "report", "template"),
+    configure=configure,
+    version="2",
+    sink=True,
+    intact=intact,
+)
+def bundle(
+    contours: ContourSet,
+    surfaces: SurfaceSet,
+    m: TetMesh,
+    kinv: KinvResult,
+    tags: VoxelTags,
+    quality: QualityReport,
+    placement: TemplatePlacement,
+    cfg: BundleConfig,
+    *,
+    ctx,
+) -> BundleInfo:
     """Versioned HDF5 bundle (VTKHDF mesh + FEM + tags + images), written atomically."""
     t0 = time.perf_counter()
     out = Path(ctx.outdir) / BUNDLE_FILE_NAME
     _remove_stale(ctx.outdir)
     try:
-        count, sizes = write_bundle(out, mesh=m, contours=contours, surfaces=surfaces, kinv=kinv, tags=tags, quality=quality,
-                                    placement=placement, scene=cfg.scene, scene_sha256=cfg.scene_sha256, provenance=provenance_record(ctx),
-                                    build_key=ctx.key, compression=cfg.compression)
+        count, sizes = write_bundle(
+            out,
+            mesh=m,
+            contours=contours,
+            surfaces=surfaces,
+            kinv=kinv,
+            tags=tags,
+            quality=quality,
+            placement=placement,
+            scene=cfg.scene,
+            scene_sha256=cfg.scene_sha256,
+            provenance=provenance_record(ctx),
+            build_key=ctx.key,
+            compression=cfg.compression,
+        )
     except OSError as exc:
-        raise BundleFormatError(f"cannot write {out}: {exc}", hint="check free disk space and permissions of the output folder") from None
+        raise BundleFormatError(
+            f"cannot write {out}: {exc}", hint="check free disk space and permissions of the output folder"
+        ) from None
     seconds = time.perf_counter() - t0
     size = out.stat().st_size
     log.info("bundle: %s, %.1f MB, %d datasets, %.2f s", out.name, size / 2**20, count, seconds)
-    return BundleInfo(file=out.name, key=ctx.key, size_bytes=size, write_seconds=seconds, datasets=count, sizes_mb=sizes)
+    return BundleInfo(
+        file=out.name, key=ctx.key, size_bytes=size, write_seconds=seconds, datasets=count, sizes_mb=sizes
+    )

@@ -13,7 +13,8 @@ Two methods (scene ``cull.method``):
 Both never go below ``min_nodes`` per loop and refuse a removal whose new edge
 would cross an edge of any loop on the plane (no self-intersections, holes stay
 inside).  A structure may set its own method, threshold and max_deviation
-(``structures.NAME.cull``, merged onto the ``cull`` section).  Written by hand because no library in the stack implements this
+(``structures.NAME.cull``, merged onto the ``cull`` section).  Written by hand because no library in the
+stack implements this
 specific rule (shapely's simplify is Douglas-Peucker, an error bound with no
 spacing criterion); a heap of edge lengths with lazy invalidation makes it
 O(n log n) per loop plus the O(n) crossing test per removal.
@@ -45,7 +46,7 @@ class CullConfig:
     min_nodes: int = 5
     per_structure: tuple[tuple[str, tuple[tuple[str, object], ...]], ...] = ()  # structure -> its own keys
 
-    def for_structure(self, name: str) -> "CullConfig":
+    def for_structure(self, name: str) -> CullConfig:
         """This configuration with a structure's own ``cull`` keys (structures.NAME.cull) applied."""
         own = dict(self.per_structure).get(name)
         return self if not own else replace(self, **dict(own), per_structure=())
@@ -54,8 +55,13 @@ class CullConfig:
 def configure(scene: Scene) -> CullConfig:
     c = scene.get("cull")
     own = tuple((n, tuple(sorted(s["cull"].items()))) for n, s in scene.get("structures").items() if s.get("cull"))
-    return CullConfig(method=c["method"], threshold=float(c["threshold"]), max_deviation=float(c["max_deviation"]),
-                      min_nodes=int(c["min_nodes"]), per_structure=own)
+    return CullConfig(
+        method=c["method"],
+        threshold=float(c["threshold"]),
+        max_deviation=float(c["max_deviation"]),
+        min_nodes=int(c["min_nodes"]),
+        per_structure=own,
+    )
 
 
 def _segments_cross(a: np.ndarray, b: np.ndarray, segs: np.ndarray) -> bool:
@@ -71,7 +77,7 @@ def _segments_cross(a: np.ndarray, b: np.ndarray, segs: np.ndarray) -> bool:
     d2 = orient(a, b, q)
     d3 = orient(p, q, a)
     d4 = orient(p, q, b)
-    eps = tol.duplicate_point ** 2
+    eps = tol.duplicate_point**2
     return bool(np.any((d1 * d2 < -eps) & (d3 * d4 < -eps)))
 
 
@@ -210,17 +216,27 @@ def cull(contours: ContourSet, cfg: CullConfig) -> CullResult:
         st["method"], st["threshold_mm"] = own.method, own.threshold
         structures.append(new)
         stats[s.name] = st
-        log.info("cull %s: %d -> %d nodes, Hausdorff %.2f mm", s.name, st["nodes_before"], st["nodes_after"], st["hausdorff_max_mm"])
+        log.info(
+            "cull %s: %d -> %d nodes, Hausdorff %.2f mm",
+            s.name,
+            st["nodes_before"],
+            st["nodes_after"],
+            st["hausdorff_max_mm"],
+        )
     culled = replace(contours, structures=tuple(structures), warnings=(), notices=())
     return CullResult(contours=culled, original=contours, config=cfg, stats=stats)
 
 
-def node_count_table(contours: ContourSet, thresholds=(3.0, 4.0, 5.0), method: str = "thesis", min_nodes: int = 5) -> dict:
+def node_count_table(
+    contours: ContourSet, thresholds=(3.0, 4.0, 5.0), method: str = "thesis", min_nodes: int = 5
+) -> dict:
     """Thesis-style table: structure -> {"original": n, threshold: n_after, ...}."""
     table: dict[str, dict] = {}
     for s in contours.structures:
         row = {"original": s.n_points}
         for t in thresholds:
-            row[f"{t:g} mm"] = _cull_structure(s, CullConfig(method=method, threshold=t, min_nodes=min_nodes))[0].n_points
+            row[f"{t:g} mm"] = _cull_structure(s, CullConfig(method=method, threshold=t, min_nodes=min_nodes))[
+                0
+            ].n_points
         table[s.name] = row
     return table

@@ -70,6 +70,7 @@ def configure(scene: Scene) -> ExtractConfig:
 
 # ----------------------------------------------------------------------------- discovery
 
+
 def _modality(ds: Any) -> str:
     return str(getattr(ds, "Modality", "") or "").upper()
 
@@ -85,7 +86,9 @@ def _is_image(f: DicomFile) -> bool:
 def _pick_rtstruct(files: PatientFiles, cfg: ExtractConfig) -> DicomFile:
     rts = [f for f in files.files if _is_rtstruct(f)]
     if cfg.rtstruct:
-        chosen = [f for f in rts if f.relpath == cfg.rtstruct or str(getattr(f.dataset, "SOPInstanceUID", "")) == cfg.rtstruct]
+        chosen = [
+            f for f in rts if f.relpath == cfg.rtstruct or str(getattr(f.dataset, "SOPInstanceUID", "")) == cfg.rtstruct
+        ]
         if not chosen:
             names = ", ".join(f.relpath for f in rts) or "none"
             raise DicomInputError(
@@ -96,15 +99,18 @@ def _pick_rtstruct(files: PatientFiles, cfg: ExtractConfig) -> DicomFile:
     if not rts:
         others = sorted({_modality(f.dataset) or "?" for f in files.files})
         raise DicomInputError(
-            f"{files.root}: no RTSTRUCT found ({len(files.files)} DICOM files, modalities: {', '.join(others) or 'none'}; "
+            f"{files.root}: no RTSTRUCT found ({len(files.files)} DICOM files, modalities: "
+            f"{', '.join(others) or 'none'}; "
             f"{len(files.skipped)} non-DICOM files skipped)",
             hint="add the structure set (RTSTRUCT) exported with the images",
         )
     if len(rts) > 1:
-        names = ", ".join(f"{f.relpath} (StructureSetLabel '{getattr(f.dataset, 'StructureSetLabel', '')}')" for f in rts)
+        names = ", ".join(
+            f"{f.relpath} (StructureSetLabel '{getattr(f.dataset, 'StructureSetLabel', '')}')" for f in rts
+        )
         raise DicomInputError(
             f"{files.root}: {len(rts)} RTSTRUCTs found: {names}",
-            hint="name one in scene.toml: [input] rtstruct = \"<file name>\"",
+            hint='name one in scene.toml: [input] rtstruct = "<file name>"',
         )
     return rts[0]
 
@@ -136,7 +142,8 @@ def _pick_series(files: PatientFiles, rt: DicomFile, cfg: ExtractConfig, issues:
     if cfg.series:
         if cfg.series not in by_series:
             raise DicomInputError(
-                f"{files.root}: input.series = '{cfg.series}' is not among the image series found: {', '.join(sorted(by_series)) or 'none'}"
+                f"{files.root}: input.series = '{cfg.series}' is not among the image series found: "
+                f"{', '.join(sorted(by_series)) or 'none'}"
             )
         return by_series[cfg.series]
     if not by_series:
@@ -144,25 +151,31 @@ def _pick_series(files: PatientFiles, rt: DicomFile, cfg: ExtractConfig, issues:
     ref_series, ref_sops = _referenced_series(rt.dataset)
     hits = [uid for uid in by_series if uid in ref_series]
     if not hits:
-        hits = [uid for uid, fs in by_series.items() if any(str(getattr(f.dataset, "SOPInstanceUID", "")) in ref_sops for f in fs)]
+        hits = [
+            uid
+            for uid, fs in by_series.items()
+            if any(str(getattr(f.dataset, "SOPInstanceUID", "")) in ref_sops for f in fs)
+        ]
     if len(hits) == 1:
         return by_series[hits[0]]
     if len(by_series) == 1:
         uid = next(iter(by_series))
         if ref_series and uid not in ref_series:
             issues.repairable(
-                f"{rt.relpath}: the RTSTRUCT references series {sorted(ref_series)}, but the only image series is {uid}; using it",
+                f"{rt.relpath}: the RTSTRUCT references series {sorted(ref_series)}, but the only image series is "
+                f"{uid}; using it",
                 DicomInputError,
             )
         return by_series[uid]
     listing = "; ".join(f"{uid} ({_modality(fs[0].dataset)}, {len(fs)} files)" for uid, fs in sorted(by_series.items()))
     raise DicomInputError(
         f"{files.root}: several image series and the RTSTRUCT references none of them uniquely: {listing}",
-        hint="name one in scene.toml: [input] series = \"<SeriesInstanceUID>\"",
+        hint='name one in scene.toml: [input] series = "<SeriesInstanceUID>"',
     )
 
 
 # ----------------------------------------------------------------------------- image geometry
+
 
 def _float_list(value: Any, n: int, what: str, where: str) -> np.ndarray:
     try:
@@ -188,23 +201,29 @@ def _image_geometry(series: list[DicomFile], issues: Issues) -> ReferenceImages:
             if tag not in ds:
                 raise DicomInputError(
                     f"{f.relpath}: image has no {tag}; brachyprep needs positioned slices",
-                    hint="export the images with patient geometry (ImagePositionPatient/ImageOrientationPatient/PixelSpacing)",
+                    hint="export the images with patient geometry "
+                    "(ImagePositionPatient/ImageOrientationPatient/PixelSpacing)",
                 )
     iop = _float_list(first.dataset.ImageOrientationPatient, 6, "ImageOrientationPatient", where0)
     for f in series[1:]:
         other = _float_list(f.dataset.ImageOrientationPatient, 6, "ImageOrientationPatient", f.relpath)
         if np.max(np.abs(other - iop)) > tol.orientation_orthonormal:
             raise DicomInputError(
-                f"{f.relpath}: ImageOrientationPatient {other.tolist()} differs from {where0}'s {iop.tolist()}; slices must be parallel"
+                f"{f.relpath}: ImageOrientationPatient {other.tolist()} differs from {where0}'s {iop.tolist()}; slices "
+                "must be parallel"
             )
     rows, cols = int(first.dataset.Rows), int(first.dataset.Columns)
     spacing = _float_list(first.dataset.PixelSpacing, 2, "PixelSpacing", where0)
     for f in series[1:]:
         if (int(f.dataset.Rows), int(f.dataset.Columns)) != (rows, cols):
-            raise DicomInputError(f"{f.relpath}: image size {f.dataset.Rows}x{f.dataset.Columns} differs from {rows}x{cols} in {where0}")
+            raise DicomInputError(
+                f"{f.relpath}: image size {f.dataset.Rows}x{f.dataset.Columns} differs from {rows}x{cols} in {where0}"
+            )
         sp = _float_list(f.dataset.PixelSpacing, 2, "PixelSpacing", f.relpath)
         if np.max(np.abs(sp - spacing)) > tol.pixel_spacing_match:
-            raise DicomInputError(f"{f.relpath}: PixelSpacing {sp.tolist()} differs from {spacing.tolist()} in {where0}")
+            raise DicomInputError(
+                f"{f.relpath}: PixelSpacing {sp.tolist()} differs from {spacing.tolist()} in {where0}"
+            )
     ipp = np.array([_float_list(f.dataset.ImagePositionPatient, 3, "ImagePositionPatient", f.relpath) for f in series])
     normal = np.cross(iop[:3], iop[3:])
     along = ipp @ normal
@@ -245,6 +264,7 @@ def _image_geometry(series: list[DicomFile], issues: Issues) -> ReferenceImages:
 
 # ----------------------------------------------------------------------------- contours
 
+
 @dataclass
 class _RawContour:
     points: np.ndarray  # (m, 3) patient mm
@@ -257,15 +277,22 @@ def _roi_tables(rt: DicomFile) -> tuple[dict[int, tuple[str, str]], dict[int, li
     ds = rt.dataset
     problems: list[str] = []
     if "StructureSetROISequence" not in ds:
-        raise DicomInputError(f"{rt.relpath}: RTSTRUCT has no StructureSetROISequence (damaged file)", hint="re-export the structure set")
+        raise DicomInputError(
+            f"{rt.relpath}: RTSTRUCT has no StructureSetROISequence (damaged file)", hint="re-export the structure set"
+        )
     if "ROIContourSequence" not in ds:
-        raise DicomInputError(f"{rt.relpath}: RTSTRUCT has no ROIContourSequence (damaged file)", hint="re-export the structure set")
+        raise DicomInputError(
+            f"{rt.relpath}: RTSTRUCT has no ROIContourSequence (damaged file)", hint="re-export the structure set"
+        )
     rois: dict[int, tuple[str, str]] = {}
     for item in ds.StructureSetROISequence:
         if "ROINumber" not in item:
             problems.append(f"{rt.relpath}: a StructureSetROISequence item has no ROINumber; ignored")
             continue
-        rois[int(item.ROINumber)] = (str(getattr(item, "ROIName", f"ROI {item.ROINumber}")), str(getattr(item, "ReferencedFrameOfReferenceUID", "")))
+        rois[int(item.ROINumber)] = (
+            str(getattr(item, "ROIName", f"ROI {item.ROINumber}")),
+            str(getattr(item, "ReferencedFrameOfReferenceUID", "")),
+        )
     contours: dict[int, list[_RawContour]] = defaultdict(list)
     for rc in ds.ROIContourSequence:
         if "ReferencedROINumber" not in rc:
@@ -273,7 +300,10 @@ def _roi_tables(rt: DicomFile) -> tuple[dict[int, tuple[str, str]], dict[int, li
             continue
         num = int(rc.ReferencedROINumber)
         if num not in rois:
-            problems.append(f"{rt.relpath}: ROIContourSequence references ROI number {num}, which StructureSetROISequence does not define; ignored")
+            problems.append(
+                f"{rt.relpath}: ROIContourSequence references ROI number {num}, which StructureSetROISequence does not "
+                "define; ignored"
+            )
             continue
         name = rois[num][0]
         for k, c in enumerate(getattr(rc, "ContourSequence", []) or []):
@@ -283,7 +313,9 @@ def _roi_tables(rt: DicomFile) -> tuple[dict[int, tuple[str, str]], dict[int, li
                 problems.append(f"{origin}: no ContourData; dropped")
                 continue
             try:
-                flat = np.array([float(v) for v in (data if not isinstance(data, (str, bytes)) else [data])], dtype=np.float64)
+                flat = np.array(
+                    [float(v) for v in (data if not isinstance(data, (str, bytes)) else [data])], dtype=np.float64
+                )
             except (TypeError, ValueError):
                 problems.append(f"{origin}: ContourData is not numeric; dropped")
                 continue
@@ -292,7 +324,10 @@ def _roi_tables(rt: DicomFile) -> tuple[dict[int, tuple[str, str]], dict[int, li
                 continue
             declared = getattr(c, "NumberOfContourPoints", None)
             if declared is not None and int(declared) != len(flat) // 3:
-                problems.append(f"{origin}: NumberOfContourPoints = {int(declared)} but ContourData holds {len(flat) // 3} points; using ContourData")
+                problems.append(
+                    f"{origin}: NumberOfContourPoints = {int(declared)} but ContourData holds {len(flat) // 3} points; "
+                    "using ContourData"
+                )
             kind = str(getattr(c, "ContourGeometricType", "CLOSED_PLANAR") or "CLOSED_PLANAR").upper()
             contours[num].append(_RawContour(points=flat.reshape(-1, 3), kind=kind, origin=origin))
     return rois, contours, problems
@@ -415,8 +450,15 @@ def _nest(loops: list[tuple[np.ndarray, str]]) -> tuple[Loop, ...]:
     return tuple(out)
 
 
-def _structure(spec: StructureSpec, rois: dict[int, tuple[str, str]], raw: dict[int, list[_RawContour]],
-               pfs: np.ndarray, images: ReferenceImages | None, rt: DicomFile, issues: Issues) -> Structure | None:
+def _structure(
+    spec: StructureSpec,
+    rois: dict[int, tuple[str, str]],
+    raw: dict[int, list[_RawContour]],
+    pfs: np.ndarray,
+    images: ReferenceImages | None,
+    rt: DicomFile,
+    issues: Issues,
+) -> Structure | None:
     matches = [n for n, (name, _) in sorted(rois.items()) if normalise_name(name) in spec.aliases]
     available = ", ".join(f"'{name}'" + ("" if raw.get(n) else " (empty)") for n, (name, _) in sorted(rois.items()))
     nonempty = [n for n in matches if raw.get(n)]
@@ -429,11 +471,20 @@ def _structure(spec: StructureSpec, rois: dict[int, tuple[str, str]], raw: dict[
         return None
     num = nonempty[0]
     if len(nonempty) > 1:
-        issues.repairable(f"{rt.relpath}: structure '{spec.name}' matches ROIs {[rois[n][0] for n in nonempty]}; using '{rois[num][0]}'")
-    roi_name, roi_for = rois[num]
-    if images is not None and roi_for and images.geometry.frame_of_reference_uid and roi_for != images.geometry.frame_of_reference_uid:
         issues.repairable(
-            f"{rt.relpath}: ROI '{roi_name}' frame of reference {roi_for} differs from the image series' {images.geometry.frame_of_reference_uid}",
+            f"{rt.relpath}: structure '{spec.name}' matches ROIs {[rois[n][0] for n in nonempty]}; using "
+            f"'{rois[num][0]}'"
+        )
+    roi_name, roi_for = rois[num]
+    if (
+        images is not None
+        and roi_for
+        and images.geometry.frame_of_reference_uid
+        and roi_for != images.geometry.frame_of_reference_uid
+    ):
+        issues.repairable(
+            f"{rt.relpath}: ROI '{roi_name}' frame of reference {roi_for} differs from the image series' "
+            f"{images.geometry.frame_of_reference_uid}",
             DicomInputError,
             hint="export the structure set together with its images",
         )
@@ -456,7 +507,8 @@ def _structure(spec: StructureSpec, rois: dict[int, tuple[str, str]], raw: dict[
         zspread = float(np.ptp(local[:, 2]))
         if zspread > tol.plane_merge:
             issues.repairable(
-                f"{c.origin}: contour is not parallel to the image slices (spans {zspread:.2f} mm along the slice normal); dropped",
+                f"{c.origin}: contour is not parallel to the image slices (spans {zspread:.2f} mm along the slice "
+                "normal); dropped",
                 hint="oblique contours need an image series of the same orientation",
             )
             continue
@@ -467,13 +519,18 @@ def _structure(spec: StructureSpec, rois: dict[int, tuple[str, str]], raw: dict[
         n_near += int(np.sum(steps < tol.near_duplicate_point))
         loops.append((float(np.mean(local[:, 2])), xy, c.origin))
     if n_near:
-        issues.notice(f"ROI '{roi_name}': {n_near} near-duplicate point pair(s) closer than {tol.near_duplicate_point} mm (double clicks); culling removes them")
+        issues.notice(
+            f"ROI '{roi_name}': {n_near} near-duplicate point pair(s) closer than {tol.near_duplicate_point} mm "
+            "(double clicks); culling removes them"
+        )
     marker_pts = np.concatenate(markers) if markers else np.zeros((0, 3))
     if not loops:
         msg = f"{rt.relpath}: structure '{spec.name}' (ROI '{roi_name}') has no usable closed contour"
         if spec.required:
-            raise ContourError(msg + (f" (only {len(marker_pts)} marker points)" if len(marker_pts) else ""),
-                               hint="check the ROI's ContourGeometricType and points")
+            raise ContourError(
+                msg + (f" (only {len(marker_pts)} marker points)" if len(marker_pts) else ""),
+                hint="check the ROI's ContourGeometricType and points",
+            )
         if len(marker_pts):
             issues.notice(msg + f"; kept as {len(marker_pts)} marker point(s) only")
             return Structure(name=spec.name, roi_name=roi_name, roi_number=num, planes=(), markers=marker_pts)
@@ -483,7 +540,10 @@ def _structure(spec: StructureSpec, rois: dict[int, tuple[str, str]], raw: dict[
     _check_against_images(spec, roi_name, planes, images, rt, issues)
     _check_gaps(spec, roi_name, planes, images, rt, issues)
     return Structure(
-        name=spec.name, roi_name=roi_name, roi_number=num, planes=tuple(planes),
+        name=spec.name,
+        roi_name=roi_name,
+        roi_number=num,
+        planes=tuple(planes),
         markers=marker_pts,
     )
 
@@ -513,7 +573,8 @@ def _check_against_images(spec, roi_name, planes, images, rt, issues) -> None:
     if outside:
         z0, d0 = max(outside, key=lambda t: t[1])
         issues.repairable(
-            f"{rt.relpath}: ROI '{roi_name}': {len(outside)} of {len(planes)} contour planes lie outside the reference image "
+            f"{rt.relpath}: ROI '{roi_name}': {len(outside)} of {len(planes)} contour planes lie outside the reference "
+            "image "
             f"(worst z = {z0:.2f} mm, {d0:.1f} mm beyond it)",
             hint="check that the RTSTRUCT belongs to this image series",
         )
@@ -565,7 +626,8 @@ def extract(files: PatientFiles, cfg: ExtractConfig) -> ContourSet:
         images = None
         pfs = _frame_without_images(raw)
         issues.repairable(
-            f"{files.root}: no image series (US/CT/MR) found; scene frame from the contour planes, and tagging will have no voxels",
+            f"{files.root}: no image series (US/CT/MR) found; scene frame from the contour planes, and tagging will "
+            "have no voxels",
             DicomInputError,
             hint="add the TRUS/CT series the contours were drawn on",
         )
@@ -577,7 +639,13 @@ def extract(files: PatientFiles, cfg: ExtractConfig) -> ContourSet:
         s = _structure(spec, rois, raw, pfs, images, rt, issues)
         if s is not None:
             structures.append(s)
-    study = sorted({str(getattr(f.dataset, "StudyInstanceUID", "")) for f in ([rt] + (series or [])) if "StudyInstanceUID" in f.dataset})
+    study = sorted(
+        {
+            str(getattr(f.dataset, "StudyInstanceUID", ""))
+            for f in ([rt] + (series or []))
+            if "StudyInstanceUID" in f.dataset
+        }
+    )
     return ContourSet(
         structures=tuple(structures),
         patient_from_scene=pfs,

@@ -59,7 +59,9 @@ def configure(scene: Scene) -> KinvConfig:
     k = scene.get("kinv")
     return KinvConfig(
         materials=tuple((n, float(m["youngs_modulus"]), float(m["poissons_ratio"])) for n, m in sorted(mats.items())),
-        mode=k["mode"], dtype=k["dtype"], reach=float(k["reach"]),
+        mode=k["mode"],
+        dtype=k["dtype"],
+        reach=float(k["reach"]),
     )
 
 
@@ -80,8 +82,15 @@ class KinvResult:
     warnings: tuple[str, ...] = ()
 
     def summary(self) -> dict:
-        return {"mode": self.mode, "dtype": str(self.block.dtype), "columns": int(self.block.shape[1]),
-                "nodes": int(len(self.nodes)), "block_mb": self.block.nbytes / 2**20, "seconds": self.seconds, **self.checks}
+        return {
+            "mode": self.mode,
+            "dtype": str(self.block.dtype),
+            "columns": int(self.block.shape[1]),
+            "nodes": int(len(self.nodes)),
+            "block_mb": self.block.nbytes / 2**20,
+            "seconds": self.seconds,
+            **self.checks,
+        }
 
 
 def _rigidly_fixed(points: np.ndarray, nodes: np.ndarray) -> bool:
@@ -164,7 +173,7 @@ def solve_columns(K: sp.csr_matrix, nodes: np.ndarray, chunk: int = tol.kinv_sol
     dofs = fem.node_dofs(nodes)
     X = np.empty((K.shape[0], len(dofs)))
     for a in range(0, len(dofs), chunk):
-        X[:, a:a + chunk] = lu.solve(fem.unit_columns(K.shape[0], dofs[a:a + chunk]))
+        X[:, a : a + chunk] = lu.solve(fem.unit_columns(K.shape[0], dofs[a : a + chunk]))
     return X, lu
 
 
@@ -185,8 +194,10 @@ def dense_inverse(K: sp.csr_matrix, max_threaded_rows: int = tol.dense_threaded_
     with threadpool_limits(limits=limit, user_api="blas"):
         c, info = lapack.dpotrf(A, lower=True, overwrite_a=True, clean=False)
         if info != 0:
-            raise FemError(f"K is not positive definite (Cholesky failed at row {info})",
-                           hint="check the materials (E > 0, nu < 0.5) and the fixed nodes")
+            raise FemError(
+                f"K is not positive definite (Cholesky failed at row {info})",
+                hint="check the materials (E > 0, nu < 0.5) and the fixed nodes",
+            )
         X, info = lapack.dpotri(c, lower=True, overwrite_c=True)
     if info != 0:
         raise FemError(f"K^-1 from the Cholesky factor failed (LAPACK info {info})")
@@ -204,8 +215,8 @@ def _residual(K: sp.csr_matrix, X: np.ndarray, dofs: np.ndarray, chunk: int = to
     """||K X - E|| / ||E|| over the stored columns (E the unit columns at dofs), chunked."""
     sq = 0.0
     for a in range(0, len(dofs), chunk):
-        R = K @ X[:, a:a + chunk]
-        R[dofs[a:a + chunk], np.arange(R.shape[1])] -= 1.0
+        R = K @ X[:, a : a + chunk]
+        R[dofs[a : a + chunk], np.arange(R.shape[1])] -= 1.0
         sq += float(np.sum(R * R))
     return float(np.sqrt(sq) / np.sqrt(len(dofs)))
 
@@ -220,14 +231,23 @@ def kinv(m: TetMesh, placement: TemplatePlacement, cfg: KinvConfig) -> KinvResul
     nu = np.array([mats[mats_name][1] for mats_name in m.region_materials])[m.region]
     floating = _components_without_fixed(m)
     if floating:
-        raise FemError(f"region(s) {', '.join(floating)} are not held: fewer than 6 independent constraints "
-                       "(no fixed nodes, or a part hanging on the rest by a node or an edge)",
-                       hint="fix nodes on them (fixed.method), mesh them as one body with their neighbour, or leave them out of the scene")
+        raise FemError(
+            f"region(s) {', '.join(floating)} are not held: fewer than 6 independent constraints "
+            "(no fixed nodes, or a part hanging on the rest by a node or an edge)",
+            hint="fix nodes on them (fixed.method), mesh them as one body with their neighbour, or leave them out of "
+            "the scene",
+        )
     used_E = np.unique(E)
     if used_E.max() / used_E.min() > tol.stiffness_ratio_warn:
-        warnings.append(f"stiffness ratio {used_E.max() / used_E.min():.3g} between regions: K is ill-conditioned; check the residual")
+        warnings.append(
+            f"stiffness ratio {used_E.max() / used_E.min():.3g} between regions: K is ill-conditioned; check the "
+            "residual"
+        )
     if nu.max() >= tol.nearly_incompressible:
-        warnings.append(f"Poisson's ratio {nu.max():g}: linear tetrahedra lock when nearly incompressible (too stiff); the residual is still checked")
+        warnings.append(
+            f"Poisson's ratio {nu.max():g}: linear tetrahedra lock when nearly incompressible (too stiff); the "
+            "residual is still checked"
+        )
     K = fem.apply_dirichlet(fem.assemble_stiffness(m.points, m.tets, E, nu), m.fixed)
     if cfg.mode == "full":
         nodes = np.arange(len(m.points))
@@ -254,12 +274,28 @@ def kinv(m: TetMesh, placement: TemplatePlacement, cfg: KinvConfig) -> KinvResul
         raise FemError("K^-1 has non-finite entries: the system is singular", hint="check fixed nodes and materials")
     if residual > tol.kinv_residual:
         warnings.append(f"K^-1 relative residual {residual:.2e} exceeds {tol.kinv_residual:.0e}")
-    checks = {"method": method, "residual": residual, "symmetry_error": sym, "positive_definite": pd, "condition_estimate": cond}
+    checks = {
+        "method": method,
+        "residual": residual,
+        "symmetry_error": sym,
+        "positive_definite": pd,
+        "condition_estimate": cond,
+    }
     block = X
     if cfg.dtype == "float32":
         block = X.astype(np.float32)
         checks["float32_relative_error"] = float(np.linalg.norm(block - X) / np.linalg.norm(X))
     seconds = time.perf_counter() - t0
-    log.info("kinv: %s mode, %d columns, residual %.2e, cond ~%.2e, %.2f s", cfg.mode, X.shape[1], residual, cond, seconds)
-    return KinvResult(K=K, fixed=m.fixed, mode=cfg.mode, nodes=nodes, block=block, checks=checks, seconds=seconds,
-                      warnings=tuple(warnings))
+    log.info(
+        "kinv: %s mode, %d columns, residual %.2e, cond ~%.2e, %.2f s", cfg.mode, X.shape[1], residual, cond, seconds
+    )
+    return KinvResult(
+        K=K,
+        fixed=m.fixed,
+        mode=cfg.mode,
+        nodes=nodes,
+        block=block,
+        checks=checks,
+        seconds=seconds,
+        warnings=tuple(warnings),
+    )

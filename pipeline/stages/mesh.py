@@ -81,13 +81,22 @@ def configure(scene: Scene) -> MeshConfig:
         surfaces=tuple((n, s.get("surface", m["surface"])) for n, s in st.items()),
         materials=(("box", box["material"]),) + tuple((n, s["material"]) for n, s in st.items()),
         inside=tuple((n, s["inside"]) for n, s in st.items() if s.get("inside")),
-        box_size=float(box["element_size"]), box_far_size=float(box["far_element_size"]),
-        box_grading=tuple(float(x) for x in box["grading_distance"]), box_inplane=box["inplane"], box_inplane_margin=float(box["inplane_margin"]),
-        box_axial_margin=float(box["axial_margin"]), box_clearance=float(box["min_clearance"]), algorithm=m["algorithm"], optimize=bool(m["optimize"]),
-        repair=bool(m["repair"]), fallback=m["fallback"],
-        fixed_method=fx["method"], patch_radius=float(fx["patch_radius"]),
+        box_size=float(box["element_size"]),
+        box_far_size=float(box["far_element_size"]),
+        box_grading=tuple(float(x) for x in box["grading_distance"]),
+        box_inplane=box["inplane"],
+        box_inplane_margin=float(box["inplane_margin"]),
+        box_axial_margin=float(box["axial_margin"]),
+        box_clearance=float(box["min_clearance"]),
+        algorithm=m["algorithm"],
+        optimize=bool(m["optimize"]),
+        repair=bool(m["repair"]),
+        fallback=m["fallback"],
+        fixed_method=fx["method"],
+        patch_radius=float(fx["patch_radius"]),
         box_faces=tuple(fx["box_faces"]),
-        corridor_size=m["needle_corridor_size"], corridor_reach=float(scene.get("kinv.reach")),
+        corridor_size=m["needle_corridor_size"],
+        corridor_reach=float(scene.get("kinv.reach")),
     )
 
 
@@ -116,9 +125,13 @@ class MeshResult:
 
     def summary(self) -> dict:
         return {
-            "nodes": int(len(self.points)), "tets": int(len(self.tets)), "fixed_nodes": int(len(self.fixed)),
-            "box_mm": self.box.tolist(), "regions": {n: int(np.sum(self.region == i)) for i, n in enumerate(self.region_names)},
-            "surfaces": self.surface_report, "seconds": self.seconds,
+            "nodes": int(len(self.points)),
+            "tets": int(len(self.tets)),
+            "fixed_nodes": int(len(self.fixed)),
+            "box_mm": self.box.tolist(),
+            "regions": {n: int(np.sum(self.region == i)) for i, n in enumerate(self.region_names)},
+            "surfaces": self.surface_report,
+            "seconds": self.seconds,
         }
 
 
@@ -148,8 +161,9 @@ def box_bounds(surfaces: SurfaceSet, cfg: MeshConfig, warnings: list[str], grown
         for ax in range(3):
             if smin[ax] < lo[ax] or smax[ax] > hi[ax]:
                 raise MeshingError(
-                    f"structure '{s.name}' crosses the box along {names[ax]} ({smin[ax]:.1f}..{smax[ax]:.1f} mm, box {lo[ax]:.1f}..{hi[ax]:.1f} mm)",
-                    hint="set box.inplane = \"structures\" or enlarge box.axial_margin",
+                    f"structure '{s.name}' crosses the box along {names[ax]} ({smin[ax]:.1f}..{smax[ax]:.1f} mm, box "
+                    f"{lo[ax]:.1f}..{hi[ax]:.1f} mm)",
+                    hint='set box.inplane = "structures" or enlarge box.axial_margin',
                 )
     lo0, hi0 = lo.copy(), hi.copy()
     lo = np.minimum(lo, allv.min(axis=0) - cfg.box_clearance)
@@ -157,13 +171,20 @@ def box_bounds(surfaces: SurfaceSet, cfg: MeshConfig, warnings: list[str], grown
     for ax in range(3):
         for face, d in ((f"{names[ax]}min", lo0[ax] - lo[ax]), (f"{names[ax]}max", hi[ax] - hi0[ax])):
             if d > 0:
-                log.info("mesh: box grown by %.2f mm at %s to keep box.min_clearance = %g mm around the structures", d, face, cfg.box_clearance)
+                log.info(
+                    "mesh: box grown by %.2f mm at %s to keep box.min_clearance = %g mm around the structures",
+                    d,
+                    face,
+                    cfg.box_clearance,
+                )
                 if grown is not None:
                     grown[face] = float(d)
     return np.stack([lo, hi])
 
 
-def _remesh_volume_preserving(tiled: tuple[np.ndarray, np.ndarray], size: float, name: str) -> tuple[np.ndarray, np.ndarray]:
+def _remesh_volume_preserving(
+    tiled: tuple[np.ndarray, np.ndarray], size: float, name: str
+) -> tuple[np.ndarray, np.ndarray]:
     """Remesh at the element size, then give back the volume the new chords cut off.
 
     New vertices lie on the tiled facets, so every new triangle spanning a tiled edge cuts a
@@ -177,8 +198,10 @@ def _remesh_volume_preserving(tiled: tuple[np.ndarray, np.ndarray], size: float,
     try:
         pts, tris = gmshio.remesh_surface(*tiled, size)
     except MeshingError as exc:
-        raise MeshingError(f"structure '{name}': surface = \"remesh\": {exc.message}",
-                           hint=f"set structures.{name}.surface = \"keep\" (the tiled triangles)") from None
+        raise MeshingError(
+            f"structure '{name}': surface = \"remesh\": {exc.message}",
+            hint=f'set structures.{name}.surface = "keep" (the tiled triangles)',
+        ) from None
     if surfcheck.volume(pts, tris) < 0:
         tris = tris[:, ::-1].copy()
     for _ in range(tol.remesh_volume_iterations):
@@ -191,8 +214,12 @@ def _remesh_volume_preserving(tiled: tuple[np.ndarray, np.ndarray], size: float,
         area = float(np.linalg.norm(fn, axis=1).sum())
         delta = (v0 - surfcheck.volume(pts, tris)) / area
         pts = pts + delta * vn
-    log.info("mesh: %s remeshed at %.2f mm: volume change %+.3f%% after the normal correction",
-             name, size, 100.0 * (surfcheck.volume(pts, tris) - v0) / v0)
+    log.info(
+        "mesh: %s remeshed at %.2f mm: volume change %+.3f%% after the normal correction",
+        name,
+        size,
+        100.0 * (surfcheck.volume(pts, tris) - v0) / v0,
+    )
     return pts, tris
 
 
@@ -200,11 +227,17 @@ def _surface_deviation(new: tuple[np.ndarray, np.ndarray], old: tuple[np.ndarray
     d1 = np.abs(surfcheck.clearance_inside(new[0], *old))
     d2 = np.abs(surfcheck.clearance_inside(old[0], *new))
     v0, v1 = surfcheck.volume(*old), surfcheck.volume(*new)
-    return {"hausdorff_mm": float(max(d1.max(), d2.max())), "mean_mm": float(np.concatenate([d1, d2]).mean()),
-            "volume_change_pct": 100.0 * (v1 - v0) / v0, "triangles": int(len(new[1]))}
+    return {
+        "hausdorff_mm": float(max(d1.max(), d2.max())),
+        "mean_mm": float(np.concatenate([d1, d2]).mean()),
+        "volume_change_pct": 100.0 * (v1 - v0) / v0,
+        "triangles": int(len(new[1])),
+    }
 
 
-def fixed_nodes(points: np.ndarray, interfaces: dict[str, np.ndarray], box: np.ndarray, cfg: MeshConfig, first: str) -> np.ndarray:
+def fixed_nodes(
+    points: np.ndarray, interfaces: dict[str, np.ndarray], box: np.ndarray, cfg: MeshConfig, first: str
+) -> np.ndarray:
     """Dirichlet node indices (see module docstring)."""
     if cfg.fixed_method == "box_faces":
         lo, hi = box
@@ -223,8 +256,9 @@ def fixed_nodes(points: np.ndarray, interfaces: dict[str, np.ndarray], box: np.n
         out = surf_nodes[np.linalg.norm(p - anchor, axis=1) <= cfg.patch_radius]
     if len(out) < 3 or np.linalg.matrix_rank(points[out] - points[out].mean(axis=0), tol=tol.fixed_face) < 2:
         raise MeshingError(
-            f"fixed.method = {cfg.fixed_method}: only {len(out)} fixed node(s), not enough to hold the model (need 3 not on one line)",
-            hint="enlarge fixed.patch_radius or use fixed.method = \"box_faces\"",
+            f"fixed.method = {cfg.fixed_method}: only {len(out)} fixed node(s), not enough to hold the model (need 3 "
+            "not on one line)",
+            hint='enlarge fixed.patch_radius or use fixed.method = "box_faces"',
         )
     return out
 
@@ -235,13 +269,18 @@ def _corridor(surfaces: SurfaceSet, cfg: MeshConfig, placement: TemplatePlacemen
     target = placement.target
     holes = placement.target_xy()
     if not holes:
-        raise MeshingError(f"mesh.needle_corridor_size: no template hole lies over structure '{target}'",
-                           hint="check template.row1_position / template.probe_axis")
+        raise MeshingError(
+            f"mesh.needle_corridor_size: no template hole lies over structure '{target}'",
+            hint="check template.row1_position / template.probe_axis",
+        )
     surf = surfaces.surface(target)
     corridor = gmshio.Corridor(
         paths=tuple((float(x), float(y)) for x, y in holes.values()),
-        z0=float(surf.vertices[:, 2].min()), z1=float(surf.vertices[:, 2].max()),
-        size=float(cfg.corridor_size), reach=cfg.corridor_reach, volume=1,
+        z0=float(surf.vertices[:, 2].min()),
+        z1=float(surf.vertices[:, 2].max()),
+        size=float(cfg.corridor_size),
+        reach=cfg.corridor_reach,
+        volume=1,
     )
     return corridor, {"holes": sorted(holes), "size_mm": corridor.size, "reach_mm": corridor.reach}
 
@@ -266,8 +305,9 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
                 hint=f"leave '{b}' out of the scene, or correct the contours so they keep apart",
             )
     attractors = np.concatenate([s.vertices for s in surfaces.surfaces])
-    grading = gmshio.Grading(points=attractors, near=cfg.box_size, far=cfg.box_far_size,
-                             start=cfg.box_grading[0], end=cfg.box_grading[1])
+    grading = gmshio.Grading(
+        points=attractors, near=cfg.box_size, far=cfg.box_far_size, start=cfg.box_grading[0], end=cfg.box_grading[1]
+    )
     surf_list = [gmshio.box_surface(box, grading)]
     report = {}
     modes = dict(cfg.surfaces)
@@ -276,26 +316,41 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
         new = _remesh_volume_preserving(tiled, sizes[s.name], s.name) if modes[s.name] == "remesh" else tiled
         check = surfcheck.check_surface(*new)
         if not check.ok:
-            raise MeshingError(f"structure '{s.name}': the remeshed surface is {'; '.join(check.problems())}",
-                               hint=f"set structures.{s.name}.surface = \"keep\"")
+            raise MeshingError(
+                f"structure '{s.name}': the remeshed surface is {'; '.join(check.problems())}",
+                hint=f'set structures.{s.name}.surface = "keep"',
+            )
         report[s.name] = _surface_deviation(new, tiled)
         if abs(report[s.name]["volume_change_pct"]) > tol.remesh_volume_change_pct:
-            warnings.append(f"structure '{s.name}': remeshing changed its volume by {report[s.name]['volume_change_pct']:+.2f}% "
-                            f"after the volume correction; set structures.{s.name}.surface = \"keep\" to mesh the tiled surface")
+            warnings.append(
+                f"structure '{s.name}': remeshing changed its volume by {report[s.name]['volume_change_pct']:+.2f}% "
+                f'after the volume correction; set structures.{s.name}.surface = "keep" to mesh the tiled surface'
+            )
         surf_list.append(new)
     volumes = [gmshio.VolumeSpec("box", 0, tuple(1 + i for i, n in enumerate(names) if n not in inside), cfg.box_size)]
     for i, n in enumerate(names):
-        volumes.append(gmshio.VolumeSpec(n, 1 + i, tuple(1 + j for j, m in enumerate(names) if inside.get(m) == n), sizes[n]))
+        volumes.append(
+            gmshio.VolumeSpec(n, 1 + i, tuple(1 + j for j, m in enumerate(names) if inside.get(m) == n), sizes[n])
+        )
     corridor, corridor_info = (None, {})
     if cfg.corridor_size is not None:
         if placement.target != names[0]:
-            raise MeshingError(f"the template was placed for structure '{placement.target}' but the first meshed "
-                               f"structure is '{names[0]}'", hint="list the target structure first in the scene")
+            raise MeshingError(
+                f"the template was placed for structure '{placement.target}' but the first meshed "
+                f"structure is '{names[0]}'",
+                hint="list the target structure first in the scene",
+            )
         corridor, corridor_info = _corridor(surfaces, cfg, placement)
+
     def volume_mesh(algorithm: str):
         out = gmshio.mesh_regions(
-            surf_list, volumes, algorithm=algorithm, optimize=cfg.optimize, size_max=max(cfg.box_size, cfg.box_far_size),
-            corridor=corridor, grading=grading if cfg.box_far_size > cfg.box_size else None,
+            surf_list,
+            volumes,
+            algorithm=algorithm,
+            optimize=cfg.optimize,
+            size_max=max(cfg.box_size, cfg.box_far_size),
+            corridor=corridor,
+            grading=grading if cfg.box_far_size > cfg.box_size else None,
         )
         if not cfg.repair:
             return out, None
@@ -311,10 +366,20 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
             # surfaces meshed by the fallback algorithm are kept instead when that is better.
             alt, alt_rep = volume_mesh(cfg.fallback)
             better = (alt_rep.bad_after, -alt_rep.min_dihedral_after) < (rep.bad_after, -rep.min_dihedral_after)
-            report["fallback"] = {"algorithm": cfg.fallback, "poor_tets": alt_rep.bad_after, "kept": bool(better),
-                                  "poor_tets_of_" + cfg.algorithm: rep.bad_after}
-            log.info("mesh: %s left %d poor tets after the repair; %s leaves %d: keeping %s", cfg.algorithm, rep.bad_after,
-                     cfg.fallback, alt_rep.bad_after, cfg.fallback if better else cfg.algorithm)
+            report["fallback"] = {
+                "algorithm": cfg.fallback,
+                "poor_tets": alt_rep.bad_after,
+                "kept": bool(better),
+                "poor_tets_of_" + cfg.algorithm: rep.bad_after,
+            }
+            log.info(
+                "mesh: %s left %d poor tets after the repair; %s leaves %d: keeping %s",
+                cfg.algorithm,
+                rep.bad_after,
+                cfg.fallback,
+                alt_rep.bad_after,
+                cfg.fallback if better else cfg.algorithm,
+            )
             if better:
                 (pts, tets, region, tris), rep = alt, alt_rep
                 report["repair"] = rep.as_dict()
@@ -323,11 +388,16 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
         aspect = float(quality.metrics(pts, tets)["aspect_ratio"].max())
         warnings.append(
             f"{rep.bad_after} tet{'s are' if rep.bad_after > 1 else ' is'} still outside the repair window "
-            f"({tol.repair_min_dihedral:g}-{tol.repair_max_dihedral:g} deg dihedral, aspect ratio {tol.repair_max_aspect:g}) "
-            "after the repair" + (f" and the {tried} fallback" if tried else "")
-            + f": dihedral {rep.min_dihedral_after:.1f}-{rep.max_dihedral_after:.1f} deg, aspect ratio up to {aspect:.1f}. "
-            "Such tets lie along kept surfaces whose contour nodes are too far apart for the space around them (a nearby "
-            "structure or box face); lower cull.threshold (the Eclipse phantom, PTV and rectum 1.3 mm apart, meets every "
+            f"({tol.repair_min_dihedral:g}-{tol.repair_max_dihedral:g} deg dihedral, aspect ratio "
+            f"{tol.repair_max_aspect:g}) "
+            "after the repair"
+            + (f" and the {tried} fallback" if tried else "")
+            + f": dihedral {rep.min_dihedral_after:.1f}-{rep.max_dihedral_after:.1f} deg, aspect ratio up to "
+            f"{aspect:.1f}. "
+            "Such tets lie along kept surfaces whose contour nodes are too far apart for the space around them (a "
+            "nearby "
+            "structure or box face); lower cull.threshold (the Eclipse phantom, PTV and rectum 1.3 mm apart, meets "
+            "every "
             "target at 2 mm) and check quality.html before simulating"
         )
     if corridor_info:
@@ -341,14 +411,22 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
             f"fixed.method = {cfg.fixed_method}: only {len(fixed)} surface nodes of '{names[0]}' lie within "
             f"fixed.patch_radius = {cfg.patch_radius:g} mm, a near-point support: the tissue's compliance then depends "
             "on the mesh around those nodes (the sample culled at 6 mm instead of 5 has 3 instead of 4, and its "
-            "displacements are about 4 times larger); enlarge fixed.patch_radius or use fixed.method = \"box_faces\""
+            'displacements are about 4 times larger); enlarge fixed.patch_radius or use fixed.method = "box_faces"'
         )
     materials = dict(cfg.materials)
     region_names = ("box",) + tuple(names)
     seconds = time.perf_counter() - t0
     log.info("mesh: %d nodes, %d tets in %.2f s", len(pts), len(tets), seconds)
     return MeshResult(
-        points=pts, tets=tets.astype(np.int64), region=region.astype(np.int32), region_names=region_names,
-        region_materials=tuple(materials[n] for n in region_names), interfaces=tuple(interfaces.items()),
-        fixed=fixed.astype(np.int64), box=box, surface_report=report, seconds=seconds, warnings=tuple(warnings),
+        points=pts,
+        tets=tets.astype(np.int64),
+        region=region.astype(np.int32),
+        region_names=region_names,
+        region_materials=tuple(materials[n] for n in region_names),
+        interfaces=tuple(interfaces.items()),
+        fixed=fixed.astype(np.int64),
+        box=box,
+        surface_report=report,
+        seconds=seconds,
+        warnings=tuple(warnings),
     )

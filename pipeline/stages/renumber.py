@@ -23,7 +23,16 @@ from brachyprep.runtime.errors import MeshingError
 from brachyprep.runtime.geometry import right_handed  # re-exported: the stage's rule
 from brachyprep.runtime.tolerances import tol
 
-__all__ = ["RenumberConfig", "TetMesh", "renumber", "right_handed", "rcm_order", "bandwidth", "node_elements", "configure"]
+__all__ = [
+    "RenumberConfig",
+    "TetMesh",
+    "renumber",
+    "right_handed",
+    "rcm_order",
+    "bandwidth",
+    "node_elements",
+    "configure",
+]
 
 log = logging.getLogger(__name__)
 
@@ -66,9 +75,15 @@ class TetMesh:
     mesh_warnings: tuple[str, ...] = ()
 
     def summary(self) -> dict:
-        return {"nodes": int(len(self.points)), "tets": int(len(self.tets)), "flipped": self.flipped,
-                "bandwidth_nodes_before": self.bandwidth_before, "bandwidth_nodes_after": self.bandwidth_after,
-                "bandwidth_dofs_after": 3 * self.bandwidth_after + 2, "conformity": self.conformity}
+        return {
+            "nodes": int(len(self.points)),
+            "tets": int(len(self.tets)),
+            "flipped": self.flipped,
+            "bandwidth_nodes_before": self.bandwidth_before,
+            "bandwidth_nodes_after": self.bandwidth_after,
+            "bandwidth_dofs_after": 3 * self.bandwidth_after + 2,
+            "conformity": self.conformity,
+        }
 
 
 def _graph(n: int, tets: np.ndarray):
@@ -126,8 +141,19 @@ def renumber(m: MeshResult, cfg: RenumberConfig) -> TetMesh:
     after = bandwidth(tets)
     log.info("renumber: %d tets flipped, bandwidth %d -> %d nodes", flipped, before, after)
     return TetMesh(
-        points=points, tets=tets, region=m.region, region_names=m.region_names, region_materials=m.region_materials,
-        fixed=np.sort(inv[m.fixed]), interfaces=interfaces, box=m.box, node_elements=node_elements(n, tets),
-        perm=perm, flipped=flipped, bandwidth_before=before, bandwidth_after=after, conformity=conf,
+        points=points,
+        tets=tets,
+        region=m.region,
+        region_names=m.region_names,
+        region_materials=m.region_materials,
+        fixed=np.sort(inv[m.fixed]),
+        interfaces=interfaces,
+        box=m.box,
+        node_elements=node_elements(n, tets),
+        perm=perm,
+        flipped=flipped,
+        bandwidth_before=before,
+        bandwidth_after=after,
+        conformity=conf,
         mesh_warnings=tuple(m.warnings),
     )

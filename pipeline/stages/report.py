@@ -26,14 +26,32 @@ from brachyprep.pipeline.engine.scene import Scene
 from brachyprep.pipeline.geometry import quality
 from brachyprep.pipeline.stages.renumber import TetMesh
 
-__all__ = ["ReportConfig", "QualityReport", "report", "build_report", "mesh_npz", "load_mesh_npz", "regenerate", "THESIS_MESH"]
+__all__ = [
+    "ReportConfig",
+    "QualityReport",
+    "report",
+    "build_report",
+    "mesh_npz",
+    "load_mesh_npz",
+    "regenerate",
+    "THESIS_MESH",
+]
 
 log = logging.getLogger(__name__)
 
 #: The thesis's GiD mesh (3.3): the bar to beat.
-THESIS_MESH = {"nodes": 570, "tets": 2801, "dihedral_min_deg": 9.94, "dihedral_max_deg": 159.49,
-               "aspect_ratio_max_bin": "10-15", "radius_edge_over_2": 20, "edge_min_mm": 3.06, "edge_max_mm": 24.04,
-               "volume_min_mm3": 6.67, "volume_max_mm3": 719.41}
+THESIS_MESH = {
+    "nodes": 570,
+    "tets": 2801,
+    "dihedral_min_deg": 9.94,
+    "dihedral_max_deg": 159.49,
+    "aspect_ratio_max_bin": "10-15",
+    "radius_edge_over_2": 20,
+    "edge_min_mm": 3.06,
+    "edge_max_mm": 24.04,
+    "volume_min_mm3": 6.67,
+    "volume_max_mm3": 719.41,
+}
 
 
 @dataclass(frozen=True)
@@ -60,7 +78,11 @@ class QualityReport:
 def mesh_npz(m: TetMesh) -> bytes:
     buf = io.BytesIO()
     np.savez_compressed(
-        buf, points=m.points, tets=m.tets, region=m.region, region_names=np.array(m.region_names),
+        buf,
+        points=m.points,
+        tets=m.tets,
+        region=m.region,
+        region_names=np.array(m.region_names),
         interface_names=np.array([n for n, _ in m.interfaces]),
         **{f"interface_{i}": t for i, (_, t) in enumerate(m.interfaces)},
     )
@@ -70,9 +92,13 @@ def mesh_npz(m: TetMesh) -> bytes:
 def load_mesh_npz(data: bytes) -> dict:
     with np.load(io.BytesIO(data), allow_pickle=False) as z:
         names = [str(n) for n in z["interface_names"]]
-        return {"points": z["points"], "tets": z["tets"], "region": z["region"],
-                "region_names": [str(n) for n in z["region_names"]],
-                "interfaces": {n: z[f"interface_{i}"] for i, n in enumerate(names)}}
+        return {
+            "points": z["points"],
+            "tets": z["tets"],
+            "region": z["region"],
+            "region_names": [str(n) for n in z["region_names"]],
+            "interfaces": {n: z[f"interface_{i}"] for i, n in enumerate(names)},
+        }
 
 
 def _png(fig) -> str:
@@ -88,8 +114,15 @@ def _histograms(m: dict) -> str:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, 2, figsize=(9, 6.5))
-    for ax, (key, label) in zip(axes.ravel(), [("min_edge", "minimum edge (mm)"), ("max_dihedral", "maximum dihedral (deg)"),
-                                               ("volume", "volume (mm^3)"), ("min_dihedral", "minimum dihedral (deg)")]):
+    for ax, (key, label) in zip(
+        axes.ravel(),
+        [
+            ("min_edge", "minimum edge (mm)"),
+            ("max_dihedral", "maximum dihedral (deg)"),
+            ("volume", "volume (mm^3)"),
+            ("min_dihedral", "minimum dihedral (deg)"),
+        ],
+    ):
         v = np.sort(m[key])
         ax.step(v, np.arange(1, len(v) + 1), where="post")
         ax.set_xlabel(label)
@@ -112,7 +145,10 @@ def _render(points: np.ndarray, interfaces: dict[str, np.ndarray], box: np.ndarr
         surf = pv.PolyData(points, np.c_[np.full(len(tris), 3), tris].ravel())
         pl.add_mesh(surf, color=colours[i % len(colours)], show_edges=True, opacity=0.5, label=name)
     if box is not None:
-        pl.add_mesh(pv.Box(bounds=(box[0, 0], box[1, 0], box[0, 1], box[1, 1], box[0, 2], box[1, 2])).extract_all_edges(), color="black")
+        pl.add_mesh(
+            pv.Box(bounds=(box[0, 0], box[1, 0], box[0, 1], box[1, 1], box[0, 2], box[1, 2])).extract_all_edges(),
+            color="black",
+        )
     pl.add_legend()
     pl.camera_position = "iso"
     img = pl.screenshot(return_img=True)
@@ -127,9 +163,16 @@ def _render(points: np.ndarray, interfaces: dict[str, np.ndarray], box: np.ndarr
     return base64.b64encode(buf.getvalue()).decode()
 
 
-def build_report(points: np.ndarray, tets: np.ndarray, region: np.ndarray, region_names: list[str],
-                 interfaces: dict[str, np.ndarray], box: np.ndarray | None = None, warnings: list[str] | None = None,
-                 render: bool = True) -> tuple[dict, bytes]:
+def build_report(
+    points: np.ndarray,
+    tets: np.ndarray,
+    region: np.ndarray,
+    region_names: list[str],
+    interfaces: dict[str, np.ndarray],
+    box: np.ndarray | None = None,
+    warnings: list[str] | None = None,
+    render: bool = True,
+) -> tuple[dict, bytes]:
     """The report as (JSON-compatible dict, HTML bytes)."""
     m = quality.metrics(points, tets)
     overall = {"nodes": int(len(points)), **quality.summary(points, tets)}
@@ -137,11 +180,20 @@ def build_report(points: np.ndarray, tets: np.ndarray, region: np.ndarray, regio
     per_region = {}
     for i, name in enumerate(region_names):
         sel = region == i
-        per_region[name] = {"tets": int(sel.sum()), "nodes": int(len(np.unique(tets[sel]))),
-                            "dihedral_min_deg": float(m["min_dihedral"][sel].min()) if sel.any() else None,
-                            "dihedral_max_deg": float(m["max_dihedral"][sel].max()) if sel.any() else None}
+        per_region[name] = {
+            "tets": int(sel.sum()),
+            "nodes": int(len(np.unique(tets[sel]))),
+            "dihedral_min_deg": float(m["min_dihedral"][sel].min()) if sel.any() else None,
+            "dihedral_max_deg": float(m["max_dihedral"][sel].max()) if sel.any() else None,
+        }
     conf = quality.conformity(tets, region, interfaces, {n: i for i, n in enumerate(region_names)})
-    data = {"overall": overall, "regions": per_region, "conformity": conf, "thesis": THESIS_MESH, "warnings": list(warnings or [])}
+    data = {
+        "overall": overall,
+        "regions": per_region,
+        "conformity": conf,
+        "thesis": THESIS_MESH,
+        "warnings": list(warnings or []),
+    }
     hist = _histograms(m)
     try:
         render_png = _render(points, interfaces, box) if render else None
@@ -149,31 +201,40 @@ def build_report(points: np.ndarray, tets: np.ndarray, region: np.ndarray, regio
     except Exception as exc:  # noqa: BLE001 - no OpenGL here: the report is still complete without the picture
         render_png, render_note = None, f"3D rendering unavailable: {type(exc).__name__}: {exc}"
     data["render"] = render_note or "ok"
-    rows = "".join(f"<tr><td>{k}</td><td>{v['count']}</td></tr>" for k, v in ((r["range"], r) for r in overall["aspect_ratio_table"]))
+    rows = "".join(
+        f"<tr><td>{k}</td><td>{v['count']}</td></tr>"
+        for k, v in ((r["range"], r) for r in overall["aspect_ratio_table"])
+    )
     rows2 = "".join(f"<tr><td>{r['range']}</td><td>{r['count']}</td></tr>" for r in overall["radius_edge_table"])
-    regions = "".join(f"<tr><td>{html.escape(n)}</td><td>{r['nodes']}</td><td>{r['tets']}</td><td>{r['dihedral_min_deg']:.2f}</td><td>{r['dihedral_max_deg']:.2f}</td></tr>"
-                      for n, r in per_region.items() if r["tets"])
-    confrows = "".join(f"<tr><td>{html.escape(n)}</td><td>{c['triangles']}</td><td>{c['one_inside_one_outside']}</td><td>{'yes' if c['conforming'] else 'NO'}</td></tr>" for n, c in conf.items())
+    regions = "".join(
+        f"<tr><td>{html.escape(n)}</td><td>{r['nodes']}</td><td>{r['tets']}</td><td>{r['dihedral_min_deg']:.2f}</td><td>{r['dihedral_max_deg']:.2f}</td></tr>"
+        for n, r in per_region.items()
+        if r["tets"]
+    )
+    confrows = "".join(
+        f"<tr><td>{html.escape(n)}</td><td>{c['triangles']}</td><td>{c['one_inside_one_outside']}</td><td>{'yes' if c['conforming'] else 'NO'}</td></tr>"
+        for n, c in conf.items()
+    )
     thesis = THESIS_MESH
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>brachyprep mesh quality</title>
 <style>body{{font-family:sans-serif;max-width:1000px;margin:2em auto}}table{{border-collapse:collapse;margin:1em 0}}td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}</style></head><body>
 <h1>Mesh quality</h1>
 <table><tr><th></th><th>this mesh</th><th>thesis (GiD)</th></tr>
-<tr><td>nodes</td><td>{overall['nodes']}</td><td>{thesis['nodes']}</td></tr>
-<tr><td>tetrahedra</td><td>{overall['tets']}</td><td>{thesis['tets']}</td></tr>
-<tr><td>min / max dihedral (deg)</td><td>{overall['dihedral_min_deg']:.2f} / {overall['dihedral_max_deg']:.2f}</td><td>{thesis['dihedral_min_deg']} / {thesis['dihedral_max_deg']}</td></tr>
-<tr><td>shortest / longest edge (mm)</td><td>{overall['edge_min_mm']:.2f} / {overall['edge_max_mm']:.2f}</td><td>{thesis['edge_min_mm']} / {thesis['edge_max_mm']}</td></tr>
-<tr><td>min / max volume (mm<sup>3</sup>)</td><td>{overall['volume_min_mm3']:.2f} / {overall['volume_max_mm3']:.2f}</td><td>{thesis['volume_min_mm3']} / {thesis['volume_max_mm3']}</td></tr>
-<tr><td>max aspect ratio</td><td>{overall['aspect_ratio_max']:.2f}</td><td>&lt; 15</td></tr>
-<tr><td>radius-edge &gt; 2</td><td>{overall['radius_edge_over_2']}</td><td>{thesis['radius_edge_over_2']}</td></tr>
-<tr><td>inverted</td><td>{overall['inverted']}</td><td></td></tr></table>
+<tr><td>nodes</td><td>{overall["nodes"]}</td><td>{thesis["nodes"]}</td></tr>
+<tr><td>tetrahedra</td><td>{overall["tets"]}</td><td>{thesis["tets"]}</td></tr>
+<tr><td>min / max dihedral (deg)</td><td>{overall["dihedral_min_deg"]:.2f} / {overall["dihedral_max_deg"]:.2f}</td><td>{thesis["dihedral_min_deg"]} / {thesis["dihedral_max_deg"]}</td></tr>
+<tr><td>shortest / longest edge (mm)</td><td>{overall["edge_min_mm"]:.2f} / {overall["edge_max_mm"]:.2f}</td><td>{thesis["edge_min_mm"]} / {thesis["edge_max_mm"]}</td></tr>
+<tr><td>min / max volume (mm<sup>3</sup>)</td><td>{overall["volume_min_mm3"]:.2f} / {overall["volume_max_mm3"]:.2f}</td><td>{thesis["volume_min_mm3"]} / {thesis["volume_max_mm3"]}</td></tr>
+<tr><td>max aspect ratio</td><td>{overall["aspect_ratio_max"]:.2f}</td><td>&lt; 15</td></tr>
+<tr><td>radius-edge &gt; 2</td><td>{overall["radius_edge_over_2"]}</td><td>{thesis["radius_edge_over_2"]}</td></tr>
+<tr><td>inverted</td><td>{overall["inverted"]}</td><td></td></tr></table>
 <h2>Regions</h2><table><tr><th>region</th><th>nodes</th><th>tets</th><th>min dihedral</th><th>max dihedral</th></tr>{regions}</table>
 <h2>Aspect ratio (longest edge / inscribed diameter), thesis Table 3.1(a)</h2><table><tr><th>range</th><th>elements</th></tr>{rows}</table>
 <h2>Radius-edge ratio, thesis Table 3.1(b)</h2><table><tr><th>range</th><th>elements</th></tr>{rows2}</table>
 <h2>Interfaces</h2><table><tr><th>surface</th><th>triangles</th><th>one tet each side</th><th>conforming</th></tr>{confrows}</table>
 <h2>Cumulative histograms</h2><img src="data:image/png;base64,{hist}" alt="histograms">
-<h2>Region boundaries</h2>{f'<img src="data:image/png;base64,{render_png}" alt="rendering">' if render_png else f'<p>{html.escape(render_note)}</p>'}
-<h2>Warnings</h2><ul>{''.join(f'<li>{html.escape(w)}</li>' for w in (warnings or [])) or '<li>none</li>'}</ul>
+<h2>Region boundaries</h2>{f'<img src="data:image/png;base64,{render_png}" alt="rendering">' if render_png else f"<p>{html.escape(render_note)}</p>"}
+<h2>Warnings</h2><ul>{"".join(f"<li>{html.escape(w)}</li>" for w in (warnings or [])) or "<li>none</li>"}</ul>
 </body></html>"""
     return data, page.encode("utf-8")
 
@@ -199,15 +260,22 @@ def regenerate(target) -> dict:
         outdir = target.parent
         with open_bundle(target) as b:
             names = b.region_names
-            m = {"points": b.points, "tets": b.tets, "region": b.region, "region_names": names,
-                 "interfaces": {n: b.read(f"/mesh/interfaces/{n}") for n in names[1:] if f"/mesh/interfaces/{n}" in b}}
+            m = {
+                "points": b.points,
+                "tets": b.tets,
+                "region": b.region,
+                "region_names": names,
+                "interfaces": {n: b.read(f"/mesh/interfaces/{n}") for n in names[1:] if f"/mesh/interfaces/{n}" in b},
+            }
             warnings = list(b.json("/quality/report_json").get("warnings", []))
     else:
         outdir = target
         src = outdir / "mesh.npz"
         if not src.is_file():
-            raise BundleFormatError(f"{outdir} holds no mesh.npz or {BUNDLE_FILE_NAME}",
-                                    hint="pass a bundle file or a build output folder (brachyprep build writes both)")
+            raise BundleFormatError(
+                f"{outdir} holds no mesh.npz or {BUNDLE_FILE_NAME}",
+                hint="pass a bundle file or a build output folder (brachyprep build writes both)",
+            )
         try:
             m = load_mesh_npz(src.read_bytes())
         except (OSError, ValueError, KeyError) as exc:
@@ -234,6 +302,14 @@ def _outputs(r: QualityReport) -> dict[str, bytes]:
 @register_stage("report", inputs=("renumber",), configure=configure, version="1", outputs=_outputs)
 def report(m: TetMesh, cfg: ReportConfig) -> QualityReport:
     """Mesh quality report (JSON + HTML with plots and a 3D rendering)."""
-    data, page = build_report(m.points, m.tets, m.region, list(m.region_names), dict(m.interfaces), m.box,
-                              list(m.mesh_warnings) + list(m.warnings), cfg.render)
+    data, page = build_report(
+        m.points,
+        m.tets,
+        m.region,
+        list(m.region_names),
+        dict(m.interfaces),
+        m.box,
+        list(m.mesh_warnings) + list(m.warnings),
+        cfg.render,
+    )
     return QualityReport(data=data, html=page, npz=mesh_npz(m))

@@ -68,8 +68,14 @@ class VoxelTags:
 
     def summary(self) -> dict:
         inside = int(np.sum(self.element >= 0))
-        return {"voxels": int(self.element.size), "inside": inside, "outside": int(self.element.size - inside),
-                "stride": self.stride, "seconds": self.seconds, **self.checks}
+        return {
+            "voxels": int(self.element.size),
+            "inside": inside,
+            "outside": int(self.element.size - inside),
+            "stride": self.stride,
+            "seconds": self.seconds,
+            **self.checks,
+        }
 
 
 def pixel_positions(contours: ContourSet, stride: int) -> np.ndarray:
@@ -86,9 +92,15 @@ def pixel_positions(contours: ContourSet, stride: int) -> np.ndarray:
     return out
 
 
-def locate_planes(points: np.ndarray, tets: np.ndarray, z: np.ndarray, origin: np.ndarray,
-                  spacing: tuple[float, float], shape: tuple[int, int],
-                  chunk: int = tol.tag_chunk) -> tuple[np.ndarray, np.ndarray]:
+def locate_planes(
+    points: np.ndarray,
+    tets: np.ndarray,
+    z: np.ndarray,
+    origin: np.ndarray,
+    spacing: tuple[float, float],
+    shape: tuple[int, int],
+    chunk: int = tol.tag_chunk,
+) -> tuple[np.ndarray, np.ndarray]:
     """Containing tet and weights of every pixel of planar grids, by rasterising the tets per plane.
 
     points : (n, 3) float64, mm, scene frame; tets : (k, 4) right-handed.
@@ -126,7 +138,9 @@ def locate_planes(points: np.ndarray, tets: np.ndarray, z: np.ndarray, origin: n
         cross, j0, i0, nc, count = cross[keep], j0[keep], i0[keep], nc[keep], count[keep]
         # On this plane each tet's weights are affine in the pixel indices: w = a + b i + c j.
         g = grads[cross]  # (t, 4, 3)
-        a = np.einsum("tkd,td->tk", g, np.stack([ox - p[cross, 0, 0], oy - p[cross, 0, 1], zs - p[cross, 0, 2]], axis=1))
+        a = np.einsum(
+            "tkd,td->tk", g, np.stack([ox - p[cross, 0, 0], oy - p[cross, 0, 1], zs - p[cross, 0, 2]], axis=1)
+        )
         a[:, 0] += 1.0
         bi, cj = g[:, :, 1] * dy, g[:, :, 0] * dx
         cum = np.cumsum(count)
@@ -178,7 +192,7 @@ def _locate_vtk(m: TetMesh, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
     # Re-home those few to a tet around the same nodes in which all weights are >= -tol.
     indptr, around = m.node_elements
     for i in np.nonzero(inside & (w.min(axis=1) < -tol.tag_weight))[0]:
-        cand = np.unique(np.concatenate([around[indptr[v]:indptr[v + 1]] for v in m.tets[elem[i]]]))
+        cand = np.unique(np.concatenate([around[indptr[v] : indptr[v + 1]] for v in m.tets[elem[i]]]))
         wc = barycentric(m.points, m.tets, cand, np.repeat(flat[i][None], len(cand), axis=0))
         best = int(np.argmax(wc.min(axis=1)))
         if wc[best].min() >= -tol.tag_weight:
@@ -191,15 +205,22 @@ def tag(m: TetMesh, contours: ContourSet, cfg: TagConfig) -> VoxelTags:
     """Containing element and barycentric weights of every tagged pixel of the reference slices."""
     t0 = time.perf_counter()
     if contours.images is None:
-        return VoxelTags(element=np.zeros((0, 0, 0), np.int32), weights=np.zeros((0, 0, 0, 4)), stride=cfg.stride,
-                         seconds=0.0, checks={}, warnings=("no image series: there are no voxels to tag",))
+        return VoxelTags(
+            element=np.zeros((0, 0, 0), np.int32),
+            weights=np.zeros((0, 0, 0, 4)),
+            stride=cfg.stride,
+            seconds=0.0,
+            checks={},
+            warnings=("no image series: there are no voxels to tag",),
+        )
     pos = pixel_positions(contours, cfg.stride)
     flat = pos.reshape(-1, 3)
     if cfg.method == "raster":
         g = contours.images.geometry
         step = (g.pixel_spacing[0] * cfg.stride, g.pixel_spacing[1] * cfg.stride)
-        elem, w = locate_planes(m.points, m.tets, np.asarray(g.slice_z, float), np.asarray(g.slice_offset, float),
-                                step, pos.shape[1:3])
+        elem, w = locate_planes(
+            m.points, m.tets, np.asarray(g.slice_z, float), np.asarray(g.slice_offset, float), step, pos.shape[1:3]
+        )
         elem, w = elem.reshape(-1), w.reshape(-1, 4)
         inside = elem >= 0
     else:
@@ -215,6 +236,11 @@ def tag(m: TetMesh, contours: ContourSet, cfg: TagConfig) -> VoxelTags:
     seconds = time.perf_counter() - t0
     log.info("tag (%s): %d of %d voxels inside the mesh, %.2f s", cfg.method, int(inside.sum()), len(flat), seconds)
     shape = pos.shape[:3]
-    return VoxelTags(element=elem.reshape(shape).astype(np.int32), weights=w.reshape(*shape, 4), stride=cfg.stride,
-                     seconds=seconds, checks={"method": cfg.method, "reconstruction_error_mm": err, "weight_min": wmin, "weight_max": wmax},
-                     warnings=tuple(warnings))
+    return VoxelTags(
+        element=elem.reshape(shape).astype(np.int32),
+        weights=w.reshape(*shape, 4),
+        stride=cfg.stride,
+        seconds=seconds,
+        checks={"method": cfg.method, "reconstruction_error_mm": err, "weight_min": wmin, "weight_max": wmax},
+        warnings=tuple(warnings),
+    )

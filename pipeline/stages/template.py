@@ -53,8 +53,12 @@ class TemplatePlacement:
         return {n: self.grid.hole_xy(n) for n in self.target_holes}
 
     def summary(self) -> dict:
-        return {"row1_xy_mm": [round(v, 3) for v in self.grid.row1_xy], "probe_xy_mm": [round(v, 3) for v in self.probe_xy],
-                "target": self.target, "holes_over_target": len(self.target_holes)}
+        return {
+            "row1_xy_mm": [round(v, 3) for v in self.grid.row1_xy],
+            "probe_xy_mm": [round(v, 3) for v in self.probe_xy],
+            "target": self.target,
+            "holes_over_target": len(self.target_holes),
+        }
 
 
 @register_stage("template", inputs=("extract",), configure=configure, version="1")
@@ -62,11 +66,14 @@ def template(contours: ContourSet, cfg: TemplateConfig) -> TemplatePlacement:
     """The template grid placed in the scene frame, and the holes whose path crosses the target structure."""
     present = [s.name for s in contours.structures if s.planes]
     if not present:
-        raise ConfigError("no scene structure has contours: nothing to place the template grid against",
-                          hint="check the scene's structures and their aliases (brachyprep inspect PATIENT_DIR)")
+        raise ConfigError(
+            "no scene structure has contours: nothing to place the template grid against",
+            hint="check the scene's structures and their aliases (brachyprep inspect PATIENT_DIR)",
+        )
     target = present[0]
     grid = place_template(cfg.template, contours)
     axis = probe_axis(cfg.template, contours)
     over = holes_over(cfg.template, contours, target)
-    return TemplatePlacement(grid=grid, probe_xy=(float(axis[0]), float(axis[1])), target=target,
-                             target_holes=tuple(over))
+    return TemplatePlacement(
+        grid=grid, probe_xy=(float(axis[0]), float(axis[1])), target=target, target_holes=tuple(over)
+    )

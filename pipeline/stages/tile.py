@@ -44,7 +44,17 @@ from brachyprep.pipeline.stages.cull import CullResult
 from brachyprep.runtime.errors import SurfaceError
 from brachyprep.runtime.tolerances import tol
 
-__all__ = ["TileConfig", "Surface", "SurfaceSet", "tile", "surface_files", "tile_structure", "levelset_surface", "configure", "reslice_accuracy"]
+__all__ = [
+    "TileConfig",
+    "Surface",
+    "SurfaceSet",
+    "tile",
+    "surface_files",
+    "tile_structure",
+    "levelset_surface",
+    "configure",
+    "reslice_accuracy",
+]
 
 log = logging.getLogger(__name__)
 
@@ -65,8 +75,13 @@ def configure(scene: Scene) -> TileConfig:
     t = scene.get("tile")
     inside = tuple((name, s["inside"]) for name, s in scene.get("structures").items() if s.get("inside"))
     return TileConfig(
-        method=t["method"], cost=t["cost"], caps=t["caps"], extra_cap_nodes=tuple(t["extra_cap_nodes"]), overlap=t["overlap"],
-        node_spacing=max(float(scene.get("cull.threshold")), tol.min_cap_spacing), inside=inside,
+        method=t["method"],
+        cost=t["cost"],
+        caps=t["caps"],
+        extra_cap_nodes=tuple(t["extra_cap_nodes"]),
+        overlap=t["overlap"],
+        node_spacing=max(float(scene.get("cull.threshold")), tol.min_cap_spacing),
+        inside=inside,
     )
 
 
@@ -107,6 +122,7 @@ class _Unsupported(Exception):
 
 
 # ----------------------------------------------------------------------------- optimal tiling
+
 
 @dataclass
 class _Builder:
@@ -171,8 +187,16 @@ def _strip(b: _Builder, lower: np.ndarray, upper: np.ndarray, cost: str = "edge"
             b.faces.append((lower[i], upper[(j + 1) % n], upper[j]))
 
 
-def _branch(b: _Builder, single: np.ndarray, multi: list[np.ndarray], single_upper: bool, z_mid: float,
-            spacing: float, where: str, cost: str = "edge") -> None:
+def _branch(
+    b: _Builder,
+    single: np.ndarray,
+    multi: list[np.ndarray],
+    single_upper: bool,
+    z_mid: float,
+    spacing: float,
+    where: str,
+    cost: str = "edge",
+) -> None:
     """Tile one loop (vertex ids ``single``) against several loops on the neighbouring plane."""
     if len(multi) == 1:
         if single_upper:
@@ -235,8 +259,16 @@ def _lloyd_seeds(poly, n: int, rng_seed: int = 0) -> np.ndarray:
     return centres
 
 
-def _cap(b: _Builder, loops: list[np.ndarray], z: float, normal_up: bool, dome_height: float,
-         extra_nodes: int, spacing: float, bulge_up: bool | None = None) -> None:
+def _cap(
+    b: _Builder,
+    loops: list[np.ndarray],
+    z: float,
+    normal_up: bool,
+    dome_height: float,
+    extra_nodes: int,
+    spacing: float,
+    bulge_up: bool | None = None,
+) -> None:
     """Cap a planar region (outer loop ids first, then hole ids) at height z.
 
     The cap faces +z if ``normal_up``; a dome lifts its interior by up to
@@ -289,7 +321,9 @@ def _gaps(z: np.ndarray, slice_z: np.ndarray | None) -> np.ndarray:
     return dz > tol.gap_factor * (float(np.median(dz)) if len(dz) else 0.0)
 
 
-def tile_structure(s: Structure, cfg: TileConfig, slice_z: np.ndarray | None = None, flat_caps: bool = False) -> tuple[Surface, list[str]]:
+def tile_structure(
+    s: Structure, cfg: TileConfig, slice_z: np.ndarray | None = None, flat_caps: bool = False
+) -> tuple[Surface, list[str]]:
     """Optimal tiling of one structure (raises _Unsupported where it cannot)."""
     warnings: list[str] = []
     planes = s.planes
@@ -323,7 +357,9 @@ def tile_structure(s: Structure, cfg: TileConfig, slice_z: np.ndarray | None = N
                 if hole and (len(A) > 1 or len(B) > 1):
                     raise _Unsupported(f"{where}: branching holes")
                 if len(A) == 1:
-                    _branch(b, ids[k][A[0]], [ids[k + 1][j] for j in B], False, z_mid, cfg.node_spacing, where, cfg.cost)
+                    _branch(
+                        b, ids[k][A[0]], [ids[k + 1][j] for j in B], False, z_mid, cfg.node_spacing, where, cfg.cost
+                    )
                 else:
                     _branch(b, ids[k + 1][B[0]], [ids[k][i] for i in A], True, z_mid, cfg.node_spacing, where, cfg.cost)
                 for i in A:
@@ -352,7 +388,9 @@ def tile_structure(s: Structure, cfg: TileConfig, slice_z: np.ndarray | None = N
                 isolated = not (matched[k][i]["up"] or matched[k][i]["down"])
                 # two flat caps on one plane would enclose no volume: an isolated loop is a lens
                 d = 0.5 * spacing if isolated and dome == 0.0 else dome
-                inner = [h for h in holes if not matched[k][h][direction] and polys[i].contains(Point(p.loops[h].points[0]))]
+                inner = [
+                    h for h in holes if not matched[k][h][direction] and polys[i].contains(Point(p.loops[h].points[0]))
+                ]
                 for h in inner:
                     matched[k][h][direction] = True  # capped with its outer loop
                 _cap(b, [ids[k][i]] + [ids[k][h] for h in inner], p.z, up, d, extra, cfg.node_spacing)
@@ -369,6 +407,7 @@ def tile_structure(s: Structure, cfg: TileConfig, slice_z: np.ndarray | None = N
 
 
 # ----------------------------------------------------------------------------- level-set fallback
+
 
 def levelset_surface(s: Structure, cfg: TileConfig, target_edge: float) -> Surface:
     """Signed-distance surface of the contours (linear between planes), marching cubes, decimated."""
@@ -432,12 +471,18 @@ def levelset_surface(s: Structure, cfg: TileConfig, target_edge: float) -> Surfa
     for frac in tol.levelset_simplify:
         v2, f2 = surfcheck.from_manifold(man.simplify(frac * target_edge))
         if len(surfcheck.self_intersections(v2, f2)) == 0:
-            return Surface(name=s.name, vertices=v2, faces=f2, method="levelset",
-                           reason=f"simplified within {frac * target_edge:.2f} mm")
+            return Surface(
+                name=s.name,
+                vertices=v2,
+                faces=f2,
+                method="levelset",
+                reason=f"simplified within {frac * target_edge:.2f} mm",
+            )
     return Surface(name=s.name, vertices=verts, faces=faces, method="levelset", reason="not simplified")
 
 
 # ----------------------------------------------------------------------------- accuracy
+
 
 def _section_lines(verts: np.ndarray, faces: np.ndarray, z: float):
     import trimesh
@@ -474,7 +519,9 @@ def reslice_accuracy(surface: Surface, culled: Structure, original: Structure) -
         lo = MultiLineString([LinearRing(l.points) for l in po.loops])
         hc, mc = _distances(sec, lc)
         ho, mo = _distances(sec, lo)
-        rows.append({"z": pc.z, "hausdorff_culled": hc, "mean_culled": mc, "hausdorff_original": ho, "mean_original": mo})
+        rows.append(
+            {"z": pc.z, "hausdorff_culled": hc, "mean_culled": mc, "hausdorff_original": ho, "mean_original": mo}
+        )
     v = surfcheck.volume(surface.vertices, surface.faces)
     stacked = stacked_volume(original)
     angles = surfcheck.triangle_min_angles(surface.vertices, surface.faces)
@@ -497,7 +544,10 @@ def reslice_accuracy(surface: Surface, culled: Structure, original: Structure) -
 
 # ----------------------------------------------------------------------------- the stage
 
-def _surface_for(s: Structure, cfg: TileConfig, flat: bool, warnings: list[str], slice_z: np.ndarray | None = None) -> Surface:
+
+def _surface_for(
+    s: Structure, cfg: TileConfig, flat: bool, warnings: list[str], slice_z: np.ndarray | None = None
+) -> Surface:
     target = cfg.node_spacing
     if cfg.method != "levelset":
         try:
@@ -512,16 +562,22 @@ def _surface_for(s: Structure, cfg: TileConfig, flat: bool, warnings: list[str],
             raise _Unsupported(f"structure '{s.name}': tiled surface is {'; '.join(check.problems())}{where}")
         except _Unsupported as exc:
             if cfg.method == "optimal":
-                raise SurfaceError(str(exc), hint='set tile.method = "auto" to fall back to the level-set surface') from None
+                raise SurfaceError(
+                    str(exc), hint='set tile.method = "auto" to fall back to the level-set surface'
+                ) from None
             reason = str(exc)
     else:
         reason = "tile.method = levelset"
     surf = levelset_surface(s, cfg, target)
     warnings.append(f"structure '{s.name}': level-set surface used ({reason}; {surf.reason})")
-    return Surface(name=surf.name, vertices=surf.vertices, faces=surf.faces, method="levelset", reason=f"{reason}; {surf.reason}")
+    return Surface(
+        name=surf.name, vertices=surf.vertices, faces=surf.faces, method="levelset", reason=f"{reason}; {surf.reason}"
+    )
 
 
-def _consistency(surfaces: dict[str, Surface], order: list[str], cfg: TileConfig, warnings: list[str]) -> tuple[dict[str, Surface], dict]:
+def _consistency(
+    surfaces: dict[str, Surface], order: list[str], cfg: TileConfig, warnings: list[str]
+) -> tuple[dict[str, Surface], dict]:
     report: dict = {}
     inside = dict(cfg.inside)
     out = dict(surfaces)
@@ -530,15 +586,32 @@ def _consistency(surfaces: dict[str, Surface], order: list[str], cfg: TileConfig
             for inner, outer in ((a, b), (b, a)):
                 if inside.get(inner) == outer:
                     d = surfcheck.clearance_inside(out[inner].vertices, out[outer].vertices, out[outer].faces)
-                    outside_vol = (surfcheck.to_manifold(out[inner].vertices, out[inner].faces)
-                                   - surfcheck.to_manifold(out[outer].vertices, out[outer].faces))
-                    report[f"{inner} in {outer}"] = {"min_clearance_mm": float(d.min()), "volume_outside_mm3": float(outside_vol.volume())}
+                    outside_vol = surfcheck.to_manifold(out[inner].vertices, out[inner].faces) - surfcheck.to_manifold(
+                        out[outer].vertices, out[outer].faces
+                    )
+                    report[f"{inner} in {outer}"] = {
+                        "min_clearance_mm": float(d.min()),
+                        "volume_outside_mm3": float(outside_vol.volume()),
+                    }
                     if d.min() <= 0:
-                        msg = f"structure '{inner}' is not strictly inside '{outer}' (clearance {d.min():.2f} mm, {outside_vol.volume():.1f} mm^3 outside)"
+                        msg = (
+                            f"structure '{inner}' is not strictly inside '{outer}' "
+                            f"(clearance {d.min():.2f} mm, {outside_vol.volume():.1f} mm^3 outside)"
+                        )
                         if cfg.overlap == "raise":
-                            raise SurfaceError(msg, hint="correct the contours, or set tile.overlap = \"resolve\"")
-                        v, f = surfcheck.boolean((out[inner].vertices, out[inner].faces), (out[outer].vertices, out[outer].faces), "intersection")
-                        out[inner] = Surface(inner, v, f, out[inner].method, (out[inner].reason + "; " if out[inner].reason else "") + f"clipped to '{outer}'")
+                            raise SurfaceError(msg, hint='correct the contours, or set tile.overlap = "resolve"')
+                        v, f = surfcheck.boolean(
+                            (out[inner].vertices, out[inner].faces),
+                            (out[outer].vertices, out[outer].faces),
+                            "intersection",
+                        )
+                        out[inner] = Surface(
+                            inner,
+                            v,
+                            f,
+                            out[inner].method,
+                            (out[inner].reason + "; " if out[inner].reason else "") + f"clipped to '{outer}'",
+                        )
                         warnings.append(msg + "; clipped to it")
             if inside.get(a) == b or inside.get(b) == a:
                 continue
@@ -550,12 +623,21 @@ def _consistency(surfaces: dict[str, Surface], order: list[str], cfg: TileConfig
             if overlap > tol.overlap_volume:
                 msg = f"structures '{a}' and '{b}' overlap by {overlap:.1f} mm^3"
                 if cfg.overlap == "raise":
-                    raise SurfaceError(msg, hint="correct the contours, or set tile.overlap = \"resolve\"")
+                    raise SurfaceError(msg, hint='correct the contours, or set tile.overlap = "resolve"')
                 v, f = surfcheck.from_manifold(mb - ma)
-                out[b] = Surface(b, v, f, out[b].method, (out[b].reason + "; " if out[b].reason else "") + f"overlap with '{a}' cut away")
+                out[b] = Surface(
+                    b,
+                    v,
+                    f,
+                    out[b].method,
+                    (out[b].reason + "; " if out[b].reason else "") + f"overlap with '{a}' cut away",
+                )
                 warnings.append(msg + f"; cut away from '{b}' (earlier structures take precedence)")
             elif gap < tol.min_structure_gap:
-                warnings.append(f"structures '{a}' and '{b}' come within {gap:.2f} mm of each other; meshing will need small elements there")
+                warnings.append(
+                    f"structures '{a}' and '{b}' come within {gap:.2f} mm of each other; meshing will need small "
+                    "elements there"
+                )
     return out, report
 
 
@@ -592,14 +674,27 @@ def tile(culled: CullResult, cfg: TileConfig) -> SurfaceSet:
         surf = surfaces[name]
         check = surfcheck.check_surface(surf.vertices, surf.faces)
         if not check.ok:
-            raise SurfaceError(f"structure '{name}': final surface is {'; '.join(check.problems())}", hint="inspect the contours of this structure")
+            raise SurfaceError(
+                f"structure '{name}': final surface is {'; '.join(check.problems())}",
+                hint="inspect the contours of this structure",
+            )
         acc = reslice_accuracy(surf, culled.contours.structure(name), culled.original.structure(name))
         acc["seconds"] = timing[name]
         acc["bodies"] = check.n_bodies
         accuracy[name] = acc
-        log.info("tile %s: %s, %d triangles, re-slice Hausdorff %.3f mm (culled) / %.2f mm (original), volume %+.1f%%",
-                 name, surf.method, len(surf.faces), acc["hausdorff_culled_mm"], acc["hausdorff_original_mm"], acc["volume_error_pct"] or 0)
+        log.info(
+            "tile %s: %s, %d triangles, re-slice Hausdorff %.3f mm (culled) / %.2f mm (original), volume %+.1f%%",
+            name,
+            surf.method,
+            len(surf.faces),
+            acc["hausdorff_culled_mm"],
+            acc["hausdorff_original_mm"],
+            acc["volume_error_pct"] or 0,
+        )
     return SurfaceSet(
-        surfaces=tuple(surfaces[n] for n in order), contours=culled.contours, accuracy=accuracy,
-        consistency=consistency, warnings=tuple(warnings),
+        surfaces=tuple(surfaces[n] for n in order),
+        contours=culled.contours,
+        accuracy=accuracy,
+        consistency=consistency,
+        warnings=tuple(warnings),
     )
