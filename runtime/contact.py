@@ -12,12 +12,16 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from brachyprep.runtime.errors import FemError
 from brachyprep.runtime.tolerances import tol
 from brachyprep.runtime.working import WorkingSystem
+
+if TYPE_CHECKING:  # the mixin works on the simulator's state
+    from brachyprep.runtime.simulate import Simulator
 
 
 @dataclass
@@ -67,7 +71,7 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 class _ContactSet:
     """Mixin of :class:`~brachyprep.runtime.simulate.Simulator` (see the module docstring)."""
 
-    def _rebuild(self, frames: np.ndarray) -> None:
+    def _rebuild(self: Simulator, frames: np.ndarray) -> None:
         fk = np.zeros(3 * len(self.contacts), bool)
         for j, c in enumerate(self.contacts):
             fk[3 * j + 1] = not c.stuck
@@ -76,7 +80,7 @@ class _ContactSet:
         self.ws = WorkingSystem.in_frames(self._C_w, frames, fk)
         self._frames = frames
 
-    def _thresholds(self) -> None:
+    def _thresholds(self: Simulator) -> None:
         order = sorted(range(len(self.contacts)), key=lambda j: self.contacts[j].s)
         L = self.needle.length
         for k, j in enumerate(order):
@@ -87,7 +91,7 @@ class _ContactSet:
             nxt = self.contacts[order[k + 1]].s if k + 1 < len(order) else L
             c.threshold = float(self.friction[c.region]) * max(nxt - c.s, 0.0)
 
-    def _maybe_add(self, tip: np.ndarray, events: list) -> None:
+    def _maybe_add(self: Simulator, tip: np.ndarray, events: list) -> None:
         near = self._nearest_tip_contact()
         u_ref = np.zeros(3) if near is None else self._contact_displacement(near)
         e, _ = self.locate(tip - u_ref, near=self.tip_element)
@@ -139,16 +143,16 @@ class _ContactSet:
         events.append(f"added {node} {self.region_names[reg]}" + (" (puncture)" if punct else ""))
         self.ws, self._C_w, self._Xw = None, None, None  # the contact set changed: rebuild KW
 
-    def _nearest_tip_contact(self) -> int | None:
+    def _nearest_tip_contact(self: Simulator) -> int | None:
         if not self.contacts:
             return None
         return int(np.argmax([c.s for c in self.contacts]))
 
-    def _contact_displacement(self, j: int) -> np.ndarray:
+    def _contact_displacement(self: Simulator, j: int) -> np.ndarray:
         c = self.contacts[j]
         return self._last_pos[j] - c.rest if j < len(self._last_pos) else np.zeros(3)
 
-    def _solve_contacts(self, base: np.ndarray, R: np.ndarray, reversed_: bool, events: list) -> int:
+    def _solve_contacts(self: Simulator, base: np.ndarray, R: np.ndarray, reversed_: bool, events: list) -> int:
         w = len(self.contacts)
         if w == 0:
             self._f_local = np.zeros(0)
@@ -216,7 +220,7 @@ class _ContactSet:
         self._last_pos = pos
         return switches
 
-    def _release(self, events: list) -> None:
+    def _release(self: Simulator, events: list) -> None:
         keep = []
         for j, c in enumerate(self.contacts):
             if self.direction < 0 and c.s > self.needle.length + tol.sim_release and not c.stuck:

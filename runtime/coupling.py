@@ -8,26 +8,31 @@ A mixin: it works on the simulator's own state.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from brachyprep.runtime.errors import FemError
 from brachyprep.runtime.tolerances import tol
 
+if TYPE_CHECKING:  # the mixin works on the simulator's state
+    from brachyprep.runtime.simulate import Simulator
+
 
 class _NeedleCoupling:
     """Mixin of :class:`~brachyprep.runtime.simulate.Simulator` (see the module docstring)."""
 
-    def _knots(self, base: np.ndarray, R: np.ndarray) -> np.ndarray:
+    def _knots(self: Simulator, base: np.ndarray, R: np.ndarray) -> np.ndarray:
         return base + (self._knot_nominal + self.u_hat) @ R.T
 
-    def _forces_scene(self) -> np.ndarray:
+    def _forces_scene(self: Simulator) -> np.ndarray:
         """(w, 3) forces the needle puts on the contact nodes (scene frame, N)."""
         if not self.contacts:
             return np.zeros((0, 3))
         fl = self._f_local.reshape(-1, 3)
         return np.einsum("wij,wj->wi", self._frames, fl)
 
-    def _coupled_deflection(self, base, R, s, frames, rest, slip_force) -> np.ndarray:
+    def _coupled_deflection(self: Simulator, base, R, s, frames, rest, slip_force) -> np.ndarray:
         """Needle knot deflection (s + 1, 3), needle frame, solved together with the tissue forces.
 
         For fixed stick/slip states everything is linear: the contact points are P = P0 + R G u (G: the
@@ -60,9 +65,9 @@ class _NeedleCoupling:
         f0_loc[D] = KW[np.ix_(D, fk)] @ yF[fk]
         f0_loc[fk] = yF[fk]
         BR = np.einsum("ab,wac->wbc", R, frames)  # local -> needle frame, per node (R^T B_j)
-        Bn = np.zeros((w, 3, w, 3))
-        Bn[jj, :, jj, :] = BR
-        Bn = Bn.reshape(3 * w, 3 * w)
+        blocks = np.zeros((w, 3, w, 3))
+        blocks[jj, :, jj, :] = BR
+        Bn = blocks.reshape(3 * w, 3 * w)
         Q = Bn @ S_loc @ Bn.T
         P0 = base + np.outer(s, R[:, 2])  # straight needle
         q0 = Q @ ((P0 - rest) @ R).ravel() + Bn @ f0_loc
@@ -79,7 +84,7 @@ class _NeedleCoupling:
             )
         return u
 
-    def _quadratic_correction(self, R: np.ndarray, events: list) -> None:
+    def _quadratic_correction(self: Simulator, R: np.ndarray, events: list) -> None:
         """Update the knot correction (quadratic minus linear needle) for this step's needle forces."""
         nd = self.needle
         if not self.contacts:
@@ -94,7 +99,7 @@ class _NeedleCoupling:
         self._u_nl = u_nl
         self._delta = (knots_q[1:] - nd.deflect(kf)[1:]).ravel()
 
-    def _deflect(self, R: np.ndarray) -> float:
+    def _deflect(self: Simulator, R: np.ndarray) -> float:
         if self.needle_kind == "rigid":
             return 0.0
         if not self.contacts:  # nothing loads the needle: it springs back (damped)

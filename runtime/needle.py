@@ -31,6 +31,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.sparse.linalg as spla
@@ -277,9 +278,15 @@ class NeedleModel:
         return pos, tang
 
     # ------------------------------------------------------------------ quadratic strain (2.30-2.31)
+    def _mesh_data(self) -> dict:
+        """The needle's TET4 mesh tables (built by :meth:`NeedleModel.build`)."""
+        if self._mesh is None:
+            raise ConfigError("this NeedleModel has no mesh: build it with NeedleModel.build(...)")
+        return self._mesh
+
     def nodal_forces(self, knot_forces: np.ndarray) -> np.ndarray:
         """(3 N,) mesh nodal forces of (s + 1, 3) knot forces (each shared equally by its interface)."""
-        m = self._mesh
+        m = self._mesh_data()
         ifc = m["interfaces"]
         f = np.zeros((len(m["points"]), 3))
         F = np.asarray(knot_forces, float)
@@ -290,10 +297,10 @@ class NeedleModel:
     def knot_displacements(self, u_mesh: np.ndarray) -> np.ndarray:
         """(s + 1, 3) knot displacements (interface means) of a (3 N,) mesh displacement."""
         u = np.asarray(u_mesh, float).reshape(-1, 3)
-        return u[self._mesh["interfaces"]].mean(axis=1)
+        return u[self._mesh_data()["interfaces"]].mean(axis=1)
 
     def _kinematics(self, u_mesh: np.ndarray):
-        m = self._mesh
+        m = self._mesh_data()
         ue = np.asarray(u_mesh, float).reshape(-1, 3)[m["tets"]]  # (k, 4, 3)
         H = np.einsum("kai,kaj->kij", ue, m["grad"])  # displacement gradient du_i/dX_j
         eye = np.eye(3)
@@ -305,7 +312,7 @@ class NeedleModel:
         return H, Fd, S
 
     def _assemble_vector(self, fe: np.ndarray) -> np.ndarray:
-        m = self._mesh
+        m = self._mesh_data()
         f = np.zeros((len(m["points"]), 3))
         np.add.at(f, m["tets"], fe)
         f[m["fixed"]] = 0.0
@@ -313,14 +320,14 @@ class NeedleModel:
 
     def internal_force(self, u_mesh: np.ndarray) -> np.ndarray:
         """(3 N,) internal force of the quadratic-strain (Green-Lagrange, St Venant-Kirchhoff) needle, N."""
-        m = self._mesh
+        m = self._mesh_data()
         _, Fd, S = self._kinematics(u_mesh)
         P = np.einsum("kij,kjl->kil", Fd, S)  # first Piola-Kirchhoff stress
         return self._assemble_vector(m["vol"][:, None, None] * np.einsum("kij,kaj->kai", P, m["grad"]))
 
     def quadratic_remainder(self, u_mesh: np.ndarray) -> np.ndarray:
         """f_q(u) of (2.30): the quadratic-strain internal force minus its linear part K_l u, (3 N,) N."""
-        m = self._mesh
+        m = self._mesh_data()
         H, _, _ = self._kinematics(u_mesh)
         eps = 0.5 * (H + np.transpose(H, (0, 2, 1)))
         Pl = m["lam"] * np.trace(eps, axis1=1, axis2=2)[:, None, None] * np.eye(3) + 2 * m["mu"] * eps
@@ -329,7 +336,7 @@ class NeedleModel:
 
     def _tangent_lu(self, u_mesh: np.ndarray):
         """LU of the tangent stiffness at u (material + geometric, clamped base)."""
-        m = self._mesh
+        m = self._mesh_data()
         g, vol, lam, mu, tets = m["grad"], m["vol"], m["lam"], m["mu"], m["tets"]
         _, Fd, S = self._kinematics(u_mesh)
         Fg = np.einsum("kij,kaj->kai", Fd, g)  # (F g_a)_i
@@ -362,7 +369,7 @@ class NeedleModel:
         f = self.nodal_forces(knot_forces)
         u = np.zeros_like(f) if u0 is None else np.array(u0, float)
         done, step = (0.0, 1.0 / max(1, load_steps)) if u0 is None else (0.0, 1.0)
-        info = {"converged": False, "iterations": 0, "load_steps": 0, "reason": ""}
+        info: dict[str, Any] = {"converged": False, "iterations": 0, "load_steps": 0, "reason": ""}
         while done < 1.0 - 1e-12:
             lam = min(1.0, done + step)
             trial = u.copy()
@@ -394,7 +401,7 @@ class NeedleModel:
 
     def solve_mesh(self, f: np.ndarray) -> np.ndarray:
         """K_l^-1 f on the whole needle mesh (clamped base; the calibrated modulus), mm."""
-        m = self._mesh
+        m = self._mesh_data()
         f = np.array(f, float)
         f.reshape(-1, 3)[m["fixed"]] = 0.0
         return m["lu"].solve(f) / m["scale"]
@@ -427,7 +434,7 @@ class NeedleModel:
         u = u_lin.copy() if u0 is None else np.array(u0, float)
         scale = max(float(np.abs(u_lin).max()), 1e-300)
         first = None
-        info = {"converged": False, "iterations": 0, "change": float("nan"), "reason": ""}
+        info: dict[str, Any] = {"converged": False, "iterations": 0, "change": float("nan"), "reason": ""}
         for it in range(1, max_it + 1):
             target = self.solve_mesh(f - self.quadratic_remainder(u))
             step = gain * (target - u)

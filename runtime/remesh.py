@@ -7,17 +7,22 @@ factorisation.  A mixin: it works on the simulator's own state.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from brachyprep.runtime import fem
 from brachyprep.runtime.errors import FemError
 from brachyprep.runtime.tolerances import tol
 
+if TYPE_CHECKING:  # the mixin works on the simulator's state
+    from brachyprep.runtime.simulate import Simulator
+
 
 class _ExactRemeshing:
     """Mixin of :class:`~brachyprep.runtime.simulate.Simulator` (see the module docstring)."""
 
-    def _init_exact(self) -> None:
+    def _init_exact(self: Simulator) -> None:
         b = self.bundle
         self._K = b.K().tocsr()
         self._fixed_dof = np.zeros(self._K.shape[0], bool)
@@ -28,14 +33,14 @@ class _ExactRemeshing:
         self._lu = None
         self.remesh_seconds: list[float] = []
 
-    def _factor(self):
+    def _factor(self: Simulator):
         if self._lu is None:
             import scipy.sparse.linalg as spla
 
             self._lu = spla.splu(self._K.tocsc())
         return self._lu
 
-    def _exact_columns(self) -> np.ndarray:
+    def _exact_columns(self: Simulator) -> np.ndarray:
         """(3n, 3w) columns of the current K'^-1 at the contact nodes' dofs (cached per contact set)."""
         if self._Xw is None:
             dofs = fem.node_dofs([c.node for c in self.contacts])
@@ -44,7 +49,7 @@ class _ExactRemeshing:
             self._Xw = self._factor().solve(E)
         return self._Xw
 
-    def _move_node(self, node: int, target: np.ndarray) -> bool:
+    def _move_node(self: Simulator, node: int, target: np.ndarray) -> bool:
         """Remesh (2.25): move ``node``'s nominal position to ``target``, K' = K - sum Ke(P) + sum Ke(P').
         False (and nothing changed) if the node is fixed or a surrounding tet would invert."""
         if self._fixed_dof[3 * node]:

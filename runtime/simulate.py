@@ -186,6 +186,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         self._stored[stored] = True
         self._rows: dict[int, np.ndarray] = {}  # node -> its (3, 3c) rows of the stored K^-1 block
         self._block: np.ndarray | None = None
+        self.nominal: np.ndarray = self.points  # remesh "exact": the nominal mesh as moved (set in reset)
         self._prepare_tube(stored)
         if remesh == "exact":
             self._init_exact()
@@ -237,7 +238,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         self._C_w: np.ndarray | None = None  # condensed compliance of the current contact set
         self._Xw: np.ndarray | None = None  # remesh "exact": K'^-1 columns of the contact set
         if self.remesh == "exact":
-            if hasattr(self, "nominal") and not np.array_equal(self.nominal, self.points):
+            if not np.array_equal(self.nominal, self.points):
                 self._init_exact()  # back to the bundle's mesh and its K
                 self._prepare_tube(self.bundle.kinv_nodes())
                 self._stored[:] = True

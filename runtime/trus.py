@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 import os
 import threading
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
@@ -69,7 +70,7 @@ class TrusSynthesizer:
         self.neighbours = face_neighbours(self.tets)
         self._vol_float: np.ndarray | None = None
         self._coeffs: np.ndarray | None = None
-        self._tags: dict[int, np.ndarray] = {}
+        self._tags: dict[Any, np.ndarray] = {}  # slice -> start elements; (kind, slice) -> derived tables
         s, R, C = self.volume.shape
         self.shape = (R, C)
         self._rows = np.arange(R, dtype=float)
@@ -79,7 +80,7 @@ class TrusSynthesizer:
         # Uniformly spaced slices with one origin: volume index coordinates are affine in the scene
         # coordinates, and the per-element tables can give them directly (no conversion per pixel).
         dz = np.diff(self.slice_z)
-        self._grid = None
+        self._grid: tuple[float, float, float, float, float, float] | None = None
         if (
             len(dz)
             and np.ptp(dz) <= tol.uniform_spacing * abs(dz.mean())
@@ -164,7 +165,12 @@ class TrusSynthesizer:
         s = self.slice_index(z)
         X, Y = self.pixel_xy(s)
         origin = np.array([X.mean(), Y.mean(), float(z)])
-        tb = {"s": s, "z": float(z), "origin": origin, "identity": displacements is None or not np.any(displacements)}
+        tb: dict[str, Any] = {
+            "s": s,
+            "z": float(z),
+            "origin": origin,
+            "identity": displacements is None or not np.any(displacements),
+        }
         if tb["identity"]:
             return tb
         k = len(self.tets)
@@ -235,7 +241,8 @@ class TrusSynthesizer:
             tb["have"][need] = True
 
     def _index_rows(self, tb: dict, els: np.ndarray) -> None:
-        """Index-coordinate tables of these elements from their millimetre ones."""
+        """Index-coordinate tables of these elements from their millimetre ones (only with a volume grid)."""
+        assert self._grid is not None  # tb["I"] exists only when the slices form a grid
         z0, dz, ox, oy, dr, dc = self._grid
         for q, (m, off, h) in enumerate(((2, z0, dz), (1, oy, dr), (0, ox, dc))):
             tb["I"][q, 0, els] = tb["Ax"][els, m] / h
@@ -330,7 +337,7 @@ class TrusSynthesizer:
         self._ensure(tb, e[~tb["have"][e]])
         x = (X.reshape(-1) - origin[0]).astype(tb["Tx"].dtype)
         y = (Y.reshape(-1) - origin[1]).astype(tb["Tx"].dtype)
-        active = slice(None)
+        active: slice | np.ndarray = slice(None)
         if margin is not None:  # pixels deep inside their element need no test at all
             active = np.flatnonzero(~(margin.reshape(-1) > tb["bound"][e] - tol.trus_inside))
             stats["tested"] = int(len(active))
