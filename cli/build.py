@@ -23,9 +23,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--scene", type=Path, help="scene TOML (default: PATIENT_DIR/scene.toml if present, else the defaults)"
     )
     p.add_argument("--force", action="store_true", help="ignore cached stage results")
-    p.add_argument("--until", metavar="STAGE", help="run only STAGE and the stages it needs")
+    names = stage_names()
+    p.add_argument(
+        "--until",
+        metavar="STAGE",
+        choices=names,
+        help=f"run only STAGE and the stages it needs; STAGE is one of {', '.join(names)}",
+    )
     p.add_argument("--jobs", type=int, default=1, metavar="N", help="independent stages run at once (default 1)")
     p.add_argument("--cache-dir", type=Path, help="stage cache folder (default: OUT/.cache)")
+
+
+def stage_names() -> list[str]:
+    """The stages' names without importing them: each stage lives in the module of its name in
+    brachyprep.pipeline.stages (a test keeps it so)."""
+    import pkgutil
+
+    from brachyprep.pipeline import stages
+
+    return sorted(info.name for info in pkgutil.iter_modules(stages.__path__))
 
 
 def _hooks(args: argparse.Namespace) -> tuple[RunnerHooks, object | None]:
@@ -93,11 +109,12 @@ def run(args: argparse.Namespace) -> int:
                 indent=1,
             )
         )
-    elif not args.quiet:
+    elif not args.quiet and progress is None:  # the progress display already listed the stages
         for name, rec in result.records.items():
             print(
                 f"{name:<9} {rec.status:<7} {rec.seconds:8.3f} s"
                 + (f"  ({len(rec.warnings)} warnings)" if rec.warnings else "")
             )
+    if not args.quiet and not args.json:
         print(f"wrote {result.build_json}")
     return 0

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import logging
 import sys
 
@@ -30,17 +31,23 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors are one line too (what, and where to look), exit 2, like every other bad input."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (fix: see {self.prog} --help)\n")
+
+
 def make_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="brachyprep", description="Patient-specific prostate brachytherapy simulation models from DICOM-RT."
     )
     parser.add_argument("--version", action="version", version=f"brachyprep {package_version()}")
-    common = argparse.ArgumentParser(add_help=False)
-    g = common.add_argument_group("output")
-    g.add_argument("-q", "--quiet", action="store_true", help="print errors only")
-    g.add_argument("-v", "--verbose", action="store_true", help="print debug logs")
-    g.add_argument("--json", action="store_true", help="print a machine-readable JSON result on stdout")
-    g.add_argument("--debug", action="store_true", help="show tracebacks for errors")
+    _add_common(parser.add_argument_group("output (before or after COMMAND)"), default=False)
+    # The subcommands take the same options; SUPPRESS keeps an option given before COMMAND from being
+    # reset by the subcommand's default.
+    common = _Parser(add_help=False)
+    _add_common(common.add_argument_group("output (before or after COMMAND)"), default=argparse.SUPPRESS)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name, (module, help_) in SUBCOMMANDS.items():
@@ -48,6 +55,30 @@ def make_parser() -> argparse.ArgumentParser:
         importlib.import_module(module).add_arguments(p)
         p.set_defaults(_module=module)
     return parser
+
+
+def _add_common(g, default) -> None:
+    g.add_argument("-q", "--quiet", action="store_true", default=default, help="print errors only")
+    g.add_argument("-v", "--verbose", action="store_true", default=default, help="print debug logs")
+    g.add_argument(
+        "--json", action="store_true", default=default, help="print a machine-readable JSON result on stdout"
+    )
+    g.add_argument("--debug", action="store_true", default=default, help="show tracebacks for errors")
+
+
+def _json_error(command: str, exc: BaseException, exit_code: int) -> None:
+    """With --json, a failure is a JSON object on stdout too (the one line on stderr stays)."""
+    out = {
+        "status": "failed",
+        "command": command,
+        "exit_code": exit_code,
+        "error": str(exc),
+        "error_type": type(exc).__name__,
+    }
+    record = getattr(exc, "build_json", None)
+    if record is not None:
+        out["build_json"] = str(record)
+    print(json.dumps(out, indent=1))
 
 
 class _StderrHandler(logging.StreamHandler):
@@ -108,6 +139,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.debug:
             logging.getLogger("brachyprep").exception("error")
         print(f"brachyprep {args.command}: error: {exc}", file=sys.stderr)
+        if args.json:
+            _json_error(args.command, exc, exc.exit_code)
         return exc.exit_code
     except KeyboardInterrupt:
         print(f"brachyprep {args.command}: interrupted", file=sys.stderr)
@@ -120,6 +153,8 @@ def main(argv: list[str] | None = None) -> int:
             "the traceback and report it)",
             file=sys.stderr,
         )
+        if args.json:
+            _json_error(args.command, exc, 1)
         return 1
 
 

@@ -23,12 +23,32 @@ def _one_line(err: str) -> str:
 def test_build_sample_then_all_cache_hits(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["build", str(sample_dir()), "-o", str(out), "--json"]) == 0
-    first = json.loads(capsys.readouterr().out)
+    captured = capsys.readouterr()
+    first = json.loads(captured.out)
     assert first["status"] == "ok" and {s["status"] for s in first["stages"].values()} == {"ran"}
-    assert main(["build", str(sample_dir()), "-o", str(out), "--json"]) == 0
-    second = json.loads(capsys.readouterr().out)
+    assert "Poisson's ratio 0.49" in captured.err  # the product's own default, said when kinv runs ...
+    assert main(["--json", "build", str(sample_dir()), "-o", str(out)]) == 0  # common options before COMMAND
+    captured = capsys.readouterr()
+    second = json.loads(captured.out)
     assert {s["status"] for s in second["stages"].values()} == {"cached"}
+    assert "WARNING" not in captured.err  # ... and not again on a cached rebuild
+    assert any("Poisson's ratio" in w for w in second["warnings"])  # still in the record
     assert (out / "build.json").is_file()
+
+
+def test_common_options_go_before_or_after_the_command_and_until_names_the_stages(capsys):
+    from brachyprep.pipeline.engine.build import load_stages
+
+    assert main(["--json", "stages"]) == 0
+    before = json.loads(capsys.readouterr().out)
+    assert main(["stages", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == before
+    assert main(["-q", "build", "--help"]) == 0
+    help_ = " ".join(capsys.readouterr().out.split())
+    names = sorted(load_stages())
+    assert f"STAGE is one of {', '.join(names)}" in help_  # each stage lives in the module of its name
+    assert main(["build", "--until", "nope"]) == 2
+    assert "invalid choice: 'nope'" in capsys.readouterr().err
 
 
 def test_build_without_patient_dir_uses_the_bundled_sample(tmp_path, capsys, monkeypatch):
@@ -54,7 +74,7 @@ def test_until_and_force(tmp_path, capsys):
         ("bad_scene", [], r"scene\.toml: cull\.threshold: -2 is less than the minimum of 0"),
         ("bad_toml", [], r"is not valid TOML"),
         ("no_prostate", [], r"structure 'prostate' is not in the structure set .*ROIs: 'Bladder'"),
-        ("sample", ["--until", "mesher"], r"--until mesher: no such stage"),
+        ("sample", ["--until", "mesher"], r"argument --until: invalid choice: 'mesher' \(choose from 'bundle',"),
         ("sample", ["--scene", "nope.toml"], r"scene file nope\.toml does not exist"),
     ],
 )
@@ -88,6 +108,14 @@ def test_failed_build_leaves_a_complete_build_json(tmp_path, capsys):
     record = json.loads((tmp_path / "out" / "build.json").read_text())
     assert record["status"] == "failed" and "prostate" in record["error"]
     assert not list((tmp_path / "out").glob(".*.part"))
+    capsys.readouterr()
+    # with --json the failure is a JSON object on stdout too, naming the record
+    assert main(["build", str(tmp_path / "p"), "-o", str(tmp_path / "out"), "--json"]) == 2
+    captured = capsys.readouterr()
+    err = json.loads(captured.out)
+    assert err["status"] == "failed" and err["exit_code"] == 2 and "prostate" in err["error"]
+    assert err["build_json"] == str(tmp_path / "out" / "build.json")
+    assert captured.err.count("\n") == 1 and captured.err.startswith("brachyprep build: error:")
 
 
 def test_debug_shows_the_traceback(tmp_path, capsys):

@@ -262,8 +262,11 @@ def run_build(
         with lock:
             artifacts[name] = value
             digests[name] = rec.digest
-        for w in rec.warnings:
-            log.warning("%s: %s", name, w)
+        if rec.status == "ran":  # said once, when the stage made them; a cached rebuild only counts them
+            for w in rec.warnings:
+                log.warning("%s: %s", name, w)
+        elif rec.warnings:
+            log.info("%s: %d warning(s) from the cached result (listed in %s)", name, len(rec.warnings), BUILD_JSON)
         log.info("stage %-8s %-6s %.3f s", name, rec.status, rec.seconds)
         hooks.on_finish(rec)
 
@@ -293,6 +296,8 @@ def run_build(
     }
     path = atomic_write_text(outdir / BUILD_JSON, json.dumps(record, indent=1, sort_keys=False, default=str) + "\n")
     if error is not None:
+        if isinstance(error, BrachyprepError):
+            error.build_json = path  # the failed build's record, for the CLI's --json error object
         raise error
     return BuildResult(outdir=outdir, records=records, artifacts=artifacts, build_json=path)
 
