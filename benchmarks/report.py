@@ -38,7 +38,7 @@ from brachyprep.benchmarks.common import machine, median_time, table
 from brachyprep.pipeline.engine.fsutil import atomic_write_text
 from brachyprep.runtime.geometry import signed_volumes
 
-__all__ = ["run_bench", "pareto", "median_time", "mesher_rows"]
+__all__ = ["run_bench", "pareto", "mesher_rows", "write_report"]
 
 log = logging.getLogger(__name__)
 
@@ -882,11 +882,13 @@ def run_bench(patient: Path, out: Path, *, quick: bool = False, repeats: int = 5
         data["trus"] = _trus_rows(default / "bundle.vtkhdf", repeats) if images else []
         data["stability"] = _stability_rows(default / "bundle.vtkhdf")
         data["geometry_stability"] = _geometry_rows(work)
-    _write(out, data)
+    write_report(out, data)
     return data
 
 
-def _write(out: Path, data: dict) -> None:
+def write_report(out: Path, data: dict) -> None:
+    """Render ``bench.md``, ``bench.json`` and the plots into ``out`` from the bench's data (also used
+    by the docs build, which renders the committed results from their JSON)."""
     out.mkdir(parents=True, exist_ok=True)  # only now: a failed run leaves no folder behind
     cull, sizes = data["culling"], data["element_size"]
     _plot(
@@ -953,7 +955,7 @@ def _write(out: Path, data: dict) -> None:
                     c["hausdorff_mm"],
                     c["volume_error_pct"],
                     c["mesh_nodes"],
-                    c["fixed_nodes"],
+                    c.get("fixed_nodes", "n/a"),  # not recorded by runs before the column existed
                     c["kinv_s"],
                     c["build_s"],
                     "*" if c["pareto"] else "",

@@ -53,20 +53,10 @@ def test_readme_main_job_runs(tmp_path, monkeypatch, capsys):
     assert main(["validate", "brachyprep-out/trus_phantom/bundle.vtkhdf"]) == 0
 
 
-def test_readme_scene_example_is_valid(tmp_path):
-    from brachyprep.pipeline.engine.scene import load_scene
-
-    toml = README.split("```toml", 1)[1].split("```", 1)[0]
-    (tmp_path / "scene.toml").write_text(toml)
-    scene = load_scene(tmp_path / "scene.toml")
-    assert scene.get("structures.urethra.inside") == "prostate"
-    assert scene.get("materials.prostate.friction_per_mm") == 0.02  # merged from the defaults
-
-
-def test_readme_cull_table_matches_the_sample(capsys):
-    row = next(l for l in README.splitlines() if l.startswith("| sample (11 contours)"))
-    numbers = [int(x) for x in re.findall(r"\d+", row.split("|", 2)[2])]
-    assert main(["inspect", str(REPO / "samples" / "trus_phantom"), "--cull-table", "--json"]) == 0
-    report = json.loads(capsys.readouterr().out)
-    c = report["rois"]["Prostate"]["cull_nodes"]
-    assert numbers == [c["original"], c["3 mm"], c["4 mm"], c["5 mm"]]
+def test_readme_is_a_quick_start_whose_links_resolve():
+    lines = README.splitlines()
+    assert len(lines) <= 150
+    first_screen = "\n".join(lines[:40])
+    assert "pip install" in first_screen and "python -m pytest" in first_screen
+    for target in re.findall(r"\]\(([^)#]+)\)", README):
+        assert (REPO / target).exists(), target
