@@ -7,11 +7,10 @@ import platform
 import statistics
 import time
 from collections.abc import Sequence
-from importlib import metadata
 
 __all__ = ["machine", "machine_info", "median_time", "table"]
 
-#: The packages whose versions a benchmark records beside its numbers.
+#: The packages a benchmark script names in its header line.
 VERSIONED = ("brachyprep", "numpy", "scipy", "gmsh", "trimesh", "manifold3d", "vtk")
 
 
@@ -35,20 +34,16 @@ def _blas() -> str:
 
 
 def machine() -> dict:
-    """The machine, thread settings and package versions a benchmark ran with (for its JSON)."""
-    versions = {}
-    for name in VERSIONED:
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            pass
+    """The machine, thread settings and package versions a benchmark ran with (for its JSON); the
+    versions are the ones a build records in its ``build.json``."""
+    from brachyprep.pipeline.engine.runner import package_versions
+
     return {
         "platform": platform.platform(),
         "processor": platform.machine(),
         "cpus": os.cpu_count(),
-        "python": platform.python_version(),
         "blas": _blas(),
-        **versions,
+        **package_versions(),
     }
 
 

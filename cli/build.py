@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -70,19 +71,7 @@ def run(args: argparse.Namespace) -> int:
 
         patient_dir = sample_dir()
     hooks, progress = _hooks(args)
-    if progress is not None:
-        with progress:  # type: ignore[attr-defined]
-            result = build(
-                patient_dir,
-                scene_file=args.scene,
-                outdir=args.out,
-                cache_dir=args.cache_dir,
-                force=args.force,
-                until=args.until,
-                jobs=args.jobs,
-                hooks=hooks,
-            )
-    else:
+    with progress if progress is not None else contextlib.nullcontext():  # type: ignore[attr-defined]
         result = build(
             patient_dir,
             scene_file=args.scene,

@@ -12,7 +12,17 @@ import numpy as np
 from brachyprep.runtime.errors import MeshingError
 from brachyprep.runtime.tolerances import tol
 
-__all__ = ["signed_volumes", "edge_lengths", "right_handed", "barycentric", "face_neighbours", "EDGES", "FACES"]
+__all__ = [
+    "signed_volumes",
+    "edge_lengths",
+    "right_handed",
+    "inverse_jacobians",
+    "weights",
+    "barycentric",
+    "face_neighbours",
+    "EDGES",
+    "FACES",
+]
 
 #: corner pairs of a tet's six edges
 EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
@@ -55,6 +65,20 @@ def right_handed(
     return tets, int(neg.sum())
 
 
+def inverse_jacobians(corners: np.ndarray) -> np.ndarray:
+    """(k, 3, 3) inverses of the tets' Jacobians [p1 - p0, p2 - p0, p3 - p0] (as columns), from their
+    corner positions (k, 4, 3) mm: row i is the gradient (1/mm) of corner i+1's barycentric weight."""
+    c = np.asarray(corners, float)
+    return np.linalg.inv(np.stack([c[:, 1] - c[:, 0], c[:, 2] - c[:, 0], c[:, 3] - c[:, 0]], axis=2))
+
+
+def weights(inv: np.ndarray, p0: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(m, 4) barycentric weights of points x (m, 3) or (3,) mm in m tets given by their inverse
+    Jacobians inv (m, 3, 3) (:func:`inverse_jacobians`) and corner-0 positions p0 (m, 3)."""
+    lam = np.einsum("kij,kj->ki", inv, x - p0)
+    return np.concatenate([1.0 - lam.sum(axis=1, keepdims=True), lam], axis=1)
+
+
 def barycentric(
     points: np.ndarray, tets: np.ndarray, elem: np.ndarray, x: np.ndarray, grads: np.ndarray | None = None
 ) -> np.ndarray:
@@ -66,16 +90,10 @@ def barycentric(
     elem = np.asarray(elem, dtype=np.int64)
     if grads is None:
         uniq, inv = np.unique(elem, return_inverse=True)
-        p = points[tets[uniq]]
-        jac = np.transpose(p[:, 1:] - p[:, :1], (0, 2, 1))  # columns p1-p0, p2-p0, p3-p0
-        g1 = np.linalg.inv(jac)[inv]  # rows: the gradients of corners 1-3
+        g1 = inverse_jacobians(points[tets[uniq]])[inv]
     else:
         g1 = grads[elem][:, 1:]
-    p0 = points[tets[elem, 0]]
-    w = np.empty((len(x), 4))
-    w[:, 1:] = np.einsum("mij,mj->mi", g1, x - p0)
-    w[:, 0] = 1.0 - w[:, 1:].sum(axis=1)
-    return w
+    return weights(g1, points[tets[elem, 0]], x)
 
 
 def face_neighbours(tets: np.ndarray) -> np.ndarray:

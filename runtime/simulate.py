@@ -62,6 +62,7 @@ from brachyprep.runtime.bundle import Bundle, open_bundle
 from brachyprep.runtime.contact import Contact, _ContactSet, _cross
 from brachyprep.runtime.coupling import _NeedleCoupling
 from brachyprep.runtime.errors import ConfigError
+from brachyprep.runtime.geometry import weights
 from brachyprep.runtime.needle import NeedleModel, needle_diameter
 from brachyprep.runtime.remesh import _ExactRemeshing
 from brachyprep.runtime.tolerances import tol
@@ -348,8 +349,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
 
     def _best(self, x: np.ndarray, among) -> tuple[int, np.ndarray | None]:
         """Of the tube tets ``among`` (positions), the one whose smallest weight at x is largest, if it holds x."""
-        lam = np.einsum("kij,kj->ki", self._tube_inv[among], x - self._tube_p0[among])
-        w = np.concatenate([1 - lam.sum(axis=1, keepdims=True), lam], axis=1)
+        w = weights(self._tube_inv[among], self._tube_p0[among], x)
         worst = w.min(axis=1)
         i = int(np.argmax(worst))
         if worst[i] < -tol.sim_locate:

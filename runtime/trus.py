@@ -33,7 +33,7 @@ from scipy import ndimage
 
 from brachyprep.runtime.bundle import Bundle
 from brachyprep.runtime.errors import BundleFormatError, ConfigError
-from brachyprep.runtime.geometry import face_neighbours
+from brachyprep.runtime.geometry import face_neighbours, inverse_jacobians
 from brachyprep.runtime.tolerances import tol
 
 __all__ = ["TrusSynthesizer", "face_neighbours"]
@@ -219,7 +219,7 @@ class TrusSynthesizer:
                 return
             t = self.tets[need]
             pd, pn = tb["D"][t], tb["P"][t]
-            Jinv = np.linalg.inv(np.stack([pd[:, 1] - pd[:, 0], pd[:, 2] - pd[:, 0], pd[:, 3] - pd[:, 0]], axis=2))
+            Jinv = inverse_jacobians(pd)
             Jn = np.stack([pn[:, 1] - pn[:, 0], pn[:, 2] - pn[:, 0], pn[:, 3] - pn[:, 0]], axis=2)
             l = -np.einsum("kij,kj->ki", Jinv, pd[:, 0])
             A = np.einsum("kij,kjl->kil", Jn, Jinv[:, :, :2])

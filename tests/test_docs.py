@@ -61,3 +61,13 @@ def test_the_kinv_page_counts_are_the_sample_builds(sample_build):
     m = re.search(r"(\d+) candidate nodes \((\d+) columns, [\d.]+ MB\)\s+out of (\d+)", page)
     k, mesh = sample_build.artifacts["kinv"], sample_build.artifacts["renumber"]
     assert (int(m.group(1)), int(m.group(2)), int(m.group(3))) == (len(k.nodes), k.block.shape[1], len(mesh.points))
+
+
+def test_the_mesh_page_default_column_is_the_sample_builds_quality_report(sample_build):
+    """The headline table of docs/stages/mesh.md against the sample's quality.json."""
+    page = (DOCS / "stages" / "mesh.md").read_text()
+    rows = {line.split("|")[1].strip(): line.split("|")[2].strip() for line in page.splitlines() if line.startswith("| ")}
+    q = json.loads((sample_build.outdir / "quality.json").read_text())["overall"]
+    assert rows["nodes / tets"] == f"{q['nodes']} / {q['tets']}"
+    assert rows["min / max dihedral"] == f"{q['dihedral_min_deg']:.2f}° / {q['dihedral_max_deg']:.2f}°"
+    assert rows["max aspect ratio"] == f"{q['aspect_ratio_max']:.2f}"
