@@ -66,7 +66,9 @@ def test_the_kinv_page_counts_are_the_sample_builds(sample_build):
 def test_the_mesh_page_default_column_is_the_sample_builds_quality_report(sample_build):
     """The headline table of docs/stages/mesh.md against the sample's quality.json."""
     page = (DOCS / "stages" / "mesh.md").read_text()
-    rows = {line.split("|")[1].strip(): line.split("|")[2].strip() for line in page.splitlines() if line.startswith("| ")}
+    rows = {
+        line.split("|")[1].strip(): line.split("|")[2].strip() for line in page.splitlines() if line.startswith("| ")
+    }
     q = json.loads((sample_build.outdir / "quality.json").read_text())["overall"]
     assert rows["nodes / tets"] == f"{q['nodes']} / {q['tets']}"
     assert rows["min / max dihedral"] == f"{q['dihedral_min_deg']:.2f}° / {q['dihedral_max_deg']:.2f}°"
