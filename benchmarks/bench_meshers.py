@@ -19,12 +19,12 @@ import argparse
 import tempfile
 from pathlib import Path
 
-from brachyprep.benchmarks.common import machine_info, table
-from brachyprep.benchmarks.report import MESHERS, mesher_rows  # noqa: E402
-from brachyprep.pipeline.engine.build import build  # noqa: E402
-from brachyprep.pipeline.engine.scene import load_scene  # noqa: E402
-from brachyprep.pipeline.stages.mesh import configure  # noqa: E402
-from brachyprep.samples.generate import sample_dir  # noqa: E402
+from brachyprep.benchmarks.common import machine_info
+from brachyprep.benchmarks.report import MESHERS, mesher_rows, mesher_table
+from brachyprep.pipeline.engine.build import build
+from brachyprep.pipeline.engine.scene import load_scene
+from brachyprep.pipeline.stages.mesh import configure
+from brachyprep.samples.generate import sample_dir
 
 
 def main(argv=None) -> int:
@@ -37,40 +37,7 @@ def main(argv=None) -> int:
         placed = build(sample_dir(), outdir=Path(tmp), until="template")
     cfg = configure(load_scene(sample_dir() / "scene.toml"))
     rows = mesher_rows(res.artifacts["tile"], placed.artifacts["template"], cfg, MESHERS["full"], repeats=args.repeats)
-    base = next(r["seconds"] for r in rows if r["mesher"].startswith("gmsh delaunay + repair"))
-    print(
-        table(
-            [
-                "mesher",
-                "nodes",
-                "tets",
-                "time s (median)",
-                "x vs gmsh delaunay + repair",
-                "min dihedral deg",
-                "max dihedral deg",
-                "max aspect ratio",
-                "tets with aspect > 10",
-                "interface triangles kept",
-                "quality targets",
-            ],
-            [
-                [
-                    r["mesher"],
-                    r["nodes"],
-                    r["tets"],
-                    r["seconds"],
-                    base / r["seconds"],
-                    r["dihedral_min_deg"],
-                    r["dihedral_max_deg"],
-                    r["aspect_ratio_max"],
-                    r["aspect_over_10"],
-                    r["interface_kept"],
-                    "yes" if r["targets"] else "no",
-                ]
-                for r in rows
-            ],
-        )
-    )
+    print(mesher_table(rows, baseline="gmsh delaunay + repair"))
     print("thesis (GiD, advancing front): 570 nodes, 2801 tets, dihedral 9.94 / 159.49 deg, aspect ratio < 15")
     d = next(r for r in rows if "(default)" in r["mesher"])
     print(

@@ -16,14 +16,14 @@ import dataclasses
 from pathlib import Path
 
 from brachyprep.benchmarks.common import machine_info, median_time, table
-from brachyprep.pipeline.adapters.dicomio import PatientDir  # noqa: E402
-from brachyprep.pipeline.engine.scene import scene_from_mapping  # noqa: E402
-from brachyprep.pipeline.stages.cull import CullConfig, cull  # noqa: E402
-from brachyprep.pipeline.stages.extract import configure as extract_cfg  # noqa: E402
+from brachyprep.pipeline.adapters.dicomio import PatientDir
+from brachyprep.pipeline.engine.scene import scene_from_mapping
+from brachyprep.pipeline.stages.cull import CullConfig, cull
+from brachyprep.pipeline.stages.extract import configure as extract_cfg
 from brachyprep.pipeline.stages.extract import extract
-from brachyprep.pipeline.stages.tile import configure as tile_cfg  # noqa: E402
+from brachyprep.pipeline.stages.tile import configure as tile_cfg
 from brachyprep.pipeline.stages.tile import tile
-from brachyprep.samples.generate import sample_dir  # noqa: E402
+from brachyprep.samples.generate import sample_dir
 
 
 def cases():

@@ -38,7 +38,7 @@ from brachyprep.benchmarks.common import machine, median_time, table
 from brachyprep.pipeline.engine.fsutil import atomic_write_text
 from brachyprep.runtime.geometry import signed_volumes
 
-__all__ = ["run_bench", "pareto", "mesher_rows", "write_report"]
+__all__ = ["run_bench", "pareto", "mesher_rows", "mesher_table", "write_report"]
 
 log = logging.getLogger(__name__)
 
@@ -154,37 +154,48 @@ def _structure_summary(r, name: str = "prostate") -> dict:
     return r.records["tile"].summary["structures"][name]
 
 
-def _load_fields(bundle_path: Path):
-    """The displacement (mm) under each reference load (LOAD_HOLES x LOAD_DEPTHS x the three axes) at
-    every 4th tagged voxel, (loads, ..., 3), and which of those voxels lie in the prostate."""
+def reference_displacements(b) -> np.ndarray:
+    """(loads, n, 3) nodal displacements (mm) of an open bundle under the FEM error's reference loads
+    (LOAD_HOLES x LOAD_DEPTHS x the three axes), each LOAD_N in total, none on the fixed nodes."""
     import scipy.sparse.linalg as spla
 
-    from brachyprep.runtime.bundle import open_bundle
     from brachyprep.runtime.simulate import Simulator
 
+    sim = Simulator(b, needle="rigid")
+    pts, tets = b.points, b.tets
+    pro = b.region_names.index("prostate")
+    zs = pts[np.unique(tets[b.region == pro])][:, 2]
+    # A smooth load: a point force makes a singular field whose discretisation error depends on where
+    # the nodes happen to fall, not on h.  So the force density is a Gaussian of width LOAD_SIGMA about
+    # the point, lumped onto the nodes by their share of the tet volumes, and scaled to LOAD_N in total.
+    vol = np.abs(signed_volumes(pts, tets))
+    lumped = np.zeros(len(pts))
+    np.add.at(lumped, tets, np.repeat(vol[:, None] / 4, 4, axis=1))
+    fixed = b.read("/fem/fixed_nodes")
+    lu = spla.splu(b.K().tocsc())
+    us = []
+    for hole in LOAD_HOLES:
+        xy = sim.hole_xy(hole)
+        for depth in LOAD_DEPTHS:
+            p = np.array([xy[0], xy[1], zs.min() + depth * (zs.max() - zs.min())])
+            dens = lumped * np.exp(-np.sum((pts - p) ** 2, axis=1) / (2 * LOAD_SIGMA**2))
+            dens[fixed] = 0.0  # K has identity rows there: a load on them would move the fixed nodes
+            for axis in range(3):
+                f = np.zeros((len(pts), 3))
+                f[:, axis] = LOAD_N * dens / dens.sum()
+                us.append(lu.solve(f.ravel()).reshape(-1, 3))
+    return np.stack(us)
+
+
+def _load_fields(bundle_path: Path):
+    """The displacement (mm) under each reference load at every 4th tagged voxel, (loads, ..., 3), and
+    which of those voxels lie in the prostate."""
+    from brachyprep.runtime.bundle import open_bundle
+
     with open_bundle(bundle_path) as b:
-        sim = Simulator(b, needle="rigid")
+        us = reference_displacements(b)
         pts, tets = b.points, b.tets
         pro = b.region_names.index("prostate")
-        zs = pts[np.unique(tets[b.region == pro])][:, 2]
-        # A smooth load: a point force makes a singular field whose discretisation error depends on where
-        # the nodes happen to fall, not on h.  So the force density is a Gaussian of width LOAD_SIGMA about
-        # the point, lumped onto the nodes by their share of the tet volumes, and scaled to LOAD_N in total.
-        vol = np.abs(signed_volumes(pts, tets))
-        lumped = np.zeros(len(pts))
-        np.add.at(lumped, tets, np.repeat(vol[:, None] / 4, 4, axis=1))
-        lu = spla.splu(b.K().tocsc())
-        us = []
-        for hole in LOAD_HOLES:
-            xy = sim.hole_xy(hole)
-            for depth in LOAD_DEPTHS:
-                p = np.array([xy[0], xy[1], zs.min() + depth * (zs.max() - zs.min())])
-                dens = lumped * np.exp(-np.sum((pts - p) ** 2, axis=1) / (2 * LOAD_SIGMA**2))
-                for axis in range(3):
-                    f = np.zeros((len(pts), 3))
-                    f[:, axis] = LOAD_N * dens / dens.sum()
-                    us.append(lu.solve(f.ravel()).reshape(-1, 3))
-        us = np.stack(us)
         if "/tags/element" in b:
             fields, sub_el = _voxel_field(us, tets, b.read("/tags/element"), b.dataset("/tags/weights"))
         else:  # no image series (an RTSTRUCT-only patient): the same fields on a fixed grid over the prostate
@@ -631,6 +642,28 @@ def _plot(path: Path, x, y, labels, xlabel, ylabel, front) -> None:
     plt.close(fig)
 
 
+def mesher_table(rows: list[dict], baseline: str | None = None) -> str:
+    """The Markdown table of :func:`mesher_rows`; with ``baseline`` (a mesher label's start) a column
+    gives each mesher's speed relative to it."""
+    base = next((r["seconds"] for r in rows if baseline and r["mesher"].startswith(baseline)), None)
+    headers = ["mesher", "nodes", "tets", "s (median)"] + ([f"x vs {baseline}"] if base else [])
+    headers += ["min dihedral", "max dihedral", "max aspect", "aspect > 10", "interface kept", "targets"]
+    body = [
+        [r["mesher"], r["nodes"], r["tets"], r["seconds"]]
+        + ([base / r["seconds"]] if base else [])
+        + [
+            r["dihedral_min_deg"],
+            r["dihedral_max_deg"],
+            r["aspect_ratio_max"],
+            r["aspect_over_10"],
+            r["interface_kept"],
+            "yes" if r["targets"] else "no",
+        ]
+        for r in rows
+    ]
+    return table(headers, body)
+
+
 def mesher_rows(surfaces, placement, cfg, variants, repeats: int, others: bool = True) -> list[dict]:
     """The mesh stage on the same tiled surfaces for each (algorithm, optimise, repair), and TetGen and
     fTetWild on the same piecewise-linear complex if installed: nodes, tets, median seconds, quality,
@@ -1056,35 +1089,7 @@ def write_report(out: Path, data: dict) -> None:
         f"{TARGET['dihedral_max_deg']:g} degrees, aspect ratio at most {TARGET['aspect_ratio_max']:g}, every interface "
         "triangle kept.  Thesis (GiD): 570 nodes, 2801 tets, 9.94 / 159.49 degrees, aspect ratio < 15.",
         "",
-        table(
-            [
-                "mesher",
-                "nodes",
-                "tets",
-                "s (median)",
-                "min dihedral",
-                "max dihedral",
-                "max aspect",
-                "aspect > 10",
-                "interface kept",
-                "targets",
-            ],
-            [
-                [
-                    r["mesher"],
-                    r["nodes"],
-                    r["tets"],
-                    r["seconds"],
-                    r["dihedral_min_deg"],
-                    r["dihedral_max_deg"],
-                    r["aspect_ratio_max"],
-                    r["aspect_over_10"],
-                    r["interface_kept"],
-                    "yes" if r["targets"] else "no",
-                ]
-                for r in data["meshers"]
-            ],
-        ),
+        mesher_table(data["meshers"]),
         "",
         "## K^-1 mode and precision (the default scene)",
         "",

@@ -354,3 +354,14 @@ def test_bench_on_a_missing_patient_dir_is_one_line_and_leaves_nothing(tmp_path,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "does not exist" in err[0]
     assert not out.exists()
+
+
+def test_the_bench_reference_loads_leave_the_fixed_nodes_fixed(bundle):
+    """K has identity rows at the fixed dofs, so a load there would move a fixed node by itself."""
+    from brachyprep.benchmarks.report import LOAD_N, reference_displacements
+
+    us = reference_displacements(bundle)
+    assert us.shape == (27, len(bundle.points), 3)
+    assert np.all(us[:, bundle.read("/fem/fixed_nodes")] == 0.0)
+    assert np.all(np.isfinite(us)) and np.abs(us).max() > 1e-4  # the loads (LOAD_N each) do move the tissue
+    assert LOAD_N == 0.1

@@ -73,3 +73,10 @@ def test_the_mesh_page_default_column_is_the_sample_builds_quality_report(sample
     assert rows["nodes / tets"] == f"{q['nodes']} / {q['tets']}"
     assert rows["min / max dihedral"] == f"{q['dihedral_min_deg']:.2f}° / {q['dihedral_max_deg']:.2f}°"
     assert rows["max aspect ratio"] == f"{q['aspect_ratio_max']:.2f}"
+
+
+def test_the_mesh_page_meshing_time_is_the_committed_mesher_runs():
+    page = (DOCS / "stages" / "mesh.md").read_text()
+    cell = re.search(r"\| meshing time \(median of 3, `benchmarks/results_meshers.md`\) \| ([\d.]+) s \|", page)
+    run = re.search(r"meshing ([\d.]+) s \(median", (REPO / "benchmarks" / "results_meshers.md").read_text())
+    assert cell and run and cell.group(1) == run.group(1)

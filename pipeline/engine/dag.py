@@ -69,6 +69,7 @@ STAGES: dict[str, Stage] = {}
 _PACKAGE = "brachyprep"
 
 
+@functools.cache
 def _module_file(name: str) -> Path | None:
     """The source file of module ``name`` without importing it (None if it is not a source module)."""
     try:
@@ -82,9 +83,9 @@ def _module_file(name: str) -> Path | None:
 
 def _imported_modules(name: str, tree: ast.AST, is_package: bool) -> tuple[set[str], set[str]]:
     """(brachyprep modules, other top-level packages) named by every import statement of a module's
-    syntax tree, at module level, inside functions or under ``if TYPE_CHECKING:`` (a stage that names an upstream
-    artifact's type may call its methods).  ``from x import y`` counts ``x`` and, where ``y``
-    is a submodule, ``x.y`` as well."""
+    syntax tree: at module level, inside functions, or under ``if TYPE_CHECKING:`` (a stage that
+    names an upstream artifact's type may call its methods).  ``from x import y`` counts ``x`` and,
+    where ``y`` is a submodule, ``x.y`` as well."""
     ours: set[str] = set()
     others: set[str] = set()
 
@@ -116,6 +117,18 @@ def _imported_modules(name: str, tree: ast.AST, is_package: bool) -> tuple[set[s
     return ours, others
 
 
+@functools.lru_cache(maxsize=256)
+def _dependencies(name: str, data: bytes, is_package: bool) -> tuple[frozenset[str], frozenset[str]] | None:
+    """:func:`_imported_modules` of one module's source, parsed once per process (the stages share
+    most of their modules)."""
+    try:
+        tree = ast.parse(data)
+    except SyntaxError:
+        return None
+    ours, theirs = _imported_modules(name, tree, is_package)
+    return frozenset(ours), frozenset(theirs)
+
+
 def module_closure(root: str, sources: dict[str, bytes] | None = None) -> tuple[dict[str, bytes], set[str]]:
     """Every brachyprep module ``root`` imports, transitively, with its source bytes, and the other
     top-level packages they import.
@@ -143,12 +156,11 @@ def module_closure(root: str, sources: dict[str, bytes] | None = None) -> tuple[
         seen[name] = data
         parts = name.split(".")
         todo.extend(".".join(parts[:i]) for i in range(2, len(parts)))
-        try:
-            tree = ast.parse(data)
-        except SyntaxError:
-            continue  # hashed as bytes all the same
         is_package = path is not None and path.name == "__init__.py"
-        ours, theirs = _imported_modules(name, tree, is_package)
+        deps = _dependencies(name, data, is_package)
+        if deps is None:
+            continue  # not valid Python: hashed as bytes all the same
+        ours, theirs = deps
         todo.extend(m for m in ours if m not in seen)
         others |= theirs
     return seen, others
