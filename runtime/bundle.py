@@ -282,6 +282,8 @@ def validate(path: str | Path, *, checksums: bool = True, invariants: bool = Tru
                         v.append(
                             f"{e['path']}: attribute {aname} must be a fixed-length ASCII string (VTK rejects others)"
                         )
+                if "enum" in aspec and _attr_str(val) not in aspec["enum"]:
+                    v.append(f"{e['path']}: attribute {aname} = {_attr_str(val)!r}, expected one of {aspec['enum']}")
                 if (
                     "value" in aspec
                     and (np.asarray(val).tolist() if not isinstance(val, (bytes, str, np.bytes_)) else _attr_str(val))

@@ -21,8 +21,13 @@ __all__ = [
     "element_stiffness",
     "assemble",
     "assemble_stiffness",
+    "assemble_stiffness_anp",
+    "ELEMENTS",
     "apply_dirichlet",
 ]
+
+#: The element formulations K can be assembled with (scene ``kinv.element``).
+ELEMENTS = ("tet4", "tet4-anp")
 
 
 def node_dofs(nodes: np.ndarray) -> np.ndarray:
@@ -107,6 +112,52 @@ def assemble(Ke: np.ndarray, tets: np.ndarray, n_points: int) -> sp.csr_matrix:
 def assemble_stiffness(points: np.ndarray, tets: np.ndarray, E: np.ndarray, nu: np.ndarray) -> sp.csr_matrix:
     """Global (3n, 3n) symmetric stiffness, CSR, N/mm (A.32)."""
     return assemble(element_stiffness(points, tets, E, nu), tets, len(points))
+
+
+def assemble_stiffness_anp(
+    points: np.ndarray, tets: np.ndarray, E: np.ndarray, nu: np.ndarray, region: np.ndarray | None = None
+) -> sp.csr_matrix:
+    """Global (3n, 3n) stiffness, CSR, N/mm, of TET4 with an averaged nodal volumetric strain (the
+    "average nodal pressure" tetrahedron of Bonet & Burton 1998), against the volumetric locking of
+    linear tets at nu -> 0.5.
+
+    The strain energy splits into a deviatoric part, integrated per element as in TET4 (shear modulus
+    mu), and a volumetric part, kappa/2 theta^2, whose volumetric strain theta is averaged over the
+    elements around each node: theta_n = sum_e (V_e / 4) div u_e / V_n with V_n = sum_e V_e / 4.  The
+    average is taken per (node, region) pair, so the pressure may jump across a material interface.
+    Then K = K_dev + G^T diag(kappa_p / V_p) G, with G the (pairs, 3n) map u -> V_p theta_p.  It is
+    written by hand because none of the stack's libraries assembles this element; it couples each
+    node to its second ring (a wider sparsity than TET4).
+
+    E, nu : (k,) per element; region : (k,) int, the pairs' regions (None: one region).
+    """
+    g, vol = shape_gradients(points, tets)
+    k, n = len(tets), len(points)
+    lam, mu = lame(np.broadcast_to(E, (k,)), np.broadcast_to(nu, (k,)))
+    kappa = lam + 2.0 * mu / 3.0
+    m = np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
+    dev = np.diag([2.0, 2.0, 2.0, 1.0, 1.0, 1.0]) - (2.0 / 3.0) * np.outer(m, m)
+    B = _B(g)
+    K_dev = assemble(vol[:, None, None] * mu[:, None, None] * np.einsum("kji,jl,klm->kim", B, dev, B), tets, n)
+    reg = np.zeros(k, np.int64) if region is None else np.asarray(region, np.int64)
+    pair_of = tets * (reg.max() + 1) + reg[:, None]  # (k, 4) an id per (node, region)
+    pairs, slot = np.unique(pair_of, return_inverse=True)
+    slot = slot.reshape(k, 4)
+    vp = np.zeros(len(pairs))
+    np.add.at(vp, slot, np.repeat(vol[:, None] / 4.0, 4, axis=1))
+    kp = np.zeros(len(pairs))
+    np.add.at(kp, slot, np.repeat((kappa * vol)[:, None] / 4.0, 4, axis=1))
+    kp /= vp  # the pair's bulk modulus (constant within a region)
+    div = g.reshape(k, 12)  # div u_e = sum over corner a, axis i of g[a, i] u[3 tets[a] + i]
+    dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(k, 12)
+    rows = np.repeat(slot, 12, axis=1).ravel()  # each of the 4 corners' pairs gets (V_e / 4) div_e
+    cols = np.tile(dofs, (1, 4)).ravel()
+    vals = np.tile((vol[:, None] / 4.0) * div, (1, 4)).ravel()
+    G = sp.coo_matrix((vals, (rows, cols)), shape=(len(pairs), 3 * n)).tocsr()
+    K_vol = (G.T @ sp.diags(kp / vp) @ G).tocsr()
+    K = (K_dev + K_vol).tocsr()
+    K.sum_duplicates()
+    return K
 
 
 def apply_dirichlet(K: sp.csr_matrix, fixed_nodes: np.ndarray) -> sp.csr_matrix:

@@ -189,7 +189,14 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         self._block: np.ndarray | None = None
         self.nominal: np.ndarray = self.points  # remesh "exact": the nominal mesh as moved (set in reset)
         self._prepare_tube(stored)
+        self.element = str(b.attrs("/fem").get("element", "tet4"))  # bundles before 1.2.0: tet4
         if remesh == "exact":
+            if self.element != "tet4":
+                raise ConfigError(
+                    f"remesh='exact' updates K element by element, and this bundle's K is {self.element!r} "
+                    "(it couples second-ring nodes)",
+                    hint="use remesh='relocate', or build with kinv.element = \"tet4\"",
+                )
             self._init_exact()
         self.reset()
 

@@ -247,7 +247,7 @@ def write_bundle(
             for name, tris in m.interfaces:
                 w.put(f"/mesh/interfaces/{name}", np.asarray(tris, np.int64))
             # FEM
-            w.group("/fem")
+            w.group("/fem", element=kinv.element)
             K = kinv.K.tocsr()
             K.sort_indices()
             w.group("/fem/K", shape=np.array(K.shape, np.int64), units="N/mm")

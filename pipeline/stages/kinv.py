@@ -51,6 +51,7 @@ class KinvConfig:
     materials: tuple[tuple[str, float, float], ...]  # material name, E (MPa), nu
     mode: str = "needle"
     dtype: str = "float64"
+    element: str = "tet4"  # runtime.fem.ELEMENTS
     reach: float = 5.0
 
 
@@ -61,6 +62,7 @@ def configure(scene: Scene) -> KinvConfig:
         materials=tuple((n, float(m["youngs_modulus"]), float(m["poissons_ratio"])) for n, m in sorted(mats.items())),
         mode=k["mode"],
         dtype=k["dtype"],
+        element=k["element"],
         reach=float(k["reach"]),
     )
 
@@ -75,6 +77,7 @@ class KinvResult:
     K: sp.csr_matrix
     fixed: np.ndarray
     mode: str
+    element: str
     nodes: np.ndarray
     block: np.ndarray
     checks: dict
@@ -84,6 +87,7 @@ class KinvResult:
     def summary(self) -> dict:
         return {
             "mode": self.mode,
+            "element": self.element,
             "dtype": str(self.block.dtype),
             "columns": int(self.block.shape[1]),
             "nodes": int(len(self.nodes)),
@@ -243,12 +247,16 @@ def kinv(m: TetMesh, placement: TemplatePlacement, cfg: KinvConfig) -> KinvResul
             f"stiffness ratio {used_E.max() / used_E.min():.3g} between regions: K is ill-conditioned; check the "
             "residual"
         )
-    if nu.max() >= tol.nearly_incompressible:
+    if nu.max() >= tol.nearly_incompressible and cfg.element == "tet4":
         warnings.append(
             f"Poisson's ratio {nu.max():g}: linear tetrahedra lock when nearly incompressible (too stiff); the "
-            "residual is still checked"
+            'residual is still checked; kinv.element = "tet4-anp" averages the volumetric strain against it'
         )
-    K = fem.apply_dirichlet(fem.assemble_stiffness(m.points, m.tets, E, nu), m.fixed)
+    if cfg.element == "tet4-anp":
+        K_free = fem.assemble_stiffness_anp(m.points, m.tets, E, nu, m.region)
+    else:
+        K_free = fem.assemble_stiffness(m.points, m.tets, E, nu)
+    K = fem.apply_dirichlet(K_free, m.fixed)
     if cfg.mode == "full":
         nodes = np.arange(len(m.points))
         X = dense_inverse(K)
@@ -293,6 +301,7 @@ def kinv(m: TetMesh, placement: TemplatePlacement, cfg: KinvConfig) -> KinvResul
         K=K,
         fixed=m.fixed,
         mode=cfg.mode,
+        element=cfg.element,
         nodes=nodes,
         block=block,
         checks=checks,
