@@ -120,10 +120,11 @@ def lame_sphere_error(
     }
 
 
-def sample_ratio(support: str) -> dict:
-    """The sample built with each element and ``fixed.method = support``: the displacement norm over the
-    prostate's nodes under the bench's 27 reference loads, tet4-anp over tet4 (median, min, max).  A
-    ratio, not an error: the sample has no exact solution."""
+def sample_errors(held_faces: tuple[str, ...] = ("zmin", "zmax", "ymin"), refine: int = 1) -> list[dict]:
+    """The sample with the box faces held, built with each element: the relative L2 error of the
+    displacement over the prostate's nodes under the bench's 27 loads (median, worst) and its
+    amplitude, against scikit-fem's P2 on the same mesh refined ``refine`` times (the reference), and
+    P2 on the same mesh against that reference.  Also each one's seconds."""
     import tempfile
     from pathlib import Path
 
@@ -132,24 +133,57 @@ def sample_ratio(support: str) -> dict:
     from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, open_bundle
     from brachyprep.samples.generate import sample_dir
 
-    norms = {}
+    fields, seconds, dofs = {}, {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         for element in fem.ELEMENTS:
-            over = {"kinv": {"element": element}, "fixed": {"method": support}}
+            over = {"kinv": {"element": element}, "fixed": {"method": "box_faces", "box_faces": list(held_faces)}}
             r = build(sample_dir(), outdir=Path(tmp) / element, scene_overrides=over)
+            seconds[element] = r.records["kinv"].seconds
             with open_bundle(r.outdir / BUNDLE_FILE_NAME) as b:
-                us = reference_displacements(b)
+                fields[element] = reference_displacements(b)
+                dofs[element] = 3 * len(b.points) - 3 * len(b.read("/fem/fixed_nodes"))
                 pro = np.unique(b.tets[b.region == b.region_names.index("prostate")])
-                norms[element] = np.linalg.norm(us[:, pro].reshape(len(us), -1), axis=1)
-    ratio = norms["tet4-anp"] / norms["tet4"]
-    return {"support": support, "median": float(np.median(ratio)), "min": float(ratio.min()), "max": float(ratio.max())}
+                if element == "tet4":
+                    for level in (0, refine):
+                        t0 = time.perf_counter()
+                        fields[f"p2/{level}"], dofs[f"p2/{level}"] = p2_reference(b, held_faces, refine=level)
+                        seconds[f"p2/{level}"] = time.perf_counter() - t0
+    ref = fields[f"p2/{refine}"][:, pro].reshape(27, -1)
+    rows = []
+    for name, label in (("tet4", "tet4"), ("tet4-anp", "tet4-anp"), ("p2/0", "P2 (scikit-fem), same mesh")):
+        u = fields[name][:, pro].reshape(27, -1)
+        err = np.linalg.norm(u - ref, axis=1) / np.linalg.norm(ref, axis=1)
+        amp = np.linalg.norm(u, axis=1) / np.linalg.norm(ref, axis=1)
+        rows.append(
+            {
+                "element": label,
+                "dofs": dofs[name],
+                "error_median": float(np.median(err)),
+                "error_max": float(err.max()),
+                "amplitude": float(np.median(amp)),
+                "seconds": seconds[name],
+            }
+        )
+    rows.append(
+        {
+            "element": f"reference: P2 (scikit-fem), mesh refined {refine}x",
+            "dofs": dofs[f"p2/{refine}"],
+            "error_median": 0.0,
+            "error_max": 0.0,
+            "amplitude": 1.0,
+            "seconds": seconds[f"p2/{refine}"],
+        }
+    )
+    return rows
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="7,4,2.5", help="element sizes h, mm")
     ap.add_argument("--nus", default="0.3,0.45,0.49,0.499")
-    ap.add_argument("--sample", action="store_true", help="also the sample's tet4-anp / tet4 displacement ratio")
+    ap.add_argument(
+        "--sample", action="store_true", help="also the sample against a P2 reference (scikit-fem; ~11 min)"
+    )
     args = ap.parse_args(argv)
     print(machine_info())
     rows = []
@@ -175,15 +209,126 @@ def main(argv=None) -> int:
         )
     )
     if args.sample:
-        srows = [
-            [s["support"], s["median"], s["min"], s["max"]] for s in map(sample_ratio, ("box_faces", "prostate_patch"))
-        ]
+        rows = sample_errors()
         print(
-            "\nThe sample (no exact solution): tet4-anp displacement / tet4 displacement over the prostate nodes, "
-            "the bench's 27 loads"
+            "\nThe sample, box faces zmin, zmax, ymin held, nu 0.49: displacement over the prostate's nodes under the "
+            "bench's 27 loads against P2 on the mesh refined once (seconds: K^-1 stage, or the P2 solve)"
         )
-        print(table(["fixed.method", "median", "min", "max"], srows))
+        print(
+            table(
+                ["element", "dofs", "error median", "error worst", "amplitude / reference", "s"],
+                [
+                    [r["element"], r["dofs"], r["error_median"], r["error_max"], r["amplitude"], r["seconds"]]
+                    for r in rows
+                ],
+            )
+        )
     return 0
+
+
+def _parents(x: np.ndarray, points: np.ndarray, tets: np.ndarray, k: int = 48) -> np.ndarray:
+    """For points x (m, 3) strictly inside the tets (e.g. the centroids of refined children), the
+    containing tet of each (its k nearest tet centroids are tried)."""
+    from scipy.spatial import cKDTree
+
+    from brachyprep.runtime.geometry import inverse_jacobians, weights
+
+    inv = inverse_jacobians(points[tets])
+    _, cand = cKDTree(points[tets].mean(axis=1)).query(x, k=min(k, len(tets)))
+    best = np.full(len(x), -1, np.int64)
+    score = np.full(len(x), -np.inf)
+    for j in range(cand.shape[1]):
+        c = cand[:, j]
+        w = weights(inv[c], points[tets[c, 0]], x).min(axis=1)
+        better = w > score
+        best[better], score[better] = c[better], w[better]
+    for i in np.flatnonzero(score < -1e-9):  # a long tet whose centroid is not among the nearest: all tets
+        w = weights(inv, points[tets[:, 0]], x[i]).min(axis=1)
+        best[i], score[i] = int(np.argmax(w)), float(w.max())
+    if np.any(score < -1e-9):
+        raise RuntimeError("a refined element's centroid lies in no parent tet")
+    return best
+
+
+def p2_reference(b, held_faces: tuple[str, ...], refine: int = 0) -> tuple[np.ndarray, int]:
+    """An independent reference for the sample: scikit-fem's quadratic (P2, 10-node) tets on the
+    bundle's mesh (refined ``refine`` times), the same materials, the box faces ``held_faces`` held
+    (every dof on them) and the same 27 loads as :func:`brachyprep.benchmarks.report.reference_displacements`
+    (each its Gaussian force density as a body force, LOAD_N in total).  Returns the displacements
+    (loads, n, 3) at the bundle's own nodes and the number of dofs."""
+    import scipy.sparse.linalg as spla
+    from skfem import (
+        Basis,
+        BilinearForm,
+        ElementTetP1,
+        ElementTetP2,
+        ElementVector,
+        Functional,
+        LinearForm,
+        MeshTet,
+        asm,
+    )
+    from skfem.helpers import ddot, dot, sym_grad, trace
+
+    from brachyprep.benchmarks.report import LOAD_DEPTHS, LOAD_HOLES, LOAD_N, LOAD_SIGMA
+    from brachyprep.runtime.simulate import Simulator
+
+    pts, tets = b.points, b.tets
+    E_r, nu_r = b.read("/regions/youngs_modulus").astype(float), b.read("/regions/poissons_ratio").astype(float)
+    mesh = MeshTet(pts.T.copy(), tets.T.copy())
+    for _ in range(refine):
+        mesh = mesh.refined()
+    region = b.region[_parents(mesh.p[:, mesh.t].mean(axis=1).T, pts, tets)] if refine else b.region
+    lam_r, mu_r = fem.lame(E_r, nu_r)
+    basis = Basis(mesh, ElementVector(ElementTetP2()), intorder=4)
+    nqp = basis.X.shape[1]
+    lam = np.repeat(lam_r[region][:, None], nqp, axis=1)
+    mu = np.repeat(mu_r[region][:, None], nqp, axis=1)
+
+    @BilinearForm
+    def elasticity(u, v, w):
+        eps = sym_grad(u)
+        return ddot(2.0 * w["mu"] * eps + w["lam"] * trace(eps) * np.eye(3)[:, :, None, None], sym_grad(v))
+
+    K = asm(elasticity, basis, lam=lam, mu=mu)
+    box = b.read("/mesh/box")
+    side = {"xmin": (0, 0), "xmax": (0, 1), "ymin": (1, 0), "ymax": (1, 1), "zmin": (2, 0), "zmax": (2, 1)}
+
+    def on_held(x):
+        tol = 1e-6 * np.ptp(box)
+        return np.any([np.abs(x[ax] - box[end, ax]) < tol for ax, end in (side[f] for f in held_faces)], axis=0)
+
+    held = basis.get_dofs(mesh.facets_satisfying(on_held, boundaries_only=True)).flatten()
+    scalar = Basis(mesh, ElementTetP1(), intorder=4)
+    sim = Simulator(b, needle="rigid")
+    pro = b.region_names.index("prostate")
+    zs = pts[np.unique(tets[b.region == pro])][:, 2]
+    F = []
+    for hole in LOAD_HOLES:
+        xy = sim.hole_xy(hole)
+        for depth in LOAD_DEPTHS:
+            c = np.array([xy[0], xy[1], zs.min() + depth * (zs.max() - zs.min())])
+
+            def density(x, c=c):
+                return np.exp(-sum((x[i] - c[i]) ** 2 for i in range(3)) / (2 * LOAD_SIGMA**2))
+
+            total = asm(Functional(lambda w: density(w.x)), scalar)
+            for axis in range(3):
+
+                @LinearForm
+                def load(v, w, axis=axis):
+                    f = np.zeros((3,) + w.x.shape[1:])
+                    f[axis] = LOAD_N * density(w.x) / total
+                    return dot(f, v)
+
+                F.append(asm(load, basis))
+    F = np.stack(F, axis=1)
+    interior = np.setdiff1d(np.arange(basis.N), held)
+    lu = spla.splu(K[interior][:, interior].tocsc())
+    U = np.zeros((basis.N, F.shape[1]))
+    U[interior] = lu.solve(F[interior])
+    vertex = basis.nodal_dofs[:, : len(pts)]  # the bundle's nodes are the first mesh vertices (refined too)
+    return np.stack([U[vertex.T, j] for j in range(F.shape[1])]), int(len(interior))
 
 
 if __name__ == "__main__":

@@ -100,3 +100,31 @@ def test_the_anp_option_through_the_build_the_bundle_and_the_runtime(sample_buil
             Simulator(b, remesh="exact")
         r = list(Simulator(b).insert("D4", 30.0, 0.5))[-1]
         assert np.isfinite(r.force).all() and r.axial_force > 0
+
+
+@pytest.mark.slow
+def test_on_the_sample_anp_is_closer_than_tet4_to_an_independent_p2_solution(tmp_path):
+    """scikit-fem's P2 on the sample's own mesh (box faces held; the bench's 27 loads) as the reference:
+    measured tet4 39 % / 0.64x, tet4-anp 11 % / 0.94x (medians).  The bench refines the reference once."""
+    from brachyprep.benchmarks.accuracy import p2_reference
+    from brachyprep.benchmarks.report import reference_displacements
+    from brachyprep.pipeline.engine.build import build
+    from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, open_bundle
+    from brachyprep.samples.generate import sample_dir
+
+    faces = ("zmin", "zmax", "ymin")
+    errors, amplitudes, ref = {}, {}, None
+    for element in fem.ELEMENTS:
+        over = {"kinv": {"element": element}, "fixed": {"method": "box_faces", "box_faces": list(faces)}}
+        r = build(sample_dir(), outdir=tmp_path / element, scene_overrides=over)
+        with open_bundle(r.outdir / BUNDLE_FILE_NAME) as b:
+            pro = np.unique(b.tets[b.region == b.region_names.index("prostate")])
+            if ref is None:
+                p2, _ = p2_reference(b, faces)
+                ref = p2[:, pro].reshape(27, -1)
+                assert np.abs(p2[:, b.read("/fem/fixed_nodes")]).max() == 0.0  # held in P2 too
+            u = reference_displacements(b)[:, pro].reshape(27, -1)
+        errors[element] = np.median(np.linalg.norm(u - ref, axis=1) / np.linalg.norm(ref, axis=1))
+        amplitudes[element] = np.median(np.linalg.norm(u, axis=1) / np.linalg.norm(ref, axis=1))
+    assert errors["tet4"] > 0.3 and amplitudes["tet4"] < 0.7  # TET4 locks at nu = 0.49
+    assert errors["tet4-anp"] < 0.15 and 0.85 < amplitudes["tet4-anp"] < 1.05
