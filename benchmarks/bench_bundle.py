@@ -24,7 +24,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from brachyprep.pipeline.engine.build import build
     from brachyprep.pipeline.engine.scene import load_scene
-    from brachyprep.pipeline.stages.bundle import write_bundle
+    from brachyprep.pipeline.stages.bundle import artifact_inputs, write_bundle
     from brachyprep.runtime.bundle import open_bundle, validate
     from brachyprep.samples.generate import sample_dir
 
@@ -40,13 +40,7 @@ def main(argv=None) -> int:
         def write():
             return write_bundle(
                 path,
-                mesh=a["renumber"],
-                contours=a["extract"],
-                surfaces=a["tile"],
-                kinv=a["kinv"],
-                tags=a["tag"],
-                quality=a["report"],
-                placement=a["template"],
+                **artifact_inputs(a),
                 scene=scene.data,
                 scene_sha256=scene.digest,
                 provenance={},

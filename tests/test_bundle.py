@@ -288,13 +288,7 @@ def test_an_interrupted_write_leaves_the_previous_bundle_and_no_partial_file(bui
     with pytest.raises(KeyboardInterrupt):
         bundle_mod.write_bundle(
             target,
-            mesh=a["renumber"],
-            contours=a["extract"],
-            surfaces=a["tile"],
-            kinv=a["kinv"],
-            tags=a["tag"],
-            quality=a["report"],
-            placement=a["template"],
+            **bundle_mod.artifact_inputs(a),
             scene=_scene(),
             scene_sha256="x",
             provenance={},

@@ -182,6 +182,23 @@ def _materials(scene: dict, m: TetMesh) -> dict[str, np.ndarray]:
     return {k: np.array([float(mats[name][k]) for name in m.region_materials]) for k in keys}
 
 
+#: write_bundle's artifact arguments -> the stage that makes each
+ARTIFACT_INPUTS = {
+    "mesh": "renumber",
+    "contours": "extract",
+    "surfaces": "tile",
+    "kinv": "kinv",
+    "tags": "tag",
+    "quality": "report",
+    "placement": "template",
+}
+
+
+def artifact_inputs(artifacts: dict) -> dict:
+    """write_bundle's artifact keyword arguments from a build's artifacts (``BuildResult.artifacts``)."""
+    return {arg: artifacts[stage] for arg, stage in ARTIFACT_INPUTS.items()}
+
+
 def write_bundle(
     path: Path,
     *,
