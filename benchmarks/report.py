@@ -106,15 +106,10 @@ class _Built:
 #: A bad-input error goes back as one tagged stderr line, so the bench can report it as the build would.
 _ERROR_TAG = "brachyprep-bench-error: "
 _BUILD_PROGRAM = (
-    "import json, sys\n"
-    "from brachyprep.pipeline.engine.build import build\n"
-    "from brachyprep.runtime.errors import BrachyprepError\n"
-    "a = json.loads(sys.argv[1])\n"
-    "try:\n"
-    "    build(a['patient'], outdir=a['outdir'], scene_file=a['scene'], scene_overrides=a['overrides'])\n"
-    "except BrachyprepError as exc:\n"
-    f"    print({_ERROR_TAG!r} + json.dumps(str(exc)), file=sys.stderr)\n"
-    "    sys.exit(2)\n"
+    "import json, sys\nfrom brachyprep.pipeline.engine.build import build\nfrom brachyprep.runtime.errors import "
+    "BrachyprepError\na = json.loads(sys.argv[1])\ntry:\n    build(a['patient'], outdir=a['outdir'], "
+    f"scene_file=a['scene'], scene_overrides=a['overrides'])\nexcept BrachyprepError as exc:\n    print({_ERROR_TAG!r} "
+    "+ json.dumps(str(exc)), file=sys.stderr)\n    sys.exit(2)\n"
 )
 
 
@@ -1003,16 +998,14 @@ def write_report(out: Path, data: dict) -> None:
             "FEM error: relative L2 of the displacement over the tagged voxels inside the prostate (every 4th pixel) "
             if data.get("images", True)
             else f"FEM error (no image series: sampled on a {GRID_SPACING:g} mm grid over the prostate instead of "
-            "voxels): "
-            "relative L2 of the displacement inside the prostate "
+            "voxels): relative L2 of the displacement inside the prostate "
         )
         + f"under {3 * len(LOAD_HOLES) * len(LOAD_DEPTHS)} loads of {LOAD_N} N each (along x, y and z; Gaussian "
-        "density, "
-        f"{LOAD_SIGMA:g} mm wide, about hole {', '.join(LOAD_HOLES)}'s path at "
-        f"{', '.join(f'{100 * d:g}' for d in LOAD_DEPTHS)} % of the gland's length), against the finest mesh (the last "
-        "row): the median and "
-        "the largest over the loads.  These builds hold the box faces zmin, zmax, ymin (the same boundary "
-        "for every mesh; the default prostate patch is a node set that changes with the mesh).",
+        f"density, {LOAD_SIGMA:g} mm wide, about hole {', '.join(LOAD_HOLES)}'s path at "
+        f"{', '.join(f'{100 * d:g}' for d in LOAD_DEPTHS)} "
+        "% of the gland's length), against the finest mesh (the last row): the median and the largest over the "
+        "loads.  These builds hold the box faces zmin, zmax, ymin (the same boundary for every mesh; the default "
+        "prostate patch is a node set that changes with the mesh).",
         "",
         "![element size](element_size.png)",
         "",
@@ -1128,8 +1121,7 @@ def write_report(out: Path, data: dict) -> None:
         "",
         "b is fitted to seconds ~ nodes^b; peak memory is the process's resident high-water mark during the stage "
         "(Linux VmHWM, reset before each stage; every variant is built in a fresh process, so it includes only what "
-        "the "
-        "same build's earlier stages hold).",
+        "the same build's earlier stages hold).",
         "",
         table(
             [
@@ -1163,13 +1155,12 @@ def write_report(out: Path, data: dict) -> None:
         "",
         "## Stability",
         "",
-        "FEM rows: a 5 x 5 x 9-node block, 2 mm tets, base fixed: condition number of K, relative residual "
-        "||K X - I|| / sqrt(n) and backward error of the inverse.  Small-dihedral rows: two tets, the solve's relative "
+        "FEM rows: a 5 x 5 x 9-node block, 2 mm tets, base fixed: condition number of K, relative residual ||K X - "
+        "I|| / sqrt(n) and backward error of the inverse.  Small-dihedral rows: two tets, the solve's relative "
         "residual.  Switch row: condition number of the compliance C (12 nodes along the D4 path), relative drift of "
         "the updated working matrix from a fresh one (residual column) and that drift over cond (backward-error "
-        "column).  Needle rows: condition number of the knot "
-        "compliance, Euler-Bernoulli error of the tip deflection (residual column) and orthogonal coupling "
-        "(backward-error column).",
+        "column).  Needle rows: condition number of the knot compliance, Euler-Bernoulli error of the tip deflection "
+        "(residual column) and orthogonal coupling (backward-error column).",
         "",
         table(
             ["case", "condition", "residual / EB error", "backward error / coupling", "finite"],

@@ -23,8 +23,7 @@ def run(args: argparse.Namespace) -> int:
     elif not args.quiet:
         print(
             f"{o['nodes']} nodes, {o['tets']} tets, dihedral {o['dihedral_min_deg']:.2f}..{o['dihedral_max_deg']:.2f} "
-            "deg, "
-            f"max aspect ratio {o['aspect_ratio_max']:.2f}; wrote "
+            f"deg, max aspect ratio {o['aspect_ratio_max']:.2f}; wrote "
             f"{(args.outdir if args.outdir.is_dir() else args.outdir.parent) / 'quality.html'}"
         )
     return 0

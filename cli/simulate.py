@@ -233,8 +233,7 @@ def run(args: argparse.Namespace) -> int:
     elif not args.quiet:
         print(
             f"{len(rows)} steps to {args.depth:g} mm through {args.hole}: peak axial force {peak['axial_force_N']:.3f} "
-            "N at "
-            f"{peak['depth_mm']:.2f} mm, {rows[-1]['contacts']} contact nodes, median step "
+            f"N at {peak['depth_mm']:.2f} mm, {rows[-1]['contacts']} contact nodes, median step "
             f"{summary['step_ms_median']:.2f} ms"
             + (f", {len(trus_s)} TRUS frames ({summary['trus_ms_median']:.0f} ms each)" if trus_s else "")
             + f"; wrote {out}"

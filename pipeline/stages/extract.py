@@ -573,9 +573,8 @@ def _check_against_images(spec, roi_name, planes, images, rt, issues) -> None:
     if outside:
         z0, d0 = max(outside, key=lambda t: t[1])
         issues.repairable(
-            f"{rt.relpath}: ROI '{roi_name}': {len(outside)} of {len(planes)} contour planes lie outside the reference "
-            "image "
-            f"(worst z = {z0:.2f} mm, {d0:.1f} mm beyond it)",
+            f"{rt.relpath}: ROI '{roi_name}': {len(outside)} of {len(planes)} contour planes lie outside the "
+            f"reference image (worst z = {z0:.2f} mm, {d0:.1f} mm beyond it)",
             hint="check that the RTSTRUCT belongs to this image series",
         )
 

@@ -389,16 +389,12 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
         warnings.append(
             f"{rep.bad_after} tet{'s are' if rep.bad_after > 1 else ' is'} still outside the repair window "
             f"({tol.repair_min_dihedral:g}-{tol.repair_max_dihedral:g} deg dihedral, aspect ratio "
-            f"{tol.repair_max_aspect:g}) "
-            "after the repair"
+            f"{tol.repair_max_aspect:g}) after the repair"
             + (f" and the {tried} fallback" if tried else "")
             + f": dihedral {rep.min_dihedral_after:.1f}-{rep.max_dihedral_after:.1f} deg, aspect ratio up to "
-            f"{aspect:.1f}. "
-            "Such tets lie along kept surfaces whose contour nodes are too far apart for the space around them (a "
-            "nearby "
-            "structure or box face); lower cull.threshold (the Eclipse phantom, PTV and rectum 1.3 mm apart, meets "
-            "every "
-            "target at 2 mm) and check quality.html before simulating"
+            f"{aspect:.1f}. Such tets lie along kept surfaces whose contour nodes are too far apart for the space "
+            "around them (a nearby structure or box face); lower cull.threshold (the Eclipse phantom, PTV and rectum "
+            "1.3 mm apart, meets every target at 2 mm) and check quality.html before simulating"
         )
     if corridor_info:
         report["needle_corridor"] = corridor_info
