@@ -12,7 +12,6 @@ from __future__ import annotations
 import ast
 import functools
 import hashlib
-import heapq
 import importlib.util
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -233,8 +232,8 @@ def register_stage(
 def stage_order(stages: dict[str, Stage] | None = None) -> list[str]:
     """Topological order of the registered stages.
 
-    Deterministic whatever order the stage modules were imported in: among the stages whose inputs
-    are all done, the one with the shortest longest path from the source goes first, then by name.
+    Deterministic whatever order the stage modules were imported in: by the longest path from the
+    source, then by name.
     """
     stages = STAGES if stages is None else stages
     depth: dict[str, int] = {}
@@ -256,21 +255,9 @@ def stage_order(stages: dict[str, Stage] | None = None) -> list[str]:
         state[n], depth[n] = 2, d
         return d
 
-    for n in sorted(stages):
+    for n in stages:
         visit(n, ())
-    waiting = {n: {d for d in stages[n].inputs if d != SOURCE} for n in stages}
-    ready = [(depth[n], n) for n, deps in waiting.items() if not deps]
-    heapq.heapify(ready)
-    order: list[str] = []
-    while ready:
-        _, n = heapq.heappop(ready)
-        order.append(n)
-        for m, deps in waiting.items():
-            if n in deps:
-                deps.discard(n)
-                if not deps:
-                    heapq.heappush(ready, (depth[m], m))
-    return order
+    return sorted(stages, key=lambda n: (depth[n], n))  # every input is shallower than its stage
 
 
 def ancestors(name: str, stages: dict[str, Stage] | None = None) -> set[str]:

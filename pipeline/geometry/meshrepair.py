@@ -25,14 +25,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from brachyprep.pipeline.geometry import quality
-from brachyprep.runtime.geometry import right_handed
+from brachyprep.runtime.geometry import EDGES, right_handed
 from brachyprep.runtime.tolerances import tol
 
 __all__ = ["RepairReport", "repair"]
 
 log = logging.getLogger(__name__)
-
-_EDGES = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
 
 
 @dataclass(frozen=True)
@@ -65,13 +63,13 @@ def _badness(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     )
 
 
-#: For each edge of _EDGES, the two faces (opposite the other two vertices) that meet at it.
+#: For each edge of EDGES, the two faces (opposite the other two vertices) that meet at it.
 _EDGE_FACES = (np.array([2, 1, 1, 0, 0, 0]), np.array([3, 3, 2, 3, 2, 1]))
 
 
 #: The six edges' (from, to) corners as index arrays; the four outward face normals of a
 #: right-handed tet as cross products of those edges: n_k = E[A_k] x E[B_k] (face opposite k).
-_EA, _EB = np.array(_EDGES).T
+_EA, _EB = EDGES.T
 _NA, _NB = np.array([3, 2, 0, 1]), np.array([4, 1, 2, 0])
 
 
@@ -153,7 +151,7 @@ def _split_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: 
     tet = T[k]
     L = np.linalg.norm(P[tet[_EB]] - P[tet[_EA]], axis=1)
     for e in np.argsort(-L)[: tol.repair_edges]:
-        a, b = int(tet[_EDGES[e][0]]), int(tet[_EDGES[e][1]])
+        a, b = int(tet[EDGES[e][0]]), int(tet[EDGES[e][1]])
         if (min(a, b), max(a, b)) in surf_edges:
             continue
         star = np.nonzero(np.any(T == a, axis=1) & np.any(T == b, axis=1))[0]
