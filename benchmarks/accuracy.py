@@ -270,8 +270,7 @@ def p2_reference(b, held_faces: tuple[str, ...], refine: int = 0) -> tuple[np.nd
     )
     from skfem.helpers import ddot, dot, sym_grad, trace
 
-    from brachyprep.benchmarks.report import LOAD_DEPTHS, LOAD_HOLES, LOAD_N, LOAD_SIGMA
-    from brachyprep.runtime.simulate import Simulator
+    from brachyprep.benchmarks.report import LOAD_N, LOAD_SIGMA, load_centres
 
     pts, tets = b.points, b.tets
     E_r, nu_r = b.read("/regions/youngs_modulus").astype(float), b.read("/regions/poissons_ratio").astype(float)
@@ -300,28 +299,22 @@ def p2_reference(b, held_faces: tuple[str, ...], refine: int = 0) -> tuple[np.nd
 
     held = basis.get_dofs(mesh.facets_satisfying(on_held, boundaries_only=True)).flatten()
     scalar = Basis(mesh, ElementTetP1(), intorder=4)
-    sim = Simulator(b, needle="rigid")
-    pro = b.region_names.index("prostate")
-    zs = pts[np.unique(tets[b.region == pro])][:, 2]
     F = []
-    for hole in LOAD_HOLES:
-        xy = sim.hole_xy(hole)
-        for depth in LOAD_DEPTHS:
-            c = np.array([xy[0], xy[1], zs.min() + depth * (zs.max() - zs.min())])
+    for c in load_centres(b):
 
-            def density(x, c=c):
-                return np.exp(-sum((x[i] - c[i]) ** 2 for i in range(3)) / (2 * LOAD_SIGMA**2))
+        def density(x, c=c):
+            return np.exp(-sum((x[i] - c[i]) ** 2 for i in range(3)) / (2 * LOAD_SIGMA**2))
 
-            total = asm(Functional(lambda w: density(w.x)), scalar)
-            for axis in range(3):
+        total = asm(Functional(lambda w: density(w.x)), scalar)
+        for axis in range(3):
 
-                @LinearForm
-                def load(v, w, axis=axis):
-                    f = np.zeros((3,) + w.x.shape[1:])
-                    f[axis] = LOAD_N * density(w.x) / total
-                    return dot(f, v)
+            @LinearForm
+            def load(v, w, axis=axis):
+                f = np.zeros((3,) + w.x.shape[1:])
+                f[axis] = LOAD_N * density(w.x) / total
+                return dot(f, v)
 
-                F.append(asm(load, basis))
+            F.append(asm(load, basis))
     F = np.stack(F, axis=1)
     interior = np.setdiff1d(np.arange(basis.N), held)
     lu = spla.splu(K[interior][:, interior].tocsc())

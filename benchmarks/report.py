@@ -149,17 +149,25 @@ def _structure_summary(r, name: str = "prostate") -> dict:
     return r.records["tile"].summary["structures"][name]
 
 
+def load_centres(b) -> np.ndarray:
+    """(holes x depths, 3) scene points (mm) the reference loads are centred on: each of LOAD_HOLES'
+    paths at each of LOAD_DEPTHS (fractions of the prostate's extent along z)."""
+    from brachyprep.runtime.simulate import Simulator
+
+    sim = Simulator(b, needle="rigid")
+    pro = b.region_names.index("prostate")
+    zs = b.points[np.unique(b.tets[b.region == pro])][:, 2]
+    return np.array(
+        [[*sim.hole_xy(hole), zs.min() + depth * (zs.max() - zs.min())] for hole in LOAD_HOLES for depth in LOAD_DEPTHS]
+    )
+
+
 def reference_displacements(b) -> np.ndarray:
     """(loads, n, 3) nodal displacements (mm) of an open bundle under the FEM error's reference loads
     (LOAD_HOLES x LOAD_DEPTHS x the three axes), each LOAD_N in total, none on the fixed nodes."""
     import scipy.sparse.linalg as spla
 
-    from brachyprep.runtime.simulate import Simulator
-
-    sim = Simulator(b, needle="rigid")
     pts, tets = b.points, b.tets
-    pro = b.region_names.index("prostate")
-    zs = pts[np.unique(tets[b.region == pro])][:, 2]
     # A smooth load: a point force makes a singular field whose discretisation error depends on where
     # the nodes happen to fall, not on h.  So the force density is a Gaussian of width LOAD_SIGMA about
     # the point, lumped onto the nodes by their share of the tet volumes, and scaled to LOAD_N in total.
@@ -169,16 +177,13 @@ def reference_displacements(b) -> np.ndarray:
     fixed = b.read("/fem/fixed_nodes")
     lu = spla.splu(b.K().tocsc())
     us = []
-    for hole in LOAD_HOLES:
-        xy = sim.hole_xy(hole)
-        for depth in LOAD_DEPTHS:
-            p = np.array([xy[0], xy[1], zs.min() + depth * (zs.max() - zs.min())])
-            dens = lumped * np.exp(-np.sum((pts - p) ** 2, axis=1) / (2 * LOAD_SIGMA**2))
-            dens[fixed] = 0.0  # K has identity rows there: a load on them would move the fixed nodes
-            for axis in range(3):
-                f = np.zeros((len(pts), 3))
-                f[:, axis] = LOAD_N * dens / dens.sum()
-                us.append(lu.solve(f.ravel()).reshape(-1, 3))
+    for p in load_centres(b):
+        dens = lumped * np.exp(-np.sum((pts - p) ** 2, axis=1) / (2 * LOAD_SIGMA**2))
+        dens[fixed] = 0.0  # K has identity rows there: a load on them would move the fixed nodes
+        for axis in range(3):
+            f = np.zeros((len(pts), 3))
+            f[:, axis] = LOAD_N * dens / dens.sum()
+            us.append(lu.solve(f.ravel()).reshape(-1, 3))
     return np.stack(us)
 
 

@@ -50,13 +50,13 @@ def place_template(tcfg: dict, contours: ContourSet) -> TemplateGrid:
     )
 
 
-def holes_over(tcfg: dict, contours: ContourSet, structure: str) -> dict[str, np.ndarray]:
-    """The holes (name -> scene x, y mm) whose needle path crosses ``structure``'s outline."""
+def holes_over(grid: TemplateGrid, contours: ContourSet, structure: str) -> dict[str, np.ndarray]:
+    """The holes of the placed ``grid`` (name -> scene x, y mm) whose needle path crosses ``structure``'s
+    outline."""
     from shapely import contains_xy
     from shapely.geometry import Polygon
     from shapely.ops import unary_union
 
-    grid = place_template(tcfg, contours)
     s = contours.structure(structure)
     outline = unary_union([Polygon(l.points) for p in s.planes for l in p.loops if not l.hole])
     return {n: xy for n, xy in grid.holes().items() if contains_xy(outline, xy[0], xy[1])}

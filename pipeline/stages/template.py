@@ -73,7 +73,7 @@ def template(contours: ContourSet, cfg: TemplateConfig) -> TemplatePlacement:
     target = present[0]
     grid = place_template(cfg.template, contours)
     axis = probe_axis(cfg.template, contours)
-    over = holes_over(cfg.template, contours, target)
+    over = holes_over(grid, contours, target)
     return TemplatePlacement(
         grid=grid, probe_xy=(float(axis[0]), float(axis[1])), target=target, target_holes=tuple(over)
     )
