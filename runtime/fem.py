@@ -98,9 +98,14 @@ def element_stiffness(points: np.ndarray, tets: np.ndarray, E: np.ndarray, nu: n
     return vol[:, None, None] * np.einsum("kji,kjl,klm->kim", B, C, B)
 
 
+def _element_dofs(tets: np.ndarray) -> np.ndarray:
+    """(k, 12) each tet's dofs, corner by corner, x, y, z."""
+    return (3 * tets[:, :, None] + np.arange(3)).reshape(len(tets), 12)
+
+
 def assemble(Ke: np.ndarray, tets: np.ndarray, n_points: int) -> sp.csr_matrix:
     """(3n, 3n) CSR sum of (k, 12, 12) element matrices over the tets' dofs (A.32's "global")."""
-    dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(len(tets), 12)
+    dofs = _element_dofs(tets)
     rows = np.repeat(dofs, 12, axis=1).ravel()
     cols = np.tile(dofs, (1, 12)).ravel()
     n = 3 * n_points
@@ -147,9 +152,9 @@ def assemble_stiffness_anp(
     np.add.at(vp, slot, np.repeat(vol[:, None] / 4.0, 4, axis=1))
     kp = np.zeros(len(pairs))
     np.add.at(kp, slot, np.repeat((kappa * vol)[:, None] / 4.0, 4, axis=1))
-    kp /= vp  # the pair's bulk modulus (constant within a region)
+    kp /= vp  # the pair's bulk modulus, volume-weighted (constant when the region has one material)
     div = g.reshape(k, 12)  # div u_e = sum over corner a, axis i of g[a, i] u[3 tets[a] + i]
-    dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(k, 12)
+    dofs = _element_dofs(tets)
     rows = np.repeat(slot, 12, axis=1).ravel()  # each of the 4 corners' pairs gets (V_e / 4) div_e
     cols = np.tile(dofs, (1, 4)).ravel()
     vals = np.tile((vol[:, None] / 4.0) * div, (1, 4)).ravel()
