@@ -8,7 +8,7 @@ import json
 import sys
 from pathlib import Path
 
-from brachyprep.pipeline.engine.build import DEFAULT_OUT_ROOT, build
+from brachyprep.pipeline.engine.build import DEFAULT_OUT_ROOT, build, stage_module_names
 from brachyprep.pipeline.engine.runner import RunnerHooks, StageRecord
 
 
@@ -24,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--scene", type=Path, help="scene TOML (default: PATIENT_DIR/scene.toml if present, else the defaults)"
     )
     p.add_argument("--force", action="store_true", help="ignore cached stage results")
-    names = stage_names()
+    names = stage_module_names()
     p.add_argument(
         "--until",
         metavar="STAGE",
@@ -33,16 +33,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--jobs", type=int, default=1, metavar="N", help="independent stages run at once (default 1)")
     p.add_argument("--cache-dir", type=Path, help="stage cache folder (default: OUT/.cache)")
-
-
-def stage_names() -> list[str]:
-    """The stages' names without importing them: each stage lives in the module of its name in
-    brachyprep.pipeline.stages (a test keeps it so)."""
-    import pkgutil
-
-    from brachyprep.pipeline import stages
-
-    return sorted(info.name for info in pkgutil.iter_modules(stages.__path__))
 
 
 def _hooks(args: argparse.Namespace) -> tuple[RunnerHooks, object | None]:

@@ -16,7 +16,7 @@ from brachyprep.pipeline.engine import dag
 from brachyprep.pipeline.engine.runner import BuildResult, RunnerHooks, run_build
 from brachyprep.pipeline.engine.scene import SCENE_FILE_NAME, Scene, load_scene, scene_from_mapping
 
-__all__ = ["build", "load_stages", "resolve_scene", "default_outdir", "DEFAULT_OUT_ROOT"]
+__all__ = ["build", "load_stages", "stage_module_names", "resolve_scene", "default_outdir", "DEFAULT_OUT_ROOT"]
 
 log = logging.getLogger(__name__)
 
@@ -24,13 +24,19 @@ log = logging.getLogger(__name__)
 DEFAULT_OUT_ROOT = Path("brachyprep-out")
 
 
+def stage_module_names() -> list[str]:
+    """The modules of :mod:`brachyprep.pipeline.stages`, sorted, without importing them.  Each stage
+    lives in the module of its name (a test keeps it so), so these are also the stage names."""
+    from brachyprep.pipeline import stages
+
+    return sorted(info.name for info in pkgutil.iter_modules(stages.__path__))
+
+
 def load_stages() -> dict[str, dag.Stage]:
     """Import every module of :mod:`brachyprep.pipeline.stages` (each registers its stage); return the
     registry.  The graph is what the modules' ``register_stage(inputs=...)`` say, nothing else."""
-    from brachyprep.pipeline import stages
-
-    for info in pkgutil.iter_modules(stages.__path__):
-        importlib.import_module(f"{stages.__name__}.{info.name}")
+    for name in stage_module_names():
+        importlib.import_module(f"brachyprep.pipeline.stages.{name}")
     return dag.STAGES
 
 
