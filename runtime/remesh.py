@@ -13,6 +13,7 @@ import numpy as np
 
 from brachyprep.runtime import fem
 from brachyprep.runtime.errors import FemError
+from brachyprep.runtime.geometry import edge_lengths
 from brachyprep.runtime.tolerances import tol
 
 if TYPE_CHECKING:  # the mixin works on the simulator's state
@@ -63,8 +64,7 @@ class _ExactRemeshing:
         except FemError:
             return False  # a surrounding tet would turn inside out
         g, vol = fem.shape_gradients(trial, self.tets[els])
-        edges = trial[self.tets[els]][:, [1, 2, 3, 2, 3, 3]] - trial[self.tets[els]][:, [0, 0, 0, 1, 1, 2]]
-        if np.any(vol < tol.degenerate_tet * np.linalg.norm(edges, axis=2).mean(axis=1) ** 3):
+        if np.any(vol < tol.degenerate_tet * edge_lengths(trial, self.tets[els]).mean(axis=1) ** 3):
             return False
         old = fem.element_stiffness(self.nominal, self.tets[els], self._E_el[els], self._nu_el[els])
         dofs = fem.node_dofs(self.tets[els].ravel()).reshape(len(els), 12)
