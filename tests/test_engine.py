@@ -30,6 +30,7 @@ TOUCHES = {
     P + "engine.strictness": {"extract"},
     P + "geometry.tiling": {"tile", "mesh", "renumber", "kinv", "report", "tag", "bundle"},
     P + "geometry.template": {"template", "mesh", "renumber", "kinv", "report", "tag", "bundle"},
+    P + "adapters.sparsesolve": {"kinv", "bundle"},
     "brachyprep.runtime.fem": {"kinv", "report", "tag", "bundle"},  # report reads 10-node bundles
     "brachyprep.runtime.template": {"template", "mesh", "renumber", "kinv", "report", "tag", "bundle"},
     "brachyprep.runtime.bundle": {"report", "bundle"},

@@ -200,7 +200,7 @@ def test_dense_full_inverse_matches_sparse_columns_and_is_symmetric():
     assert np.array_equal(X, X.T)
     assert np.linalg.norm(K @ X - np.eye(K.shape[0])) / np.sqrt(K.shape[0]) < 1e-10
     nodes = np.array([3, 40, 100])
-    Xs, _ = solve_columns(K, nodes, chunk=4)  # chunked right-hand sides give the same columns
+    Xs, _ = solve_columns(K, nodes)  # the panel back substitution gives the dense inverse's columns
     assert np.abs(X[:, fem.node_dofs(nodes)] - Xs).max() < 1e-10 * np.abs(Xs).max()
 
 

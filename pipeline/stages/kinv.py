@@ -16,8 +16,9 @@
 * ``kinv.mode = "needle"`` (default) stores only the 3c columns of the
   candidate contact nodes: nodes within ``kinv.reach`` of the template needle
   paths that cross the prostate (symmetry gives the rows).  They come from one
-  sparse LU factorisation (SuperLU, scipy) solved against the unit columns in
-  chunks of ``tol.kinv_solve_chunk`` (so memory is the factor plus the block).
+  sparse factorisation (SuperLU, scipy) with those dofs ordered last and one supernodal back
+  substitution over all the unit columns at once (:mod:`brachyprep.pipeline.adapters.sparsesolve`;
+  against SuperLU's column-at-a-time solve in ``benchmarks/results_kinv.md``).
 * ``"full"`` stores all 3n columns: dense Cholesky + inverse from the factor
   (LAPACK potrf + potri, scipy), about 2x faster than ``numpy.linalg.inv`` here
   (benchmarks/results_kinv.md) and in place.  2-thread OpenBLAS Cholesky has been seen to crash above ~15,800
@@ -40,6 +41,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from brachyprep.pipeline.adapters.sparsesolve import SymmetricFactor, inverse_columns
 from brachyprep.pipeline.engine.dag import register_stage
 from brachyprep.pipeline.engine.scene import Scene
 from brachyprep.pipeline.stages.renumber import TetMesh
@@ -196,23 +198,14 @@ def candidate_nodes(m: TetMesh, cfg: KinvConfig, placement: TemplatePlacement | 
     return np.nonzero(sel)[0]
 
 
-def factorize(K: sp.csr_matrix):
-    """Sparse LU of the symmetric K (SuperLU with a symmetric ordering and diagonal pivots)."""
-    return spla.splu(K.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+def solve_columns(K: sp.csr_matrix, nodes: np.ndarray) -> tuple[np.ndarray, SymmetricFactor]:
+    """(3n, 3c) columns of K^-1 for the given nodes, and the factor (its ``solve`` applies K^-1).
 
-
-def solve_columns(K: sp.csr_matrix, nodes: np.ndarray, chunk: int = tol.kinv_solve_chunk) -> tuple[np.ndarray, object]:
-    """(3n, 3c) columns of K^-1 for the given nodes, by one sparse LU factorisation; and the factor.
-
-    The unit right-hand sides are built ``chunk`` columns at a time, so peak memory is
-    the factor plus the result plus one (3n, chunk) slab.
+    One sparse factorisation with the nodes' dofs ordered last, then one supernodal back
+    substitution over all 3c unit right-hand sides at once
+    (:func:`brachyprep.pipeline.adapters.sparsesolve.inverse_columns`, which says why).
     """
-    lu = factorize(K)
-    dofs = fem.node_dofs(nodes)
-    X = np.empty((K.shape[0], len(dofs)))
-    for a in range(0, len(dofs), chunk):
-        X[:, a : a + chunk] = lu.solve(fem.unit_columns(K.shape[0], dofs[a : a + chunk]))
-    return X, lu
+    return inverse_columns(K, fem.node_dofs(nodes))
 
 
 def dense_inverse(K: sp.csr_matrix, max_threaded_rows: int = tol.dense_threaded_rows) -> np.ndarray:
@@ -259,7 +252,7 @@ def _residual(K: sp.csr_matrix, X: np.ndarray, dofs: np.ndarray, chunk: int = to
     return float(np.sqrt(sq) / np.sqrt(len(dofs)))
 
 
-@register_stage("kinv", inputs=("renumber", "template"), configure=configure, version="5")
+@register_stage("kinv", inputs=("renumber", "template"), configure=configure, version="6")
 def kinv(m: TetMesh, placement: TemplatePlacement, cfg: KinvConfig) -> KinvResult:
     """Constrained stiffness K and the needed columns of K^-1, with residual and conditioning checks."""
     t0 = time.perf_counter()
@@ -310,7 +303,9 @@ def kinv(m: TetMesh, placement: TemplatePlacement, cfg: KinvConfig) -> KinvResul
         X, lu = solve_columns(K, nodes)
         inv_op = spla.LinearOperator(K.shape, matvec=lu.solve, rmatvec=lu.solve, dtype=float)
         cond = float(spla.onenormest(K) * spla.onenormest(inv_op))
-        method = "sparse LU (SuperLU)" + (", 10-node K, corner rows kept" if tets10 is not None else "")
+        method = "sparse LU (SuperLU), wanted dofs last, panel back substitution" + (
+            ", 10-node K, corner rows kept" if tets10 is not None else ""
+        )
         Xcc = X[fem.node_dofs(nodes)]
         sym = float(np.linalg.norm(Xcc - Xcc.T) / np.linalg.norm(Xcc))
         try:
