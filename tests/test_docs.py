@@ -80,3 +80,49 @@ def test_the_mesh_page_meshing_time_is_the_committed_mesher_runs():
     cell = re.search(r"\| meshing time \(median of 3, `benchmarks/results_meshers.md`\) \| ([\d.]+) s \|", page)
     run = re.search(r"meshing ([\d.]+) s \(median", (REPO / "benchmarks" / "results_meshers.md").read_text())
     assert cell and run and cell.group(1) == run.group(1)
+
+
+def test_the_mesh_page_prose_is_the_committed_mesh_cases():
+    """The figures docs/stages/mesh.md quotes from benchmarks/results_mesh_cases.json, as it rounds them."""
+    page = " ".join((DOCS / "stages" / "mesh.md").read_text().split())
+    c = json.loads((REPO / "benchmarks" / "results_mesh_cases.json").read_text())
+
+    def angles(case):
+        return f"{c[case]['min_dihedral']:.2f}° / {c[case]['max_dihedral']:.2f}°"
+
+    default, bare, far = c["sample, default"], c["sample, no repair"], c["sample, box.far_element_size 60"]
+    remeshed = c["sample, surfaces remeshed"]["surfaces"]
+    alone, alone_bare = c["prostate alone, default"], c["prostate alone, no fallback"]
+    ecl, ecl_front, ecl_bare = (
+        c["eclipse, cull 5 (default)"],
+        c["eclipse, cull 5, no fallback"],
+        c["eclipse, cull 5, no repair, no fallback"],
+    )
+    expected = [
+        " / ".join(f"{remeshed[n]['volume_change_pct']:.2f} %" for n in ("prostate", "urethra", "rectum")),
+        " / ".join(f"{remeshed[n]['hausdorff_mm']:.2f}" for n in ("prostate", "urethra", "rectum")) + " mm",
+        f"keeps {c['sample, surfaces remeshed']['repair']['bad_after']} poor tets",
+        f"has {bare['min_dihedral']:.2f}° at worst",
+        f"give {angles('sample, no repair')} with {bare['outside_targets']} tets outside the targets",
+        f"the {default['repair']['bad_before']} tets outside its window",
+        f"for {default['repair']['nodes_added']} new nodes and {default['repair']['nodes_moved']} moves",
+        f"at {far['nodes']} nodes",
+        f"at {c['sample, delaunay']['nodes']} nodes with the default box",
+        f"| {far['nodes']} / {far['tets']} |",
+        f"| {angles('sample, box.far_element_size 60')} |",
+        f"| {far['max_aspect']:.2f} |",
+        f"| {default['radius_edge_over_2']} of {default['tets']} | {far['radius_edge_over_2']} of {far['tets']} |",
+        f"({alone_bare['interior_nodes_prostate']} nodes inside the prostate off its surface)",
+        f"{alone_bare['repair']['bad_after']} poor tets stay, {angles('prostate alone, no fallback')}",
+        f"gives {alone['nodes']} nodes at {angles('prostate alone, default')}, aspect {alone['max_aspect']:.2f}",
+        f"{ecl['repair']['bad_after']} poor tets left instead of the front's {ecl_front['repair']['bad_after']}",
+        f"{ecl['nodes']} nodes, {angles('eclipse, cull 5 (default)')}, aspect {ecl['max_aspect']:.2f}",
+        f"{angles('eclipse, cull 5, no repair, no fallback')}, aspect {ecl_bare['max_aspect']:.2f}",
+        f"in {ecl['mesh_seconds']:.1f} s of meshing",
+        f"({angles('eclipse, cull 2')}, aspect {c['eclipse, cull 2']['max_aspect']:.2f}",
+        f"{c['eclipse, cull 2']['nodes']} nodes, through the fallback",
+    ]
+    missing = [e for e in expected if e not in page]
+    assert not missing, missing
+    assert c["eclipse, cull 2"]["outside_targets"] == 0 and c["eclipse, cull 3"]["repair"]["bad_after"] == 1
+    assert c["eclipse, cull 2"]["fallback"]["kept"] and ecl["fallback"]["kept"]

@@ -1,0 +1,189 @@
+"""Meshing cases the docs cite (docs/stages/mesh.md): the sample at the default scene and the options
+the page discusses, the prostate alone, and the Eclipse phantom at three culling thresholds.
+
+    python benchmarks/bench_mesh_cases.py [--json benchmarks/results_mesh_cases.json]
+
+Each case builds up to ``renumber`` in a fresh cache (one process, one run each: the meshing seconds
+are single runs here, the medians of 3 are in results_meshers.md).  Columns: nodes and tets; the
+extreme dihedral angles and the largest aspect ratio (longest edge / inscribed diameter); the tets
+outside the targets (dihedral 15-150 deg, aspect <= 10); the repair's poor tets before and after it
+(its window, tol.repair_*), the nodes it added and moved; the fallback's algorithm and whether its
+mesh was kept; the mesh stage's seconds.  Remeshed surfaces add their volume change and Hausdorff
+distance to the tiled surface per structure.  The JSON holds the same numbers, keyed by case, for
+tests/test_docs.py to check the page's prose against.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from brachyprep.benchmarks.common import machine_info, table
+
+#: The Eclipse phantom's structures by their names in its RTSTRUCT (as tests/test_cli.py builds it).
+ECLIPSE_SCENE = """[structures.prostate]
+aliases = ["PTV"]
+[structures.rectum]
+aliases = ["Rectum"]
+required = false
+"""
+
+#: The sample with the prostate alone (the thesis's case): the other structures' aliases match nothing.
+PROSTATE_ALONE = {"structures": {"urethra": {"aliases": ["absent-1"]}, "rectum": {"aliases": ["absent-2"]}}}
+
+REMESH_ALL = {"structures": {n: {"surface": "remesh"} for n in ("prostate", "urethra", "rectum")}}
+
+
+def cases(eclipse: Path | None) -> list[tuple[str, Path | None, dict]]:
+    """(name, patient dir or None for the sample, scene overrides); Eclipse's scene file is added later."""
+    out: list[tuple[str, Path | None, dict]] = [
+        ("sample, default", None, {}),
+        ("sample, no repair", None, {"mesh": {"repair": False}}),
+        ("sample, box.far_element_size 60", None, {"box": {"far_element_size": 60.0}}),
+        ("sample, delaunay", None, {"mesh": {"algorithm": "delaunay"}}),
+        ("sample, surfaces remeshed", None, REMESH_ALL),
+        ("prostate alone, no fallback", None, {**PROSTATE_ALONE, "mesh": {"fallback": "none"}}),
+        ("prostate alone, default", None, PROSTATE_ALONE),
+    ]
+    if eclipse is not None:
+        out += [
+            ("eclipse, cull 5 (default)", eclipse, {}),
+            ("eclipse, cull 5, no fallback", eclipse, {"mesh": {"fallback": "none"}}),
+            ("eclipse, cull 5, no repair, no fallback", eclipse, {"mesh": {"repair": False, "fallback": "none"}}),
+            ("eclipse, cull 3", eclipse, {"cull": {"threshold": 3.0}}),
+            ("eclipse, cull 2", eclipse, {"cull": {"threshold": 2.0}}),
+        ]
+    return out
+
+
+def measure(patient: Path, work: Path, overrides: dict, scene: Path | None) -> dict:
+    """One case built up to renumber: the numbers of the table, as a dict."""
+    from brachyprep.pipeline.engine.build import build
+    from brachyprep.pipeline.geometry import quality
+    from brachyprep.runtime.errors import BrachyprepError
+
+    try:
+        r = build(
+            patient,
+            outdir=work / "out",
+            cache_dir=work / "cache",
+            scene_file=scene,
+            until="renumber",
+            scene_overrides=overrides or None,
+        )
+    except BrachyprepError as e:
+        return {"error": str(e).splitlines()[0]}
+    m = r.artifacts["renumber"]
+    q = quality.metrics(m.points, m.tets)
+    rep = r.artifacts["mesh"].surface_report
+    out = {
+        "nodes": int(len(m.points)),
+        "tets": int(len(m.tets)),
+        "min_dihedral": float(q["min_dihedral"].min()),
+        "max_dihedral": float(q["max_dihedral"].max()),
+        "max_aspect": float(q["aspect_ratio"].max()),
+        "outside_targets": int(
+            np.sum((q["min_dihedral"] < 15.0) | (q["max_dihedral"] > 150.0) | (q["aspect_ratio"] > 10.0))
+        ),
+        "radius_edge_over_2": int(np.sum(q["radius_edge"] > 2.0)),
+        "mesh_seconds": float(r.records["mesh"].seconds),
+        "interior_nodes_prostate": None,
+    }
+    if "repair" in rep:
+        out["repair"] = {
+            k: rep["repair"][k]
+            for k in (
+                "bad_before",
+                "bad_after",
+                "nodes_added",
+                "nodes_moved",
+                "min_dihedral_before",
+                "max_dihedral_before",
+            )
+        }
+    if "fallback" in rep:
+        out["fallback"] = rep["fallback"]
+    remeshed = {n: v for n, v in rep.items() if isinstance(v, dict) and "hausdorff_mm" in v}
+    out["surfaces"] = {
+        n: {"hausdorff_mm": v["hausdorff_mm"], "volume_change_pct": v["volume_change_pct"]} for n, v in remeshed.items()
+    }
+    # nodes strictly inside the prostate: in its tets and on no interface or box face
+    pro = m.region_names.index("prostate")
+    inside = np.zeros(len(m.points), bool)
+    inside[np.unique(m.tets[m.region == pro])] = True
+    for _, tri in m.interfaces:
+        inside[np.unique(tri)] = False
+    out["interior_nodes_prostate"] = int(inside.sum())
+    return out
+
+
+def row(name: str, c: dict) -> list:
+    if "error" in c:
+        return [name, "does not build: " + c["error"][:100], *[""] * 8]
+    rp = c.get("repair")
+    fb = c.get("fallback")
+    surf = "; ".join(
+        f"{n} {v['volume_change_pct']:+.2f} % / {v['hausdorff_mm']:.2f} mm"
+        for n, v in c["surfaces"].items()
+        if abs(v["hausdorff_mm"]) > 0
+    )
+    return [
+        name,
+        f"{c['nodes']} / {c['tets']}",
+        c["interior_nodes_prostate"],
+        f"{c['min_dihedral']:.2f} / {c['max_dihedral']:.2f}",
+        f"{c['max_aspect']:.2f}",
+        c["outside_targets"],
+        f"{rp['bad_before']} -> {rp['bad_after']} (+{rp['nodes_added']}, moved {rp['nodes_moved']})" if rp else "off",
+        (f"{fb['algorithm']}: {fb['poor_tets']} poor, {'kept' if fb['kept'] else 'not kept'}") if fb else "",
+        surf,
+        c["mesh_seconds"],
+    ]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=Path, default=None, help="write the numbers here too")
+    args = ap.parse_args(argv)
+    from brachyprep.samples.generate import sample_dir
+
+    here = Path(__file__).resolve().parent.parent / "tests" / "data" / "rtstruct" / "eclipse_prostate_phantom"
+    eclipse = here if here.is_dir() else None
+    print(machine_info())
+    results, rows = {}, []
+    with tempfile.TemporaryDirectory() as td:
+        work = Path(td)
+        scene = work / "eclipse.toml"
+        scene.write_text(ECLIPSE_SCENE)
+        for k, (name, patient, over) in enumerate(cases(eclipse)):
+            c = measure(patient or sample_dir(), work / f"c{k}", over, scene if patient is not None else None)
+            results[name] = c
+            rows.append(row(name, c))
+    print(
+        table(
+            [
+                "case",
+                "nodes / tets",
+                "prostate interior nodes",
+                "dihedral min / max deg",
+                "aspect max",
+                "tets outside targets",
+                "repair: poor before -> after",
+                "fallback",
+                "remeshed: volume / Hausdorff",
+                "mesh s",
+            ],
+            rows,
+        )
+    )
+    if args.json is not None:
+        args.json.write_text(json.dumps(results, indent=1, sort_keys=True) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
