@@ -12,7 +12,7 @@ import numpy as np
 
 from brachyprep.samples.dicomwriter import RTSTRUCT_STORAGE, US_IMAGE_STORAGE, file_dataset, uid
 
-__all__ = ["circle", "make_patient"]
+__all__ = ["circle", "make_patient", "anatomy_patient", "VARIATIONS", "VARIATION_SCENE"]
 
 
 def circle(cx: float, cy: float, r: float, n: int = 24, phase: float = 0.0) -> np.ndarray:
@@ -115,4 +115,158 @@ def make_patient(
     if extra_rs is not None:
         extra_rs(rs)
     rs.save_as(root / "RS.dcm", enforce_file_format=True)
+    return root
+
+
+# ----------------------------------------------------------------------------- anatomy variations
+
+#: Everyday contour variations a build must take (see :func:`anatomy_patient`), plus the hard sizes and
+#: image geometries.  Generated independently of the committed sample (its own shapes and parameters).
+VARIATIONS = (
+    "plain",
+    "urethra_touching",
+    "urethra_exits_apex",
+    "urethra_exits_base",
+    "bilobed_base",
+    "missing_plane",
+    "uneven_spacing",
+    "tiny_apex",
+    "rectum_close",
+    "bladder_touching",
+    "noisy",
+    "oblique",
+    "tiny_gland",
+    "huge_gland",
+)
+
+#: The scene the variations build with: the sample's structures, plus a bladder where one is drawn.
+VARIATION_SCENE = """[structures.prostate]
+aliases = ["prostate"]
+element_size = 7.0
+[structures.urethra]
+aliases = ["urethra"]
+element_size = 3.5
+required = false
+inside = "prostate"
+[structures.rectum]
+aliases = ["rectum"]
+element_size = 10.0
+required = false
+cull = { method = "bounded", threshold = 8.0, max_deviation = 1.5 }
+[structures.bladder]
+aliases = ["bladder"]
+material = "tissue"
+element_size = 10.0
+required = false
+"""
+
+
+def _gland(z: float, z0: float, z1: float, half_w: float, half_h: float, n: int, rng, noise: float) -> np.ndarray:
+    """A prostate-like loop on plane z between apex z0 and base z1: an ellipse, flattened posteriorly
+    (y > 0 is posterior), smallest at the apex; (n, 2) mm about the gland's centre."""
+    t = np.clip((z - z0) / max(z1 - z0, 1e-9), 0.0, 1.0)
+    s = 0.4 + 0.6 * np.sin(np.pi * (0.15 + 0.8 * t)) ** 0.6
+    th = np.linspace(0, 2 * np.pi, n, endpoint=False) + rng.uniform(0, 0.3)
+    x = half_w * s * np.cos(th)
+    y = half_h * s * np.sin(th) * np.where(np.sin(th) > 0, 0.8, 1.0)
+    loop = np.c_[x, y]
+    if noise > 0:
+        loop += rng.normal(0.0, noise, loop.shape)
+    return loop
+
+
+def anatomy_patient(root: Path, variation: str = "plain", seed: int = 0) -> Path:
+    """Write a TRUS-like patient (US series + RTSTRUCT + scene.toml) with one contour variation.
+
+    Scene frame as the sample's (image x right, y down = posterior, z apex -> base).  The gland is
+    centred at (60, 45) mm in a 120 x 100 mm image, 11 planes 5 mm apart unless the variation says
+    otherwise; the rectum lies posterior of it and the urethra inside it.  Variations
+    (:data:`VARIATIONS`): the urethra touching the capsule on three planes, or continuing 10 mm past
+    the apex or the base; the two basal planes bilobed (two loops each); one mid-gland plane with no
+    prostate contour; uneven plane spacing (2-7 mm); a 3-point apex contour 2 mm wide; the rectum
+    1 mm behind the gland; a bladder touching the base; densely clicked contours with 0.4 mm noise;
+    image planes tilted 12 degrees about x; a 16 mm gland; a 64 mm gland.
+    """
+    if variation not in VARIATIONS:
+        raise ValueError(f"unknown variation {variation!r}; one of {', '.join(VARIATIONS)}")
+    rng = np.random.default_rng(seed + 1000 * VARIATIONS.index(variation))
+    root = Path(root)
+    cx, cy = 60.0 + rng.uniform(-3, 3), 45.0 + rng.uniform(-2, 2)
+    half_w, half_h = rng.uniform(18.0, 23.0), rng.uniform(13.0, 16.0)
+    if variation == "tiny_gland":
+        half_w, half_h = 8.0, 6.5
+    elif variation == "huge_gland":
+        half_w, half_h = 32.0, 24.0
+    zs = list(np.arange(11) * 5.0)
+    if variation == "uneven_spacing":
+        zs = list(np.cumsum([0.0, 2.0, 5.0, 7.0, 3.0, 6.0, 2.5, 5.5, 4.0, 7.0, 3.0]))
+    z0, z1 = zs[0], zs[-1]
+    n_pts = 120 if variation == "noisy" else 32
+    noise = 0.4 if variation == "noisy" else 0.0
+    prostate: dict[float, list[np.ndarray]] = {}
+    urethra: dict[float, list[np.ndarray]] = {}
+    rectum: dict[float, list[np.ndarray]] = {}
+    bladder: dict[float, list[np.ndarray]] = {}
+    ur = 2.6
+    for k, z in enumerate(zs):
+        g = _gland(z, z0, z1, half_w, half_h, n_pts, rng, noise)
+        if variation == "missing_plane" and k == 5:
+            pass
+        elif variation == "tiny_apex" and k == 0:
+            prostate[z] = [np.array([[cx - 1.0, cy + 0.6], [cx + 1.0, cy + 0.6], [cx, cy - 1.1]])]
+        elif variation == "bilobed_base" and k >= len(zs) - 2:
+            lobe = _gland(z, z0, z1, 0.45 * half_w, 0.8 * half_h, n_pts // 2, rng, noise)
+            off = 0.55 * half_w * (0.5 + 0.5 * np.sin(np.pi * 0.5))
+            prostate[z] = [lobe + [cx - off, cy], lobe + [cx + off, cy]]
+        else:
+            prostate[z] = [g + [cx, cy]]
+        # the urethra: 5 mm anterior of the centre (y < 0), inside the gland
+        ux, uy = cx + 0.5, cy - 4.0
+        if variation == "urethra_touching" and 3 <= k <= 5:
+            front = -g[:, 1].min()  # the capsule's anterior extent on this plane
+            uy = cy - front + ur  # the urethra's anterior edge on the capsule
+        if not (variation == "tiny_apex" and k == 0) and not (variation == "bilobed_base" and k >= len(zs) - 2):
+            if not (variation == "missing_plane" and k == 5):
+                urethra[z] = [circle(ux, uy, ur, n=16)]
+        # the rectum, posterior of the gland
+        gap = 1.0 if variation == "rectum_close" else 5.0
+        back = cy + np.max(g[:, 1])
+        rectum[z] = [circle(cx, back + gap + 11.0, 11.0, n=28)]
+    if variation in ("urethra_exits_apex", "urethra_exits_base"):
+        step = zs[1] - zs[0]
+        extra = [z0 - step, z0 - 2 * step] if variation == "urethra_exits_apex" else [z1 + step, z1 + 2 * step]
+        for z in extra:
+            urethra[z] = [circle(cx + 0.5, cy - 4.0, ur, n=16)]
+            rectum[z] = [circle(cx, cy + 0.8 * half_h + 16.0, 11.0, n=28)]
+        zs = sorted(zs + extra)
+    if variation == "bladder_touching":
+        top = prostate[z1][0]
+        for j, z in enumerate([z1, z1 + 5.0, z1 + 10.0]):
+            r = 14.0 + 4.0 * j
+            bc = np.array([cx, cy - 2.0])
+            if j == 0:  # on the base plane the bladder neck shares the gland's anterior boundary
+                loop = top[top[:, 1] < cy].copy()
+                loop = np.vstack([loop, [[cx + 6.0, cy - 22.0], [cx - 6.0, cy - 22.0]]])
+            else:
+                loop = circle(*bc, r, n=32)
+            bladder[z] = [loop]
+        zs = sorted(set(zs) | {z1 + 5.0, z1 + 10.0})
+    rois = {"Prostate": prostate, "Urethra": urethra, "Rectum": rectum}
+    if bladder:
+        rois["Bladder"] = bladder
+    iop = (1, 0, 0, 0, 1, 0)
+    if variation == "oblique":
+        a = np.radians(12.0)
+        iop = (1, 0, 0, 0, float(np.cos(a)), float(np.sin(a)))
+    make_patient(
+        root,
+        rois,
+        slice_z=zs,
+        iop=iop,
+        origin=(-60.0, -50.0, -25.0),
+        spacing=0.5,
+        size=(200, 240),
+        patient_name=f"SYNTHETIC^{variation.upper()}",
+    )
+    (root / "scene.toml").write_text(VARIATION_SCENE)
     return root

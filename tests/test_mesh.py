@@ -436,3 +436,19 @@ def test_the_patch_at_6_mm_culling_holds_triangles_and_left_poor_tets_are_warned
         and "aspect ratio up to 10.5" in poor
         and "lower cull.threshold" in poor
     )
+
+
+def _segfault():
+    import os
+    import signal
+
+    os.kill(os.getpid(), signal.SIGSEGV)
+
+
+def test_a_crash_inside_the_mesher_is_a_meshing_error_not_the_end_of_the_build():
+    from brachyprep.pipeline.adapters import gmshio
+    from brachyprep.runtime.errors import MeshingError
+
+    with pytest.raises(MeshingError, match="gmsh crashed while meshing the volume"):
+        gmshio.run_isolated(_segfault, what="meshing the volume (frontal)")
+    assert gmshio.run_isolated(sorted, [3, 1, 2]) == [1, 2, 3]  # and a result comes back

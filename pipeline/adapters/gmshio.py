@@ -24,6 +24,7 @@ __all__ = [
     "VolumeSpec",
     "Corridor",
     "mesh_regions",
+    "mesh_regions_isolated",
     "ALGORITHMS_3D",
 ]
 
@@ -308,3 +309,38 @@ def mesh_regions(
         srt = np.sort(all_tags)
         tris = [remap[np.searchsorted(srt, t)].reshape(-1, 3) for t in tri_parts]
     return pts, tets, region, tris
+
+
+def _child(fn, args: tuple, kwargs: dict):
+    """Run in the child process: the result, or the MeshingError's message and hint (exceptions with
+    keyword-only arguments do not survive pickling)."""
+    try:
+        return ("ok", fn(*args, **kwargs))
+    except MeshingError as e:
+        return ("error", e.message, e.hint)
+
+
+def run_isolated(fn, *args, what: str = "meshing", **kwargs):
+    """``fn(*args, **kwargs)`` in a forked child process, so that a crash inside gmsh (it has been seen to
+    end the process with a segmentation fault on surfaces that touch) is a MeshingError for the
+    caller to handle, not the end of the build.  ``fn`` and its result must pickle; costs one fork."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork")) as pool:
+        try:
+            out = pool.submit(_child, fn, args, kwargs).result()
+        except BrokenProcessPool:
+            raise MeshingError(
+                f"gmsh crashed while {what}", hint="check the surfaces (brachyprep build --until tile writes them)"
+            ) from None
+    if out[0] == "error":
+        raise MeshingError(out[1], hint=out[2])
+    return out[1]
+
+
+def mesh_regions_isolated(*args, **kwargs) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+    """:func:`mesh_regions` in a child process (:func:`run_isolated`): same arguments and result."""
+    what = f"meshing the volume ({kwargs.get('algorithm', 'frontal')})"
+    return run_isolated(mesh_regions, *args, what=what, **kwargs)

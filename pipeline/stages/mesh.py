@@ -249,6 +249,33 @@ def _surface_deviation(new: tuple[np.ndarray, np.ndarray], old: tuple[np.ndarray
     }
 
 
+def _mesher_failure(surfaces: SurfaceSet, tried: list[str], err: MeshingError) -> MeshingError:
+    """The user's message when every algorithm failed: the closest pair of structures, not the mesher's
+    own words (those go to the log)."""
+    log.info("mesh: %s", err.message)
+    closest, worst = None, np.inf
+    for pair, rep in surfaces.consistency.items():
+        d = rep.get("min_clearance_mm", rep.get("min_gap_mm"))
+        if d is not None and d < worst:
+            closest, worst = pair, float(d)
+    algos = " and ".join(dict.fromkeys(tried))
+    if closest is not None and worst <= tol.min_structure_gap:
+        a, b = closest.replace(" in ", " / ").split(" / ")
+        how = "inside" if " in " in closest else "from"
+        return MeshingError(
+            f"the volume could not be meshed ({algos} tried): structures '{a}' and '{b}' come within {worst:.2g} mm "
+            f"of each other (clipped or cut surfaces that touch), and touching surfaces need one shared interface, "
+            "which brachyprep does not build yet",
+            hint=f"correct the contours so '{a}' keeps {tol.min_structure_gap:g} mm {how} '{b}', or leave '{a}' out "
+            "of the scene",
+        )
+    return MeshingError(
+        f"the volume could not be meshed ({algos} tried; the mesher's words are in the log at -v)",
+        hint="check the surfaces (brachyprep build --until tile writes them); a coarser or finer cull.threshold "
+        "changes them",
+    )
+
+
 def _triangle_areas(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
     p = points[tris]
     return 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
@@ -363,6 +390,15 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
                 "surface, which brachyprep does not build yet",
                 hint=f"leave '{b}' out of the scene, or correct the contours so they keep apart",
             )
+        if " in " in pair and rep.get("min_clearance_mm", np.inf) <= tol.touch_gap:
+            inner, outer = pair.split(" in ")
+            raise MeshingError(
+                f"structure '{inner}' touches or leaves '{outer}' (clearance {rep['min_clearance_mm']:.3g} mm, "
+                f"{rep.get('volume_outside_mm3', 0.0):.1f} mm^3 outside; tile clipped it to '{outer}', so the two "
+                "surfaces touch); touching regions need one shared interface surface, which brachyprep does not "
+                "build yet",
+                hint=f"correct the contours so '{inner}' keeps inside '{outer}', or leave '{inner}' out of the scene",
+            )
     attractors = np.concatenate([s.vertices for s in surfaces.surfaces])
     grading = gmshio.Grading(
         points=attractors, near=cfg.box_size, far=cfg.box_far_size, start=cfg.box_grading[0], end=cfg.box_grading[1]
@@ -402,7 +438,7 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
         corridor, corridor_info = _corridor(surfaces, cfg, placement)
 
     def volume_mesh(algorithm: str):
-        out = gmshio.mesh_regions(
+        out = gmshio.mesh_regions_isolated(
             surf_list,
             volumes,
             algorithm=algorithm,
@@ -416,30 +452,51 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
         p, t, r, rep = meshrepair.repair(out[0], out[1], out[2], out[3][1:], box=box, box_tris=out[3][0])
         return (p, t, r, out[3]), rep
 
-    (pts, tets, region, tris), rep = volume_mesh(cfg.algorithm)
+    try:
+        (pts, tets, region, tris), rep = volume_mesh(cfg.algorithm)
+        primary_failed = None
+    except MeshingError as e:
+        if cfg.fallback in ("none", cfg.algorithm):
+            raise _mesher_failure(surfaces, [cfg.algorithm], e) from None
+        log.info("mesh: %s failed (%s); trying %s", cfg.algorithm, e.message, cfg.fallback)
+        try:
+            (pts, tets, region, tris), rep = volume_mesh(cfg.fallback)
+        except MeshingError as e2:
+            raise _mesher_failure(surfaces, [cfg.algorithm, cfg.fallback], e2) from None
+        primary_failed = e.message
+        report["fallback"] = {"algorithm": cfg.fallback, "kept": True, cfg.algorithm + "_failed": e.message}
     if rep is not None:
         report["repair"] = rep.as_dict()
-        if rep.bad_after and cfg.fallback not in ("none", cfg.algorithm):
+        if rep.bad_after and primary_failed is None and cfg.fallback not in ("none", cfg.algorithm):
             # The advancing front leaves a small region nearly empty of nodes (the prostate alone: 14 interior
             # nodes), and tets spanning it between four surface nodes are beyond local repair; the same
             # surfaces meshed by the fallback algorithm are kept instead when that is better.
-            alt, alt_rep = volume_mesh(cfg.fallback)
-            better = (alt_rep.bad_after, -alt_rep.min_dihedral_after) < (rep.bad_after, -rep.min_dihedral_after)
-            report["fallback"] = {
-                "algorithm": cfg.fallback,
-                "poor_tets": alt_rep.bad_after,
-                "kept": bool(better),
-                "poor_tets_of_" + cfg.algorithm: rep.bad_after,
-            }
-            log.info(
-                "mesh: %s left %d poor tets after the repair; %s leaves %d: keeping %s",
-                cfg.algorithm,
+            try:
+                alt, alt_rep = volume_mesh(cfg.fallback)
+            except MeshingError as e:  # the fallback failing leaves the first mesh, poor tets and all
+                log.info("mesh: the %s fallback failed (%s); keeping %s", cfg.fallback, e.message, cfg.algorithm)
+                alt, alt_rep = None, None
+                report["fallback"] = {"algorithm": cfg.fallback, "kept": False, "failed": e.message}
+            better = alt_rep is not None and (alt_rep.bad_after, -alt_rep.min_dihedral_after) < (
                 rep.bad_after,
-                cfg.fallback,
-                alt_rep.bad_after,
-                cfg.fallback if better else cfg.algorithm,
+                -rep.min_dihedral_after,
             )
-            if better:
+            if alt_rep is not None:
+                report["fallback"] = {
+                    "algorithm": cfg.fallback,
+                    "poor_tets": alt_rep.bad_after,
+                    "kept": bool(better),
+                    "poor_tets_of_" + cfg.algorithm: rep.bad_after,
+                }
+                log.info(
+                    "mesh: %s left %d poor tets after the repair; %s leaves %d: keeping %s",
+                    cfg.algorithm,
+                    rep.bad_after,
+                    cfg.fallback,
+                    alt_rep.bad_after,
+                    cfg.fallback if better else cfg.algorithm,
+                )
+            if better and alt is not None and alt_rep is not None:
                 (pts, tets, region, tris), rep = alt, alt_rep
                 report["repair"] = rep.as_dict()
     if rep is not None and rep.bad_after:

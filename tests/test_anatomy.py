@@ -1,0 +1,97 @@
+"""The everyday contour variations of samples/synthetic.py: each patient carries its variation (read
+back by ``extract``), and (slow) each builds end to end at the default scene as
+benchmarks/results_anatomy.md says, the ones that do not yet meet the targets marked as such."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from brachyprep.pipeline.engine.build import build
+from brachyprep.runtime.bundle import BUNDLE_FILE_NAME
+from brachyprep.runtime.errors import BrachyprepError
+from brachyprep.samples.synthetic import VARIATIONS, anatomy_patient
+
+
+def _structures(tmp_path, variation):
+    r = build(anatomy_patient(tmp_path / "p", variation, seed=1), outdir=tmp_path / "out", until="extract")
+    return {s.name: s for s in r.artifacts["extract"].structures}
+
+
+def test_each_variation_is_in_the_extracted_contours(tmp_path):
+    seen = {}
+    for v in (
+        "plain",
+        "bilobed_base",
+        "missing_plane",
+        "uneven_spacing",
+        "tiny_apex",
+        "urethra_exits_apex",
+        "urethra_exits_base",
+        "bladder_touching",
+        "urethra_touching",
+    ):
+        seen[v] = _structures(tmp_path / v, v)
+    pz = {v: [p.z for p in s["prostate"].planes] for v, s in seen.items()}
+    uz = {v: [p.z for p in s["urethra"].planes] for v, s in seen.items()}
+    assert len(pz["plain"]) == 11 and np.allclose(np.diff(pz["plain"]), 5.0)
+    assert [len(p.loops) for p in seen["bilobed_base"]["prostate"].planes][-2:] == [2, 2]
+    assert len(pz["missing_plane"]) == 10 and np.isclose(max(np.diff(pz["missing_plane"])), 10.0)
+    gaps = np.diff(pz["uneven_spacing"])
+    assert gaps.min() == pytest.approx(2.0) and gaps.max() == pytest.approx(7.0)
+    apex = seen["tiny_apex"]["prostate"].planes[0].loops[0].points
+    assert len(apex) == 3 and np.ptp(apex[:, 0]) == pytest.approx(2.0, abs=0.01)
+    assert min(uz["urethra_exits_apex"]) < min(pz["urethra_exits_apex"]) - 9.0
+    assert max(uz["urethra_exits_base"]) > max(pz["urethra_exits_base"]) + 9.0
+    assert "bladder" in seen["bladder_touching"] and "bladder" not in seen["plain"]
+    # the touching urethra's edge lies on the capsule: its most anterior point is within 0.3 mm of it
+    s = seen["urethra_touching"]
+    k = 4
+    gland = s["prostate"].planes[k].loops[0].points
+    ure = s["urethra"].planes[k].loops[0].points
+    assert abs(ure[:, 1].min() - gland[:, 1].min()) < 0.3
+
+
+def test_an_unknown_variation_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="unknown variation"):
+        anatomy_patient(tmp_path, "twisted")
+
+
+#: What each variation does at the default scene today (benchmarks/results_anatomy.md, seed 1):
+#: "ok" meets every target; "poor" builds with tets outside the targets; "refused" is a one-line error.
+EXPECTED = {
+    "plain": "poor",  # 1 tet, aspect 10.7: made independently of the sample, it misses a target the sample meets
+    "urethra_touching": "refused",  # clipped to the capsule it touches it: one line naming both and the fix
+    "urethra_exits_apex": "refused",  # the same (gmsh crashed or failed on it before the mesh stage refused it)
+    "urethra_exits_base": "refused",
+    "bilobed_base": "poor",
+    "missing_plane": "poor",  # slivers of 0.1 deg where the tiling bridges the missing plane
+    "uneven_spacing": "poor",
+    "tiny_apex": "poor",
+    "rectum_close": "poor",
+    "bladder_touching": "refused",  # touching structures need one shared interface, not built yet
+    "noisy": "ok",
+    "oblique": "poor",
+    "tiny_gland": "refused",  # the urethra is wider than the apex: clipped, it touches the capsule
+    "huge_gland": "ok",
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variation", VARIATIONS)
+def test_each_variation_builds_end_to_end_as_the_bench_says(tmp_path, variation):
+    from brachyprep.pipeline.geometry import quality
+
+    patient = anatomy_patient(tmp_path / "p", variation, seed=1)
+    try:
+        r = build(patient, outdir=tmp_path / "out")
+    except BrachyprepError as e:
+        outcome, detail = "refused", str(e)
+        assert "\n" not in detail and "(fix: " in detail and "gmsh" not in detail, detail  # ours, one line
+    else:
+        m = r.artifacts["renumber"]
+        q = quality.metrics(m.points, m.tets)
+        poor = int(np.sum((q["min_dihedral"] < 15.0) | (q["max_dihedral"] > 150.0) | (q["aspect_ratio"] > 10.0)))
+        outcome, detail = ("ok" if poor == 0 else "poor"), f"{poor} tets outside the targets"
+        assert (r.outdir / BUNDLE_FILE_NAME).is_file()
+    assert outcome == EXPECTED[variation], detail
