@@ -113,14 +113,23 @@ def test_topologies_tile_to_valid_surfaces_through_the_contours(name):
     assert check.n_bodies == expected_bodies
 
 
-def test_a_gap_caps_both_sides_and_warns():
+def test_a_gap_is_bridged_by_default_or_capped_on_both_sides_and_warns():
     s = S([(z, [(circle(0, 0, 10, 20), False)]) for z in (0, 5, 20, 25)])
     surf, warnings = tile_structure(s, CFG, slice_z=np.arange(0, 26, 5.0))
+    assert ok(surf).n_bodies == 1
+    assert warnings == [
+        "structure 's' between z = 5.00 and 20.00 mm: gap of 15.00 mm (missing slices); tiled across it, taking the "
+        'structure to continue (tile.gaps = "cap" makes two pieces instead)'
+    ]
+    surf, warnings = tile_structure(s, dataclasses.replace(CFG, gaps="cap"), slice_z=np.arange(0, 26, 5.0))
     assert ok(surf).n_bodies == 2
     assert warnings == [
         "structure 's' between z = 5.00 and 20.00 mm: gap of 15.00 mm (missing slices); both sides capped, not tiled "
         "across"
     ]
+    # the two caps facing the gap dome by at most half the usual 5 mm spacing: the pieces keep 10 mm apart
+    v = surf.vertices
+    assert v[v[:, 2] < 12.5, 2].max() <= 7.5 + 1e-9 and v[v[:, 2] > 12.5, 2].min() >= 17.5 - 1e-9
 
 
 def test_dome_and_flat_caps_and_extra_cap_nodes():

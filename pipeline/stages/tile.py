@@ -10,10 +10,14 @@ Per structure, between each pair of adjacent planes:
 * one-to-many (and many-to-one) branching splits the single loop by a chord
   between the branches, raised to the mid-plane as a saddle, and tiles each
   part with its branch;
-* a loop with no partner, the first and last planes, and both sides of a gap
-  (planes more than ``tol.gap_factor`` x the spacing apart) are capped: flat, or
-  domed half a slab beyond the plane, by a constrained quality triangulation
-  (``triangle``), with extra cap nodes at apex and base like the thesis.
+* a gap (image slices between two planes with no contour, or planes more than
+  ``tol.gap_factor`` x the spacing apart) is tiled across like any two planes
+  (``tile.gaps = "bridge"``, the default: the structure is taken to continue, with a
+  warning), or both its sides are capped (``"cap"``: two pieces);
+* a loop with no partner, the first and last planes (and both sides of a capped gap)
+  are capped: flat, or domed half a slab beyond the plane (at most half the median
+  spacing), by a constrained quality triangulation (``triangle``), with extra cap
+  nodes at apex and base like the thesis.
 
 What the tiler cannot do (many-to-many branching, an invalid result) falls back,
 with the reason reported, to a level-set surface: the contours' signed distance
@@ -64,6 +68,7 @@ class TileConfig:
     method: str = "auto"  # auto | optimal | levelset
     cost: str = "edge"  # edge | area (tiling objective)
     caps: str = "dome"  # flat | dome
+    gaps: str = "bridge"  # bridge | cap: planes with missing slices between them
     extra_cap_nodes: tuple[int, int] = (5, 4)  # (base, apex)
     overlap: str = "resolve"  # resolve | raise
     node_spacing: float = 5.0  # mm: the culling threshold, the spacing cap and saddle nodes aim for
@@ -78,6 +83,7 @@ def configure(scene: Scene) -> TileConfig:
         method=t["method"],
         cost=t["cost"],
         caps=t["caps"],
+        gaps=t["gaps"],
         extra_cap_nodes=tuple(t["extra_cap_nodes"]),
         overlap=t["overlap"],
         node_spacing=max(float(scene.get("cull.threshold")), tol.min_cap_spacing),
@@ -341,9 +347,14 @@ def tile_structure(
     for k in range(len(planes) - 1):
         lo, hi = planes[k], planes[k + 1]
         where = f"structure '{s.name}' between z = {lo.z:.2f} and {hi.z:.2f} mm"
-        if gaps[k]:
+        if gaps[k] and cfg.gaps == "cap":
             warnings.append(f"{where}: gap of {dz[k]:.2f} mm (missing slices); both sides capped, not tiled across")
             continue
+        if gaps[k]:
+            warnings.append(
+                f"{where}: gap of {dz[k]:.2f} mm (missing slices); tiled across it, taking the structure to continue "
+                '(tile.gaps = "cap" makes two pieces instead)'
+            )
         z_mid = 0.5 * (lo.z + hi.z)
         for hole in (False, True):
             li = [i for i, l in enumerate(lo.loops) if l.hole == hole]
@@ -375,6 +386,8 @@ def tile_structure(
             neighbour = k + 1 if up else k - 1
             end = neighbour < 0 or neighbour >= len(planes)
             spacing = dz[k] if up and k < len(dz) else dz[k - 1] if (not up and k > 0) else ref
+            # a cap facing a gap domes by half the usual spacing at most: two domes of half the gap would meet
+            spacing = min(spacing, ref)
             dome = 0.0 if (cfg.caps == "flat" or flat_caps) else 0.5 * spacing
             extra = 0
             if end and not flat_caps:
@@ -651,7 +664,7 @@ def surface_files(result: SurfaceSet) -> dict[str, bytes]:
     }
 
 
-@register_stage("tile", inputs=("cull",), configure=configure, version="1", outputs=surface_files)
+@register_stage("tile", inputs=("cull",), configure=configure, version="2", outputs=surface_files)
 def tile(culled: CullResult, cfg: TileConfig) -> SurfaceSet:
     """Closed outward surfaces from the culled contours, consistent across structures, with accuracy."""
     warnings: list[str] = []
