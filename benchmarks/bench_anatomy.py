@@ -17,7 +17,7 @@ import json
 import tempfile
 from pathlib import Path
 
-from brachyprep.benchmarks.bench_mesh_cases import measure, row
+from brachyprep.benchmarks.bench_mesh_cases import HEADERS, measure, row
 from brachyprep.benchmarks.common import machine_info, table
 
 
@@ -41,23 +41,7 @@ def main(argv=None) -> int:
                 rows.append(row(name, c))
     built = sum("error" not in c for c in results.values())
     clean = sum("error" not in c and c["outside_targets"] == 0 for c in results.values())
-    print(
-        table(
-            [
-                "case",
-                "nodes / tets",
-                "prostate interior nodes",
-                "dihedral min / max deg",
-                "aspect max",
-                "tets outside targets",
-                "repair: poor before -> after",
-                "fallback",
-                "remeshed: volume / Hausdorff",
-                "mesh s",
-            ],
-            rows,
-        )
-    )
+    print(table(HEADERS, rows))
     print(f"{built} of {len(results)} build; {clean} meet every quality target (dihedral 15-150 deg, aspect <= 10)")
     if args.json is not None:
         args.json.write_text(json.dumps(results, indent=1, sort_keys=True) + "\n")

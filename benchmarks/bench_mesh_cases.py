@@ -121,6 +121,21 @@ def measure(patient: Path, work: Path, overrides: dict, scene: Path | None) -> d
     return out
 
 
+#: The columns of :func:`row`.
+HEADERS = [
+    "case",
+    "nodes / tets",
+    "prostate interior nodes",
+    "dihedral min / max deg",
+    "aspect max",
+    "tets outside targets",
+    "repair: poor before -> after",
+    "fallback",
+    "remeshed: volume / Hausdorff",
+    "mesh s",
+]
+
+
 def row(name: str, c: dict) -> list:
     if "error" in c:
         return [name, "does not build: " + c["error"][:100], *[""] * 8]
@@ -139,7 +154,9 @@ def row(name: str, c: dict) -> list:
         f"{c['max_aspect']:.2f}",
         c["outside_targets"],
         f"{rp['bad_before']} -> {rp['bad_after']} (+{rp['nodes_added']}, moved {rp['nodes_moved']})" if rp else "off",
-        (f"{fb['algorithm']}: {fb['poor_tets']} poor, {'kept' if fb['kept'] else 'not kept'}") if fb else "",
+        (f"{fb['algorithm']}: {fb.get('poor_tets', 'failed,')} poor, {'kept' if fb['kept'] else 'not kept'}")
+        if fb
+        else "",
         surf,
         c["mesh_seconds"],
     ]
@@ -163,23 +180,7 @@ def main(argv=None) -> int:
             c = measure(patient or sample_dir(), work / f"c{k}", over, scene if patient is not None else None)
             results[name] = c
             rows.append(row(name, c))
-    print(
-        table(
-            [
-                "case",
-                "nodes / tets",
-                "prostate interior nodes",
-                "dihedral min / max deg",
-                "aspect max",
-                "tets outside targets",
-                "repair: poor before -> after",
-                "fallback",
-                "remeshed: volume / Hausdorff",
-                "mesh s",
-            ],
-            rows,
-        )
-    )
+    print(table(HEADERS, rows))
     if args.json is not None:
         args.json.write_text(json.dumps(results, indent=1, sort_keys=True) + "\n")
     return 0

@@ -438,17 +438,25 @@ def test_the_patch_at_6_mm_culling_holds_triangles_and_left_poor_tets_are_warned
     )
 
 
-def _segfault():
-    import os
-    import signal
-
-    os.kill(os.getpid(), signal.SIGSEGV)
-
-
 def test_a_crash_inside_the_mesher_is_a_meshing_error_not_the_end_of_the_build():
-    from brachyprep.pipeline.adapters import gmshio
-    from brachyprep.runtime.errors import MeshingError
+    """A child that dies of SIGSEGV (as gmsh has on touching surfaces) is a MeshingError in the parent.
+    Run in a fresh interpreter, so the test runner's own process never forks a crashing child."""
+    import subprocess
+    import sys
 
-    with pytest.raises(MeshingError, match="gmsh crashed while meshing the volume"):
-        gmshio.run_isolated(_segfault, what="meshing the volume (frontal)")
-    assert gmshio.run_isolated(sorted, [3, 1, 2]) == [1, 2, 3]  # and a result comes back
+    code = (
+        "import os, signal\n"
+        "from brachyprep.pipeline.adapters import gmshio\n"
+        "from brachyprep.runtime.errors import MeshingError\n"
+        "assert gmshio.run_isolated(sorted, [3, 1, 2]) == [1, 2, 3]\n"
+        "def crash():\n"
+        "    os.kill(os.getpid(), signal.SIGSEGV)\n"
+        "import __main__; __main__.crash = crash\n"
+        "try:\n"
+        "    gmshio.run_isolated(crash, what='meshing the volume (frontal)')\n"
+        "except MeshingError as e:\n"
+        "    print('refused:', e)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "refused: gmsh crashed while meshing the volume (frontal)" in out.stdout

@@ -314,6 +314,8 @@ def mesh_regions(
 def _child(fn, args: tuple, kwargs: dict):
     """Run in the child process: the result, or the MeshingError's message and hint (exceptions with
     keyword-only arguments do not survive pickling)."""
+    global _LOCK
+    _LOCK = threading.Lock()  # another thread of the parent may have held it at the fork: start free
     try:
         return ("ok", fn(*args, **kwargs))
     except MeshingError as e:

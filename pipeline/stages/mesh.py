@@ -468,7 +468,7 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
     if rep is not None:
         report["repair"] = rep.as_dict()
         if rep.bad_after and primary_failed is None and cfg.fallback not in ("none", cfg.algorithm):
-            # The advancing front leaves a small region nearly empty of nodes (the prostate alone: 14 interior
+            # The advancing front leaves a small region nearly empty of nodes (the prostate alone: a few interior
             # nodes), and tets spanning it between four surface nodes are beyond local repair; the same
             # surfaces meshed by the fallback algorithm are kept instead when that is better.
             try:
