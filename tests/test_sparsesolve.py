@@ -58,6 +58,8 @@ def test_node_order_is_a_permutation_and_cuts_fill_against_the_natural_order():
 
 
 def test_indefinite_and_off_diagonal_pivots():
+    with pytest.raises(ValueError, match="distinct"):
+        inverse_columns(sp.identity(6, format="csc"), np.array([1, 1]))
     # an indefinite K is refused, naming the pivot
     K = sp.csc_matrix(np.diag([2.0, -1.0, 3.0]))
     with pytest.raises(FemError, match="not positive definite"):

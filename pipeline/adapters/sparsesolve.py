@@ -113,7 +113,8 @@ def _panels(L: sp.csc_matrix, split: int = 0) -> list[tuple[int, int, np.ndarray
         D[np.searchsorted(rows, ix[ip[f] : ip[e]]), np.repeat(np.arange(w), cnt[f:e])] = L.data[ip[f] : ip[e]]
         if w > _INVERT_UP_TO:
             # a wide panel (a separator) keeps its triangle for triangular solves: an explicit inverse of a
-            # large block loses digits on stiff inclusions (residual 1.1e-10 against 4e-11 at a 1e4 ratio)
+            # large block loses digits on stiff inclusions (tests/test_kinv.py's 1e4 inclusion, all columns:
+            # residual 1.1e-10 inverted, 6.2e-11 solved)
             diag = np.asfortranarray(D[:w])
         elif w > 1:
             inv = sla.solve_triangular(D[:w], np.eye(w), lower=True, unit_diagonal=True, check_finite=False)
@@ -152,6 +153,8 @@ def inverse_columns(
     n = K.shape[0]
     dofs = np.asarray(dofs, dtype=np.int64)
     m = len(dofs)
+    if len(np.unique(dofs)) != m:
+        raise ValueError("inverse_columns: the wanted dofs must be distinct")
     if order is None:
         order = node_order(K, dofs_per_node)
     dof_order = (dofs_per_node * order[:, None] + np.arange(dofs_per_node)).ravel()
