@@ -228,7 +228,8 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         self._block: np.ndarray | None = None
         self.nominal: np.ndarray = self.points  # remesh "exact": the nominal mesh as moved (set in reset)
         self._prepare_tube(stored)
-        self._integrator = FootprintIntegrator(self.points, self.tets)  # the contact footprints' quadrature
+        # the contact footprints' quadrature (node contacts have none: no tree to build at start-up)
+        self._integrator = FootprintIntegrator(self.points, self.tets) if contact == "footprint" else None
         fixed = b.read("/fem/fixed_nodes")
         self._fixed = np.zeros(len(self.points), bool)  # corner nodes held (their load goes to the support)
         self._fixed[fixed[fixed < len(self.points)]] = True
@@ -263,6 +264,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
     def _footprint(self, x: np.ndarray) -> Footprint | None:
         """The footprint weights of a contact point at nominal position x (3,) mm over the stored nodes;
         None if none of its load falls on a node with stored K^-1 columns."""
+        assert self._integrator is not None  # only footprint contacts add points
         W, m_in = self._integrator.weights(x, self.sigma)
         if m_in <= 0:
             return None

@@ -104,7 +104,7 @@ class Tolerances:
     sweep_pivot: float = 1e-8
     #: Relative residual ||K X - E|| / ||E|| above which K^-1 is reported as inaccurate (float64).
     kinv_residual: float = 1e-10
-    #: Unit right-hand sides solved (and residual columns checked) at a time by K^-1 (memory slab).
+    #: Columns at a time of K^-1's dense inverse (full mode) and of its residual check (a memory slab).
     kinv_solve_chunk: int = 512
     #: Dense factorisations above this many rows run the BLAS on one thread (2-thread OpenBLAS
     #: Cholesky has been seen to crash above ~15,800 rows on our 2-core machines).

@@ -216,7 +216,7 @@ def anatomy_patient(root: Path, variation: str = "plain", seed: int = 0) -> Path
             prostate[z] = [np.array([[cx - 1.0, cy + 0.6], [cx + 1.0, cy + 0.6], [cx, cy - 1.1]])]
         elif variation == "bilobed_base" and k >= len(zs) - 2:
             lobe = _gland(z, z0, z1, 0.45 * half_w, 0.8 * half_h, n_pts // 2, rng, noise)
-            off = 0.55 * half_w * (0.5 + 0.5 * np.sin(np.pi * 0.5))
+            off = 0.55 * half_w
             prostate[z] = [lobe + [cx - off, cy], lobe + [cx + off, cy]]
         else:
             prostate[z] = [g + [cx, cy]]
@@ -225,9 +225,8 @@ def anatomy_patient(root: Path, variation: str = "plain", seed: int = 0) -> Path
         if variation == "urethra_touching" and 3 <= k <= 5:
             front = -g[:, 1].min()  # the capsule's anterior extent on this plane
             uy = cy - front + ur  # the urethra's anterior edge on the capsule
-        if not (variation == "tiny_apex" and k == 0) and not (variation == "bilobed_base" and k >= len(zs) - 2):
-            if not (variation == "missing_plane" and k == 5):
-                urethra[z] = [circle(ux, uy, ur, n=16)]
+        if z in prostate and len(prostate[z]) == 1 and not (variation == "tiny_apex" and k == 0):
+            urethra[z] = [circle(ux, uy, ur, n=16)]  # not on a missing, bilobed or 3-point plane
         # the rectum, posterior of the gland
         gap = 1.0 if variation == "rectum_close" else 5.0
         back = cy + np.max(g[:, 1])
@@ -241,15 +240,10 @@ def anatomy_patient(root: Path, variation: str = "plain", seed: int = 0) -> Path
         zs = sorted(zs + extra)
     if variation == "bladder_touching":
         top = prostate[z1][0]
-        for j, z in enumerate([z1, z1 + 5.0, z1 + 10.0]):
-            r = 14.0 + 4.0 * j
-            bc = np.array([cx, cy - 2.0])
-            if j == 0:  # on the base plane the bladder neck shares the gland's anterior boundary
-                loop = top[top[:, 1] < cy].copy()
-                loop = np.vstack([loop, [[cx + 6.0, cy - 22.0], [cx - 6.0, cy - 22.0]]])
-            else:
-                loop = circle(*bc, r, n=32)
-            bladder[z] = [loop]
+        # on the base plane the bladder neck shares the gland's anterior boundary; above it, a growing disc
+        bladder[z1] = [np.vstack([top[top[:, 1] < cy], [[cx + 6.0, cy - 22.0], [cx - 6.0, cy - 22.0]]])]
+        for j, z in ((1, z1 + 5.0), (2, z1 + 10.0)):
+            bladder[z] = [circle(cx, cy - 2.0, 14.0 + 4.0 * j, n=32)]
         zs = sorted(set(zs) | {z1 + 5.0, z1 + 10.0})
     rois = {"Prostate": prostate, "Urethra": urethra, "Rectum": rectum}
     if bladder:

@@ -386,8 +386,9 @@ def tile_structure(
             neighbour = k + 1 if up else k - 1
             end = neighbour < 0 or neighbour >= len(planes)
             spacing = dz[k] if up and k < len(dz) else dz[k - 1] if (not up and k > 0) else ref
-            # a cap facing a gap domes by half the usual spacing at most: two domes of half the gap would meet
-            spacing = min(spacing, ref)
+            if gaps[k] if up and k < len(dz) else gaps[k - 1] if (not up and k > 0) else False:
+                # a cap facing a (capped) gap domes by half the usual spacing: two domes of half the gap would meet
+                spacing = min(spacing, ref)
             dome = 0.0 if (cfg.caps == "flat" or flat_caps) else 0.5 * spacing
             extra = 0
             if end and not flat_caps:
