@@ -90,6 +90,30 @@ class Tolerances:
     repair_max_runs: int = 600
     #: Structures closer than this (mm) touch: the mesher would need a shared interface.
     touch_gap: float = 1e-3
+    #: Vertices of the arrangement's pieces this close are one vertex (mm): the cut curves are computed once
+    #: per boolean, so a curve point found by two booleans may differ by rounding (~1e-12 mm).
+    arrangement_weld: float = 1e-6
+    #: Triangles of the arrangement with a corner angle below this (degrees) are mended along the cut curves;
+    #: a tiled vertex moves at most arrangement_max_move (mm) onto a curve; an edge is flipped only between
+    #: triangles whose normals differ by at most arrangement_flip_angle, and a collapse may turn no
+    #: triangle's normal by more than arrangement_fold (degrees); at most arrangement_passes sweeps.
+    arrangement_min_angle: float = 20.0
+    arrangement_max_move: float = 2.0
+    arrangement_flip_angle: float = 20.0
+    arrangement_fold: float = 30.0
+    arrangement_passes: int = 10
+    #: Cut-curve edges shorter than this times the element size around them are collapsed along the curve.
+    arrangement_short: float = 0.4
+    #: A collapse may sweep at most this fraction of (star area x move) as volume (a flat star sweeps none).
+    arrangement_swept: float = 0.1
+    #: ... and the whole mending may change no region's volume by more than this (%).
+    arrangement_volume_pct: float = 0.2
+    #: Wedges: vertices within this fraction of the smaller element size (of the two structures) of a surface
+    #: they nearly touch are moved across it, this far beyond it (mm).
+    arrangement_wedge: float = 0.3
+    arrangement_cross: float = 0.5
+    #: A nested structure out of its container by less than this (mm) only grazes it: it is pulled inside.
+    arrangement_graze: float = 0.5
     #: Default probe axis below the image's bottom edge when nothing else places it (mm).
     probe_below_image: float = 10.0
     #: Stiffness ratios between regions above this are warned about (conditioning).

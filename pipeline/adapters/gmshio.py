@@ -245,69 +245,139 @@ def mesh_regions(
         gmsh.model.geo.synchronize()
         for i, (vol, vt) in enumerate(zip(volumes, vtags)):
             gmsh.model.addPhysicalGroup(3, [vt], i + 1, name=vol.name)
-        fields = []
-        for i, (vol, vt) in enumerate(zip(volumes, vtags)):
-            if i == 0 and grading is not None:
-                # The box: graded by distance from the structures (its faces were meshed the same way).
-                # No Restrict needed: inside the structures their own smaller constants win the Min.
-                fields.append(_grading_field(gmsh, grading))
-                continue
-            f = gmsh.model.mesh.field.add("Constant")
-            gmsh.model.mesh.field.setNumber(f, "VIn", vol.size)
-            gmsh.model.mesh.field.setNumber(f, "VOut", size_max)
-            gmsh.model.mesh.field.setNumbers(f, "VolumesList", [vt])
-            fields.append(f)
-        fmin = gmsh.model.mesh.field.add("Min")
-        gmsh.model.mesh.field.setNumbers(fmin, "FieldsList", fields)
-        if corridor is not None:
-            # Free geometric lines along the needle paths feed a Distance field; they are meshed
-            # as 1D elements but belong to no tet, so _collect drops their nodes.
-            curves = []
-            for x, y in corridor.paths:
-                a = gmsh.model.geo.addPoint(x, y, corridor.z0)
-                b = gmsh.model.geo.addPoint(x, y, corridor.z1)
-                curves.append(gmsh.model.geo.addLine(a, b))
-            gmsh.model.geo.synchronize()
-            fd = gmsh.model.mesh.field.add("Distance")
-            gmsh.model.mesh.field.setNumbers(fd, "CurvesList", curves)
-            gmsh.model.mesh.field.setNumber(
-                fd, "Sampling", max(20, int((corridor.z1 - corridor.z0) / (0.5 * corridor.size)))
+        return _generate(gmsh, stags, vtags, volumes, algorithm, optimize, size_max, corridor, grading)
+
+
+def mesh_arrangement(
+    points: np.ndarray,
+    patches: Sequence[np.ndarray],
+    loops: Sequence[Sequence[Sequence[int]]],
+    volumes: Sequence[VolumeSpec],
+    *,
+    volume_region: Sequence[int],
+    algorithm: str = "frontal",
+    optimize: bool = True,
+    size_max: float,
+    corridor: Corridor | None = None,
+    grading: Grading | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+    """Tetrahedralise regions bounded by shared patches (:mod:`brachyprep.pipeline.geometry.arrangement`).
+
+    points : (n, 3) mm, every patch's vertices (patches meeting along a curve share its points).
+    patches : triangles (t, 3) into ``points``, one discrete surface each.
+    loops : per gmsh volume, its closed shells as lists of patch indices, the outer shell first.
+    volume_region : per gmsh volume, its region: an index into ``volumes`` (a region of several bodies
+    has several gmsh volumes).  ``volumes`` give names and sizes (their ``outer`` / ``holes`` are not
+    used).  gmsh builds the curves where patches meet (``createTopology``).  Returns as
+    :func:`mesh_regions`, the triangles per patch.
+    """
+    with session("regions") as gmsh:
+        ntags = np.arange(1, len(points) + 1, dtype=np.int64)
+        stags = []
+        for k, tris in enumerate(patches):
+            tag = gmsh.model.addDiscreteEntity(2)
+            if k == 0:
+                gmsh.model.mesh.addNodes(2, tag, ntags, np.asarray(points, float).ravel())
+            e0 = int(gmsh.model.mesh.getMaxElementTag()) + 1
+            gmsh.model.mesh.addElementsByType(
+                tag, 2, np.arange(e0, e0 + len(tris), dtype=np.int64), ntags[np.asarray(tris)].ravel()
             )
-            ft = gmsh.model.mesh.field.add("Threshold")
-            gmsh.model.mesh.field.setNumber(ft, "InField", fd)
-            gmsh.model.mesh.field.setNumber(ft, "SizeMin", corridor.size)
-            gmsh.model.mesh.field.setNumber(ft, "SizeMax", size_max)
-            gmsh.model.mesh.field.setNumber(ft, "DistMin", corridor.reach)
-            gmsh.model.mesh.field.setNumber(ft, "DistMax", corridor.reach + corridor.size)
-            fr = gmsh.model.mesh.field.add("Restrict")
-            gmsh.model.mesh.field.setNumber(fr, "InField", ft)
-            gmsh.model.mesh.field.setNumbers(fr, "VolumesList", [vtags[corridor.volume]])
-            fields.append(fr)
-            gmsh.model.mesh.field.setNumbers(fmin, "FieldsList", fields)
-        gmsh.model.mesh.field.setAsBackgroundMesh(fmin)
-        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 1)
-        gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
-        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
-        gmsh.option.setNumber("Mesh.Algorithm3D", ALGORITHMS_3D[algorithm])
-        gmsh.option.setNumber("Mesh.Optimize", 1 if optimize else 0)
-        gmsh.option.setNumber("Mesh.OptimizeNetgen", 1 if optimize else 0)
-        gmsh.option.setNumber("Mesh.OptimizeThreshold", 0.3)
-        gmsh.option.setNumber("Mesh.Smoothing", 5 if optimize else 0)
+            stags.append(tag)
         try:
-            gmsh.model.mesh.generate(3)
-        except Exception as exc:
-            raise MeshingError(
-                f"gmsh could not mesh the volume ({algorithm}): {exc}",
-                hint="check the surfaces (brachyprep build --until tile writes them) or try mesh.algorithm = "
-                '"delaunay"',
-            ) from None
-        pts, remap, parts = _collect(gmsh, 3, 4, vtags)
-        tets = np.concatenate(parts)
-        region = np.concatenate([np.full(len(p), i, np.int32) for i, p in enumerate(parts)])
-        tri_parts = [gmsh.model.mesh.getElementsByType(2, st)[1] for st in stags]
-        all_tags, _, _ = gmsh.model.mesh.getNodes()
-        srt = np.sort(all_tags)
-        tris = [remap[np.searchsorted(srt, t)].reshape(-1, 3) for t in tri_parts]
+            gmsh.model.mesh.createTopology(False, False)
+        except Exception as exc:  # gmsh raises plain Exception
+            raise MeshingError(f"gmsh could not build the interfaces' topology: {exc}") from None
+        vtags = []
+        for shells in loops:
+            vtags.append(
+                gmsh.model.geo.addVolume([gmsh.model.geo.addSurfaceLoop([stags[i] for i in sh]) for sh in shells])
+            )
+        gmsh.model.geo.synchronize()
+        for i, vol in enumerate(volumes):
+            gmsh.model.addPhysicalGroup(3, [vt for vt, k in zip(vtags, volume_region) if k == i], i + 1, name=vol.name)
+        return _generate(
+            gmsh, stags, vtags, volumes, algorithm, optimize, size_max, corridor, grading, list(volume_region)
+        )
+
+
+def _generate(
+    gmsh,
+    stags: list[int],
+    vtags: list[int],
+    volumes: Sequence[VolumeSpec],
+    algorithm: str,
+    optimize: bool,
+    size_max: float,
+    corridor: Corridor | None,
+    grading: Grading | None,
+    of: list[int] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+    """Size fields, options and the 3D generation for :func:`mesh_regions` / :func:`mesh_arrangement`.
+    ``of``: each gmsh volume's index into ``volumes`` (default: one volume each, in order)."""
+    of = list(range(len(vtags))) if of is None else of
+    fields = []
+    if grading is not None:
+        # The box: graded by distance from the structures (its faces were meshed the same way).
+        # No Restrict needed: inside the structures their own smaller constants win the Min.
+        fields.append(_grading_field(gmsh, grading))
+    for i, vol in enumerate(volumes):
+        if i == 0 and grading is not None:
+            continue
+        f = gmsh.model.mesh.field.add("Constant")
+        gmsh.model.mesh.field.setNumber(f, "VIn", vol.size)
+        gmsh.model.mesh.field.setNumber(f, "VOut", size_max)
+        gmsh.model.mesh.field.setNumbers(f, "VolumesList", [vt for vt, k in zip(vtags, of) if k == i])
+        fields.append(f)
+    fmin = gmsh.model.mesh.field.add("Min")
+    gmsh.model.mesh.field.setNumbers(fmin, "FieldsList", fields)
+    if corridor is not None:
+        # Free geometric lines along the needle paths feed a Distance field; they are meshed
+        # as 1D elements but belong to no tet, so _collect drops their nodes.
+        curves = []
+        for x, y in corridor.paths:
+            a = gmsh.model.geo.addPoint(x, y, corridor.z0)
+            b = gmsh.model.geo.addPoint(x, y, corridor.z1)
+            curves.append(gmsh.model.geo.addLine(a, b))
+        gmsh.model.geo.synchronize()
+        fd = gmsh.model.mesh.field.add("Distance")
+        gmsh.model.mesh.field.setNumbers(fd, "CurvesList", curves)
+        gmsh.model.mesh.field.setNumber(
+            fd, "Sampling", max(20, int((corridor.z1 - corridor.z0) / (0.5 * corridor.size)))
+        )
+        ft = gmsh.model.mesh.field.add("Threshold")
+        gmsh.model.mesh.field.setNumber(ft, "InField", fd)
+        gmsh.model.mesh.field.setNumber(ft, "SizeMin", corridor.size)
+        gmsh.model.mesh.field.setNumber(ft, "SizeMax", size_max)
+        gmsh.model.mesh.field.setNumber(ft, "DistMin", corridor.reach)
+        gmsh.model.mesh.field.setNumber(ft, "DistMax", corridor.reach + corridor.size)
+        fr = gmsh.model.mesh.field.add("Restrict")
+        gmsh.model.mesh.field.setNumber(fr, "InField", ft)
+        gmsh.model.mesh.field.setNumbers(fr, "VolumesList", [vt for vt, k in zip(vtags, of) if k == corridor.volume])
+        fields.append(fr)
+        gmsh.model.mesh.field.setNumbers(fmin, "FieldsList", fields)
+    gmsh.model.mesh.field.setAsBackgroundMesh(fmin)
+    gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 1)
+    gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+    gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+    gmsh.option.setNumber("Mesh.Algorithm3D", ALGORITHMS_3D[algorithm])
+    gmsh.option.setNumber("Mesh.Optimize", 1 if optimize else 0)
+    gmsh.option.setNumber("Mesh.OptimizeNetgen", 1 if optimize else 0)
+    gmsh.option.setNumber("Mesh.OptimizeThreshold", 0.3)
+    gmsh.option.setNumber("Mesh.Smoothing", 5 if optimize else 0)
+    try:
+        gmsh.model.mesh.generate(3)
+    except Exception as exc:
+        raise MeshingError(
+            f"gmsh could not mesh the volume ({algorithm}): {exc}",
+            hint='check the surfaces (brachyprep build --until tile writes them) or try mesh.algorithm = "delaunay"',
+        ) from None
+    pts, remap, parts = _collect(gmsh, 3, 4, vtags)
+    tets = np.concatenate(parts)
+    region = np.concatenate([np.full(len(p), of[i], np.int32) for i, p in enumerate(parts)])
+    tri_parts = [gmsh.model.mesh.getElementsByType(2, st)[1] for st in stags]
+    all_tags, _, _ = gmsh.model.mesh.getNodes()
+    srt = np.sort(all_tags)
+    tris = [remap[np.searchsorted(srt, t)].reshape(-1, 3) for t in tri_parts]
     return pts, tets, region, tris
 
 
@@ -346,3 +416,9 @@ def mesh_regions_isolated(*args, **kwargs) -> tuple[np.ndarray, np.ndarray, np.n
     """:func:`mesh_regions` in a child process (:func:`run_isolated`): same arguments and result."""
     what = f"meshing the volume ({kwargs.get('algorithm', 'frontal')})"
     return run_isolated(mesh_regions, *args, what=what, **kwargs)
+
+
+def mesh_arrangement_isolated(*args, **kwargs) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+    """:func:`mesh_arrangement` in a child process (:func:`run_isolated`): same arguments and result."""
+    what = f"meshing the shared interfaces ({kwargs.get('algorithm', 'frontal')})"
+    return run_isolated(mesh_arrangement, *args, what=what, **kwargs)

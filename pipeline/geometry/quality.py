@@ -145,7 +145,12 @@ def face_owners(tets: np.ndarray, triangles: np.ndarray) -> np.ndarray:
 def conformity(
     tets: np.ndarray, region: np.ndarray, interfaces: dict[str, np.ndarray], inner_region: dict[str, int]
 ) -> dict:
-    """Check every interface triangle is a face of exactly one tet inside and one outside its structure."""
+    """Check every interface triangle is a face of exactly two tets, of two different regions.
+
+    ``one_inside_one_outside`` counts those with one of the two in the structure's own region: all of them
+    for separate surfaces; where structures share interfaces (:mod:`.arrangement`) a piece of a structure's
+    surface may lie between two others (a urethra cut at the capsule: the capsule there has the urethra
+    on one side and the box on the other)."""
     out = {}
     for name, tris in interfaces.items():
         own = face_owners(tets, tris)
@@ -153,10 +158,11 @@ def conformity(
         rin = inner_region[name]
         regs = np.where(own >= 0, region[np.maximum(own, 0)], -1)
         one_inside = np.sum(regs == rin, axis=1) == 1
+        differ = regs[:, 0] != regs[:, 1]
         out[name] = {
             "triangles": int(len(tris)),
             "two_sided": int(both.sum()),
             "one_inside_one_outside": int((both & one_inside).sum()),
-            "conforming": bool(np.all(both & one_inside)),
+            "conforming": bool(np.all(both & differ)),
         }
     return out
