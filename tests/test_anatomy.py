@@ -59,22 +59,27 @@ def test_an_unknown_variation_is_refused(tmp_path):
 
 #: What each variation does at the default scene today (benchmarks/results_anatomy.md, seed 1):
 #: "ok" meets every target; "poor" builds with tets outside the targets; "refused" is a one-line error.
+#: Every variation builds: structures that touch or leave their container get shared interfaces.
 EXPECTED = {
     "plain": "poor",  # 1 tet, aspect 10.7: made independently of the sample, it misses a target the sample meets
-    "urethra_touching": "refused",  # clipped to the capsule it touches it: one line naming both and the fix
-    "urethra_exits_apex": "refused",  # the same (gmsh crashed or failed on it before the mesh stage refused it)
-    "urethra_exits_base": "refused",
+    "urethra_touching": "poor",  # grazes the capsule: pulled 0.5 mm inside it; 22 tets outside the targets
+    "urethra_exits_apex": "poor",  # shared interfaces: 5 tets outside the targets
+    "urethra_exits_base": "ok",  # shared interfaces, every target met
     "bilobed_base": "poor",
-    "missing_plane": "poor",  # slivers of 0.1 deg where the tiling bridges the missing plane
+    "missing_plane": "poor",
     "uneven_spacing": "poor",
     "tiny_apex": "poor",
     "rectum_close": "poor",
-    "bladder_touching": "refused",  # touching structures need one shared interface, not built yet
+    "bladder_touching": "poor",  # shared contact patch; the rim's tets are poor (127): the open part of issue 16
     "noisy": "ok",
     "oblique": "poor",
-    "tiny_gland": "refused",  # the urethra is wider than the apex: clipped, it touches the capsule
+    "tiny_gland": "poor",  # the urethra is wider than the apex and runs out of it: 246 poor tets
     "huge_gland": "ok",
 }
+
+
+#: The variations whose structures touch or leave their container: meshed through shared interfaces.
+SHARED = {"urethra_touching", "urethra_exits_apex", "urethra_exits_base", "bladder_touching", "tiny_gland"}
 
 
 @pytest.mark.slow
@@ -94,4 +99,9 @@ def test_each_variation_builds_end_to_end_as_the_bench_says(tmp_path, variation)
         poor = int(np.sum((q["min_dihedral"] < 15.0) | (q["max_dihedral"] > 150.0) | (q["aspect_ratio"] > 10.0)))
         outcome, detail = ("ok" if poor == 0 else "poor"), f"{poor} tets outside the targets"
         assert (r.outdir / BUNDLE_FILE_NAME).is_file()
+        rep = r.artifacts["mesh"].surface_report
+        assert ("arrangement" in rep) == (variation in SHARED), variation
+        if variation in SHARED:  # the drawn volumes survive the arrangement (the precedence takes overlaps)
+            changes = {n: v["change_pct"] for n, v in rep["regions"].items() if "change_pct" in v}
+            assert abs(changes["prostate"]) < 20.0 and all(abs(v) < 5.0 for n, v in changes.items() if n != "prostate")
     assert outcome == EXPECTED[variation], detail

@@ -162,7 +162,7 @@ def test_version_and_help(capsys):
     assert main(["frobnicate"]) == 2
 
 
-def test_build_the_eclipse_phantom_end_to_end_and_refuse_touching_structures(tmp_path, capsys):
+def test_build_the_eclipse_phantom_end_to_end_and_with_its_touching_bladder(tmp_path, capsys):
     scene = tmp_path / "scene.toml"
     scene.write_text(
         '[structures.prostate]\naliases = ["PTV"]\n[structures.rectum]\naliases = ["Rectum"]\nrequired = false\n'
@@ -192,15 +192,17 @@ def test_build_the_eclipse_phantom_end_to_end_and_refuse_touching_structures(tmp
     assert (
         len(poor) == 1 and "lower cull.threshold" in poor[0] and poor[0].removeprefix("mesh: ") in quality["warnings"]
     )
+    # the bladder touches the PTV (tile cut a 1.4 mm^3 overlap away): one shared interface, conforming
     scene.write_text(
         scene.read_text() + '[structures.bladder]\naliases = ["Bladder"]\nmaterial = "tissue"\nrequired = false\n'
     )
-    assert (
-        main(["build", str(testdata("eclipse_prostate_phantom")), "--scene", str(scene), "-o", str(tmp_path / "o2")])
-        == 2
-    )
-    line = _one_line(capsys.readouterr().err)
-    assert "structures 'prostate' and 'bladder' touch" in line and "fix: leave 'bladder' out of the scene" in line
+    o2 = tmp_path / "o2"
+    args = ["build", str(testdata("eclipse_prostate_phantom")), "--scene", str(scene), "-o", str(o2)]
+    assert main([*args, "--until", "renumber"]) == 0  # renumber checks conformity
+    summary = json.loads((o2 / "build.json").read_text())["stages"]["mesh"]["summary"]["surfaces"]
+    shared = [p for p in summary["arrangement"] if {p["inside"], p["outside"]} == {"prostate", "bladder"}]
+    assert shared and sum(p["triangles"] for p in shared) > 0
+    assert summary["regions"]["bladder"]["change_pct"] == pytest.approx(0.0, abs=1.0)
 
 
 def test_simulate_writes_the_force_log_plot_and_trus_frames(sample_bundle, tmp_path, capsys):

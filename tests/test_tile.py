@@ -190,8 +190,21 @@ def test_inside_structure_is_checked_and_clipped():
     poking = S([(z, [(circle(8, 0, 4, 10), False)]) for z in (0, 5, 10)], "urethra")
     with pytest.raises(SurfaceError, match=r"structure 'urethra' is not strictly inside 'prostate'"):
         tile(as_cull(contour_set(outer, poking)), dataclasses.replace(cfg, overlap="raise"))
+    # by default (leaves = "extend") it keeps its tiled surface, and both surfaces as tiled go to the mesh
+    # stage for shared interfaces; leaves = "clip" cuts it at the capsule
     res = tile(as_cull(contour_set(outer, poking)), cfg)
+    assert res.consistency["urethra in prostate"]["leaves"] == "extend"
+    assert "clipped" not in res.surface("urethra").reason
+    assert any("meshed as its own region where it leaves 'prostate'" in w for w in res.warnings)
+    assert [u.name for u in res.unresolved] == ["prostate", "urethra"]
+    tiled = surfcheck.volume(res.surface("urethra").vertices, res.surface("urethra").faces)
+    res = tile(as_cull(contour_set(outer, poking)), dataclasses.replace(cfg, leaves=(("urethra", "clip"),)))
     assert "clipped to 'prostate'" in res.surface("urethra").reason
+    clipped = surfcheck.volume(res.surface("urethra").vertices, res.surface("urethra").faces)
+    assert clipped < tiled - res.consistency["urethra in prostate"]["volume_outside_mm3"] + 1e-6
+    assert surfcheck.volume(res.unresolved[1].vertices, res.unresolved[1].faces) == pytest.approx(tiled)
+    # structures strictly inside and apart hand nothing unresolved to the mesh stage
+    assert not tile(as_cull(contour_set(outer, inner)), cfg).unresolved
 
 
 # ----------------------------------------------------------------------------- real data

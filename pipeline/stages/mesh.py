@@ -5,6 +5,15 @@ regions 1.. are the scene structures in scene order.  Every structure surface
 is one interface shared by the region inside and the region around it, so the
 mesh is conforming: each interface triangle is a face of exactly one tet on
 each side.  A structure ``inside`` another is a hole of its container's region.
+Where structures touch, overlap or leave their container (tile's
+``unresolved`` surfaces), the surfaces as tiled are arranged into shared
+interface patches instead (:mod:`brachyprep.pipeline.geometry.arrangement`:
+precedence by scene order, an ``inside`` structure before its container and,
+with ``leaves = "clip"``, only within it), wedges at the contact rims closed and
+the cut slivers mended, and gmsh meshes the patch complex
+(:func:`~brachyprep.pipeline.adapters.gmshio.mesh_arrangement`).  The summary
+gives the patches, the moves and each region's volume against its tiled surface
+(``regions``).
 
 The box is the image's field of view (or the structures' bounds plus a margin)
 and the contoured planes plus ``box.axial_margin``, grown to keep
@@ -50,7 +59,7 @@ import numpy as np
 from brachyprep.pipeline.adapters import gmshio
 from brachyprep.pipeline.engine.dag import register_stage
 from brachyprep.pipeline.engine.scene import Scene
-from brachyprep.pipeline.geometry import meshrepair, quality, surfcheck
+from brachyprep.pipeline.geometry import arrangement, meshrepair, quality, surfcheck
 from brachyprep.pipeline.stages.template import TemplatePlacement
 from brachyprep.pipeline.stages.tile import SurfaceSet
 from brachyprep.runtime.errors import MeshingError
@@ -67,6 +76,7 @@ class MeshConfig:
     surfaces: tuple[tuple[str, str], ...]  # structure -> "keep" | "remesh"
     materials: tuple[tuple[str, str], ...]  # region name -> material name
     inside: tuple[tuple[str, str], ...]
+    leaves: tuple[tuple[str, str], ...] = ()  # inside structure -> "extend" | "clip"
     box_size: float = 14.0
     box_far_size: float = 40.0
     box_grading: tuple[float, float] = (5.0, 30.0)  # mm from the structures: box_size .. box_far_size
@@ -94,6 +104,7 @@ def configure(scene: Scene) -> MeshConfig:
         surfaces=tuple((n, s.get("surface", m["surface"])) for n, s in st.items()),
         materials=(("box", box["material"]),) + tuple((n, s["material"]) for n, s in st.items()),
         inside=tuple((n, s["inside"]) for n, s in st.items() if s.get("inside")),
+        leaves=tuple((n, s.get("leaves", "extend")) for n, s in st.items() if s.get("inside")),
         box_size=float(box["element_size"]),
         box_far_size=float(box["far_element_size"]),
         box_grading=tuple(float(x) for x in box["grading_distance"]),
@@ -264,16 +275,85 @@ def _mesher_failure(surfaces: SurfaceSet, tried: list[str], err: MeshingError) -
         how = "inside" if " in " in closest else "from"
         return MeshingError(
             f"the volume could not be meshed ({algos} tried): structures '{a}' and '{b}' come within {worst:.2g} mm "
-            f"of each other (clipped or cut surfaces that touch), and touching surfaces need one shared interface, "
-            "which brachyprep does not build yet",
-            hint=f"correct the contours so '{a}' keeps {tol.min_structure_gap:g} mm {how} '{b}', or leave '{a}' out "
-            "of the scene",
+            "of each other, and the shared interfaces there left no room for well-formed tets",
+            hint=f"correct the contours so '{a}' keeps {tol.min_structure_gap:g} mm {how} '{b}' or clearly crosses "
+            f"it, or leave '{a}' out of the scene",
         )
     return MeshingError(
         f"the volume could not be meshed ({algos} tried; the mesher's words are in the log at -v)",
         hint="check the surfaces (brachyprep build --until tile writes them); a coarser or finer cull.threshold "
         "changes them",
     )
+
+
+def _arrange(
+    names: list[str],
+    tiled: list[tuple[np.ndarray, np.ndarray]],
+    inside: dict[str, str],
+    leaves: dict[str, str],
+    sizes: list[float],
+) -> tuple[arrangement.Arrangement, dict, dict]:
+    """The shared-interface arrangement of structures that touch, overlap or leave their container, its
+    wedges closed and its slivers mended (``sizes``: element size per region, box first, mm)."""
+    surfs, moved = arrangement.close_wedges(
+        [(n, v, f) for n, (v, f) in zip(names, tiled)],
+        inside,
+        {n: tol.arrangement_wedge * sizes[1 + i] for i, n in enumerate(names)},
+    )
+    arr = arrangement.arrange(surfs, inside, leaves)
+    arr, slivers = arrangement.clean(arr, sizes)
+    for r, n in enumerate(arr.region_names[1:], start=1):
+        if not any(r in (p.inner, p.outer) for p in arr.patches):
+            raise MeshingError(
+                f"structure '{n}' has no volume of its own: the structures before it in the scene (or its "
+                f'container, with leaves = "clip") take all of it',
+                hint=f"leave '{n}' out of the scene or check its contours",
+            )
+    return arr, moved, slivers
+
+
+def _complex(
+    arr: arrangement.Arrangement, box_surf: tuple[np.ndarray, np.ndarray]
+) -> tuple[np.ndarray, list[np.ndarray], list[list[list[int]]], list[int]]:
+    """Points, patches (the box's faces first), the gmsh volumes (shells of patch indices, outer first) and
+    each volume's region, for gmshio.mesh_arrangement."""
+    bp, bt = box_surf
+    points = np.concatenate([bp, arr.points])
+    patches = [bt] + [p.tris + len(bp) for p in arr.patches]
+    loops: list[list[list[int]]] = []
+    of: list[int] = []
+    for r, name in enumerate(arr.region_names):
+        pieces, orphans = arr.volumes(r)
+        if r == 0:
+            loops.append([[0]] + [[1 + i for i in sh] for sh in orphans])
+            of.append(0)
+        elif orphans:
+            raise MeshingError(
+                f"the shared interfaces of '{name}' do not nest: a hole of it lies outside it",
+                hint="check its contours (brachyprep build --until tile writes the surfaces)",
+            )
+        for piece in pieces:
+            loops.append([[1 + i for i in sh] for sh in piece])
+            of.append(r)
+    return points, patches, loops, of
+
+
+def _region_volumes(
+    points: np.ndarray, tets: np.ndarray, region: np.ndarray, names: tuple[str, ...], surfaces: SurfaceSet
+) -> dict:
+    """Each region's meshed volume (mm^3) against its structure's tiled surface, as drawn (before any
+    clipping or cut): the change is what the surfaces' chords and the scene's precedence took away."""
+    p = points[tets]
+    vol = np.abs(np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))) / 6.0
+    drawn = {s.name: s for s in (surfaces.unresolved or surfaces.surfaces)}
+    out = {}
+    for i, n in enumerate(names):
+        v = float(vol[region == i].sum())
+        out[n] = {"volume_mm3": v}
+        if n in drawn:
+            v0 = abs(surfcheck.volume(drawn[n].vertices, drawn[n].faces))
+            out[n].update(tiled_mm3=v0, change_pct=100.0 * (v - v0) / v0)
+    return out
 
 
 def _triangle_areas(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
@@ -371,7 +451,7 @@ def _corridor(surfaces: SurfaceSet, cfg: MeshConfig, placement: TemplatePlacemen
     return corridor, {"holes": sorted(holes), "size_mm": corridor.size, "reach_mm": corridor.reach}
 
 
-@register_stage("mesh", inputs=("tile", "template"), configure=configure, version="4")
+@register_stage("mesh", inputs=("tile", "template"), configure=configure, version="5")
 def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) -> MeshResult:
     """Conforming tetrahedral mesh of the box and every scene structure (gmsh advancing front)."""
     t0 = time.perf_counter()
@@ -381,24 +461,6 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
     grown: dict[str, float] = {}
     box = box_bounds(surfaces, cfg, warnings, grown)
     names = [s.name for s in surfaces.surfaces]
-    for pair, rep in surfaces.consistency.items():
-        if "min_gap_mm" in rep and rep["min_gap_mm"] <= tol.touch_gap:
-            a, b = pair.split(" / ")
-            raise MeshingError(
-                f"structures '{a}' and '{b}' touch (gap {rep['min_gap_mm']:.3g} mm; an overlap of "
-                f"{rep['overlap_mm3']:.1f} mm^3 was cut away in tile); touching regions need one shared interface "
-                "surface, which brachyprep does not build yet",
-                hint=f"leave '{b}' out of the scene, or correct the contours so they keep apart",
-            )
-        if " in " in pair and rep.get("min_clearance_mm", np.inf) <= tol.touch_gap:
-            inner, outer = pair.split(" in ")
-            raise MeshingError(
-                f"structure '{inner}' touches or leaves '{outer}' (clearance {rep['min_clearance_mm']:.3g} mm, "
-                f"{rep.get('volume_outside_mm3', 0.0):.1f} mm^3 outside; tile clipped it to '{outer}', so the two "
-                "surfaces touch); touching regions need one shared interface surface, which brachyprep does not "
-                "build yet",
-                hint=f"correct the contours so '{inner}' keeps inside '{outer}', or leave '{inner}' out of the scene",
-            )
     attractors = np.concatenate([s.vertices for s in surfaces.surfaces])
     grading = gmshio.Grading(
         points=attractors, near=cfg.box_size, far=cfg.box_far_size, start=cfg.box_grading[0], end=cfg.box_grading[1]
@@ -406,7 +468,8 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
     surf_list = [gmshio.box_surface(box, grading)]
     report = {}
     modes = dict(cfg.surfaces)
-    for s in surfaces.surfaces:
+    arranged = bool(surfaces.unresolved)
+    for s in surfaces.unresolved or surfaces.surfaces:
         tiled = (s.vertices, s.faces)
         new = _remesh_volume_preserving(tiled, sizes[s.name], s.name) if modes[s.name] == "remesh" else tiled
         check = surfcheck.check_surface(*new)
@@ -422,6 +485,22 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
                 f'after the volume correction; set structures.{s.name}.surface = "keep" to mesh the tiled surface'
             )
         surf_list.append(new)
+    arr = None
+    if arranged:
+        arr, report["arrangement_moves"], report["arrangement_slivers"] = _arrange(
+            names, surf_list[1:], inside, dict(cfg.leaves), [cfg.box_size] + [sizes[n] for n in names]
+        )
+        for n, mv in report["arrangement_moves"].items():
+            warnings.append(
+                f"structure '{n}': {mv['vertices_moved']} vertices moved by up to {mv['max_move_mm']:.2f} mm where it "
+                "touches or grazes another structure, so that the two share one interface (mesh summary: "
+                "arrangement_moves)"
+            )
+        label = ("box", *names)
+        report["arrangement"] = [
+            {"on": p.origin, "inside": label[p.inner], "outside": label[p.outer], "triangles": int(len(p.tris))}
+            for p in arr.patches
+        ]
     volumes = [gmshio.VolumeSpec("box", 0, tuple(1 + i for i, n in enumerate(names) if n not in inside), cfg.box_size)]
     for i, n in enumerate(names):
         volumes.append(
@@ -438,15 +517,18 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
         corridor, corridor_info = _corridor(surfaces, cfg, placement)
 
     def volume_mesh(algorithm: str):
-        out = gmshio.mesh_regions_isolated(
-            surf_list,
-            volumes,
+        kw = dict(
             algorithm=algorithm,
             optimize=cfg.optimize,
             size_max=max(cfg.box_size, cfg.box_far_size),
             corridor=corridor,
             grading=grading if cfg.box_far_size > cfg.box_size else None,
         )
+        if arr is None:
+            out = gmshio.mesh_regions_isolated(surf_list, volumes, **kw)
+        else:
+            pts_, patches_, loops_, of_ = _complex(arr, surf_list[0])
+            out = gmshio.mesh_arrangement_isolated(pts_, patches_, loops_, volumes, volume_region=of_, **kw)
         if not cfg.repair:
             return out, None
         p, t, r, rep = meshrepair.repair(out[0], out[1], out[2], out[3][1:], box=box, box_tris=out[3][0])
@@ -516,7 +598,16 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
         report["needle_corridor"] = corridor_info
     if grown:
         report["box_grown_mm"] = grown
-    interfaces = {n: tris[1 + i] for i, n in enumerate(names)}
+    if arr is None:
+        interfaces = {n: tris[1 + i] for i, n in enumerate(names)}
+    else:
+        interfaces = {
+            n: np.concatenate(
+                [tris[1 + k] for k, p in enumerate(arr.patches) if p.origin == n] or [np.zeros((0, 3), np.int64)]
+            )
+            for n in names
+        }
+    report["regions"] = _region_volumes(pts, tets, region, ("box",) + tuple(names), surfaces)
     materials = dict(cfg.materials)
     region_names = ("box",) + tuple(names)
     fixed, report["support"] = fixed_nodes(pts, interfaces, box, cfg, names[0], tets, region, region_names)

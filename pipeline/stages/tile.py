@@ -24,9 +24,13 @@ with the reason reported, to a level-set surface: the contours' signed distance
 interpolated between planes, contoured by VTK's marching cubes and decimated to
 the target edge (``tile.method = "auto"``; ``"optimal"`` raises instead,
 ``"levelset"`` always uses it).  Then structures are made consistent (a
-structure ``inside`` another lies strictly inside it; others do not overlap:
-overlaps are cut away from the later structure with manifold3d and the volume
-reported, or raise with ``tile.overlap = "raise"``), every surface is checked
+structure ``inside`` another that leaves it is reported and, with
+``structures.<name>.leaves = "clip"``, clipped to it; with ``"extend"``, the
+default, it keeps its tiled surface; others do not overlap: overlaps are cut away
+from the later structure with manifold3d and the volume reported, or raise with
+``tile.overlap = "raise"``; where any two touch, overlap or leave, the surfaces as
+tiled are kept too, ``SurfaceSet.unresolved``, for the mesh stage's shared
+interfaces), every surface is checked
 (watertight, consistent outward winding, positive volume, no self-intersection),
 and its accuracy is measured by re-slicing it at every contour plane.
 """
@@ -73,6 +77,7 @@ class TileConfig:
     overlap: str = "resolve"  # resolve | raise
     node_spacing: float = 5.0  # mm: the culling threshold, the spacing cap and saddle nodes aim for
     inside: tuple[tuple[str, str], ...] = ()  # (structure, container)
+    leaves: tuple[tuple[str, str], ...] = ()  # (inside structure, "extend" | "clip") where it leaves its container
     levelset_spacing: float = 0.5  # mm grid of the level-set fallback
 
 
@@ -88,6 +93,9 @@ def configure(scene: Scene) -> TileConfig:
         overlap=t["overlap"],
         node_spacing=max(float(scene.get("cull.threshold")), tol.min_cap_spacing),
         inside=inside,
+        leaves=tuple(
+            (name, s.get("leaves", "extend")) for name, s in scene.get("structures").items() if s.get("inside")
+        ),
     )
 
 
@@ -115,6 +123,9 @@ class SurfaceSet:
     accuracy: dict
     consistency: dict
     warnings: tuple[str, ...] = ()
+    #: Where structures touch, overlap or leave their container: every surface as tiled, before it was
+    #: clipped or cut (the mesh stage arranges these into shared interfaces); empty otherwise.
+    unresolved: tuple[Surface, ...] = ()
 
     def surface(self, name: str) -> Surface:
         return by_name(self.surfaces, name)
@@ -594,6 +605,7 @@ def _consistency(
 ) -> tuple[dict[str, Surface], dict]:
     report: dict = {}
     inside = dict(cfg.inside)
+    leaves = dict(cfg.leaves)
     out = dict(surfaces)
     for a_i, a in enumerate(order):
         for b in order[a_i + 1 :]:
@@ -614,6 +626,13 @@ def _consistency(
                         )
                         if cfg.overlap == "raise":
                             raise SurfaceError(msg, hint='correct the contours, or set tile.overlap = "resolve"')
+                        report[f"{inner} in {outer}"]["leaves"] = leaves.get(inner, "extend")
+                        if leaves.get(inner, "extend") == "extend":
+                            warnings.append(
+                                msg + f"; meshed as its own region where it leaves '{outer}', sharing its surface "
+                                f"(structures.{inner}.leaves = \"clip\" cuts it at the surface of '{outer}')"
+                            )
+                            continue
                         v, f = surfcheck.boolean(
                             (out[inner].vertices, out[inner].faces),
                             (out[outer].vertices, out[outer].faces),
@@ -665,7 +684,7 @@ def surface_files(result: SurfaceSet) -> dict[str, bytes]:
     }
 
 
-@register_stage("tile", inputs=("cull",), configure=configure, version="2", outputs=surface_files)
+@register_stage("tile", inputs=("cull",), configure=configure, version="3", outputs=surface_files)
 def tile(culled: CullResult, cfg: TileConfig) -> SurfaceSet:
     """Closed outward surfaces from the culled contours, consistent across structures, with accuracy."""
     warnings: list[str] = []
@@ -682,7 +701,12 @@ def tile(culled: CullResult, cfg: TileConfig) -> SurfaceSet:
         surfaces[s.name] = _surface_for(s, cfg, s.name in inner_names, warnings, slice_z)
         timing[s.name] = time.perf_counter() - t0
         order.append(s.name)
+    tiled = dict(surfaces)
     surfaces, consistency = _consistency(surfaces, order, cfg, warnings)
+    touching = any(
+        rep.get("min_gap_mm", np.inf) <= tol.touch_gap or rep.get("min_clearance_mm", np.inf) <= tol.touch_gap
+        for rep in consistency.values()
+    )
     accuracy = {}
     for name in order:
         surf = surfaces[name]
@@ -711,4 +735,5 @@ def tile(culled: CullResult, cfg: TileConfig) -> SurfaceSet:
         accuracy=accuracy,
         consistency=consistency,
         warnings=tuple(warnings),
+        unresolved=tuple(tiled[n] for n in order) if touching else (),
     )
