@@ -9,7 +9,9 @@ extreme dihedral angles and the largest aspect ratio (longest edge / inscribed d
 outside the targets (dihedral 15-150 deg, aspect <= 10); the repair's poor tets before and after it
 (its window, tol.repair_*), the nodes it added and moved; the fallback's algorithm and whether its
 mesh was kept; the mesh stage's seconds.  Remeshed surfaces add their volume change and Hausdorff
-distance to the tiled surface per structure.  The JSON holds the same numbers, keyed by case, for
+distance to the tiled surface per structure; each region's meshed volume against its structure's tiled
+surface as drawn (where structures touch: shared interfaces, and the precedence takes the overlap).  The
+JSON holds the same numbers, keyed by case, for
 tests/test_docs.py to check the page's prose against.
 """
 
@@ -32,14 +34,30 @@ aliases = ["Rectum"]
 required = false
 """
 
+#: The Eclipse phantom with its bladder too: it touches the PTV (tile cuts a 1.4 mm^3 overlap away).
+ECLIPSE_BLADDER = {"structures": {"bladder": {"aliases": ["Bladder"], "material": "tissue", "required": False}}}
+
+#: The Oncentra GYN set as the issue names it: the HR-CTV as the target, its rectum and bladder (which touches it).
+ONCENTRA_SCENE = """[structures.prostate]
+aliases = ["HR-CTV"]
+[structures.rectum]
+aliases = ["Rectum"]
+required = false
+[structures.bladder]
+aliases = ["Bladder"]
+material = "tissue"
+required = false
+"""
+
 #: The sample with the prostate alone (the thesis's case): the other structures' aliases match nothing.
 PROSTATE_ALONE = {"structures": {"urethra": {"aliases": ["absent-1"]}, "rectum": {"aliases": ["absent-2"]}}}
 
 REMESH_ALL = {"structures": {n: {"surface": "remesh"} for n in ("prostate", "urethra", "rectum")}}
 
 
-def cases(eclipse: Path | None) -> list[tuple[str, Path | None, dict]]:
-    """(name, patient dir or None for the sample, scene overrides); Eclipse's scene file is added later."""
+def cases(eclipse: Path | None, oncentra: Path | None = None) -> list[tuple[str, Path | None, dict]]:
+    """(name, patient dir or None for the sample, scene overrides); the real sets' scene files are added
+    later."""
     out: list[tuple[str, Path | None, dict]] = [
         ("sample, default", None, {}),
         ("sample, no repair", None, {"mesh": {"repair": False}}),
@@ -56,7 +74,10 @@ def cases(eclipse: Path | None) -> list[tuple[str, Path | None, dict]]:
             ("eclipse, cull 5, no repair, no fallback", eclipse, {"mesh": {"repair": False, "fallback": "none"}}),
             ("eclipse, cull 3", eclipse, {"cull": {"threshold": 3.0}}),
             ("eclipse, cull 2", eclipse, {"cull": {"threshold": 2.0}}),
+            ("eclipse + bladder (touching), cull 5 (default)", eclipse, ECLIPSE_BLADDER),
         ]
+    if oncentra is not None:
+        out += [("oncentra HR-CTV + rectum + bladder (touching), cull 5 (default)", oncentra, {})]
     return out
 
 
@@ -107,6 +128,10 @@ def measure(patient: Path, work: Path, overrides: dict, scene: Path | None) -> d
         }
     if "fallback" in rep:
         out["fallback"] = rep["fallback"]
+    out["region_volume_change_pct"] = {
+        n: v["change_pct"] for n, v in rep.get("regions", {}).items() if "change_pct" in v
+    }
+    out["shared_interfaces"] = "arrangement" in rep
     remeshed = {n: v for n, v in rep.items() if isinstance(v, dict) and "hausdorff_mm" in v}
     out["surfaces"] = {
         n: {"hausdorff_mm": v["hausdorff_mm"], "volume_change_pct": v["volume_change_pct"]} for n, v in remeshed.items()
@@ -132,13 +157,14 @@ HEADERS = [
     "repair: poor before -> after",
     "fallback",
     "remeshed: volume / Hausdorff",
+    "region volume vs tiled, %",
     "mesh s",
 ]
 
 
 def row(name: str, c: dict) -> list:
     if "error" in c:
-        return [name, "does not build: " + c["error"][:100], *[""] * 8]
+        return [name, "does not build: " + c["error"][:100], *[""] * 9]
     rp = c.get("repair")
     fb = c.get("fallback")
     surf = "; ".join(
@@ -158,6 +184,8 @@ def row(name: str, c: dict) -> list:
         if fb
         else "",
         surf,
+        ("shared interfaces: " if c.get("shared_interfaces") else "")
+        + " ".join(f"{n} {v:+.1f}" for n, v in c.get("region_volume_change_pct", {}).items()),
         c["mesh_seconds"],
     ]
 
@@ -168,16 +196,18 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from brachyprep.samples.generate import sample_dir
 
-    here = Path(__file__).resolve().parent.parent / "tests" / "data" / "rtstruct" / "eclipse_prostate_phantom"
-    eclipse = here if here.is_dir() else None
+    data = Path(__file__).resolve().parent.parent / "tests" / "data" / "rtstruct"
+    eclipse = data / "eclipse_prostate_phantom" if (data / "eclipse_prostate_phantom").is_dir() else None
+    oncentra = data / "oncentra_gyn" if (data / "oncentra_gyn").is_dir() else None
     print(machine_info())
     results, rows = {}, []
     with tempfile.TemporaryDirectory() as td:
         work = Path(td)
-        scene = work / "eclipse.toml"
-        scene.write_text(ECLIPSE_SCENE)
-        for k, (name, patient, over) in enumerate(cases(eclipse)):
-            c = measure(patient or sample_dir(), work / f"c{k}", over, scene if patient is not None else None)
+        scenes = {eclipse: work / "eclipse.toml", oncentra: work / "oncentra.toml"}
+        scenes[eclipse].write_text(ECLIPSE_SCENE)
+        scenes[oncentra].write_text(ONCENTRA_SCENE)
+        for k, (name, patient, over) in enumerate(cases(eclipse, oncentra)):
+            c = measure(patient or sample_dir(), work / f"c{k}", over, scenes.get(patient))
             results[name] = c
             rows.append(row(name, c))
     print(table(HEADERS, rows))

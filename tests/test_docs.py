@@ -98,6 +98,12 @@ def test_the_mesh_page_prose_is_the_committed_mesh_cases():
         c["eclipse, cull 5, no fallback"],
         c["eclipse, cull 5, no repair, no fallback"],
     )
+    ebn, oncn = (
+        "eclipse + bladder (touching), cull 5 (default)",
+        "oncentra HR-CTV + rectum + bladder (touching), cull 5 (default)",
+    )
+    eb, onc = c[ebn], c[oncn]
+    assert eb["shared_interfaces"] and onc["shared_interfaces"] and not ecl["shared_interfaces"]
     expected = [
         " / ".join(f"{remeshed[n]['volume_change_pct']:.2f} %" for n in ("prostate", "urethra", "rectum")),
         " / ".join(f"{remeshed[n]['hausdorff_mm']:.2f}" for n in ("prostate", "urethra", "rectum")) + " mm",
@@ -121,6 +127,8 @@ def test_the_mesh_page_prose_is_the_committed_mesh_cases():
         f"in {ecl['mesh_seconds']:.1f} s of meshing",
         f"({angles('eclipse, cull 2')}, aspect {c['eclipse, cull 2']['max_aspect']:.2f}",
         f"{c['eclipse, cull 2']['nodes']} nodes, through the fallback",
+        f"({eb['nodes']} nodes, conforming) with {eb['outside_targets']} tets outside the targets ({angles(ebn)})",
+        f"Bladder with {onc['outside_targets']} ({angles(oncn)}), against {ecl['outside_targets']} for",
     ]
     missing = [e for e in expected if e not in page]
     assert not missing, missing
