@@ -35,16 +35,7 @@ def _tube(radius=3.0, z0=-30.0, z1=30.0, sides=12, planes=13, x=0.0):
 
 
 def _region_volumes(arr):
-    out = {}
-    for r, name in enumerate(arr.region_names):
-        parts = [p.tris if p.inner == r else p.tris[:, ::-1] for p in arr.patches if r in (p.inner, p.outer)]
-        if parts:
-            out[name] = surfcheck.volume(arr.points, np.concatenate(parts))
-    return out
-
-
-def _vol(v, f):
-    return surfcheck.volume(v, f)
+    return {n: v for n, v in zip(arr.region_names, arr.region_volumes()) if v}
 
 
 def test_a_touching_bladder_shares_its_contact_patch_with_the_gland():

@@ -62,6 +62,15 @@ class Arrangement:
     #: :func:`clean` may mend around
     restored: np.ndarray | None = None
 
+    def region_volumes(self) -> np.ndarray:
+        """Each region's enclosed volume (mm^3) from its patches (the box's is negative: it lies outside them)."""
+        out = np.zeros(len(self.region_names))
+        for p in self.patches:
+            v = surfcheck.volume(self.points, p.tris)
+            out[p.inner] += v
+            out[p.outer] -= v
+        return out
+
     def volumes(self, region: int) -> tuple[list[list[list[int]]], list[list[int]]]:
         """The pieces of ``region`` (a structure of several bodies has several): each a list of closed
         shells as lists of patch indices, its outer shell first, then the shells of its holes; and the hole
@@ -401,12 +410,7 @@ def clean(
     before = float(_min_angles(P[np.array(tris)]).min())
     flips = collapses = curve_collapses = 0
 
-    region_volume = np.zeros(len(arr.region_names))
-    for p in arr.patches:
-        v = surfcheck.volume(P, p.tris)
-        region_volume[p.inner] += v
-        region_volume[p.outer] -= v
-    budget = tol.arrangement_volume_pct / 100.0 * np.abs(region_volume)
+    budget = tol.arrangement_volume_pct / 100.0 * np.abs(arr.region_volumes())
     drift = np.zeros(len(arr.region_names))
 
     def accept(old_t: list, old_l: list, new_t: list, new_l: list, bound: float) -> bool:
@@ -565,25 +569,9 @@ def clean(
     return out, rep
 
 
-def _closest_points(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Closest points (k, 3) on a triangle surface (VTK cell locator)."""
-    import pyvista as pv
-    import vtk
-
-    surf = pv.PolyData(np.asarray(vertices, float), np.c_[np.full(len(faces), 3), np.asarray(faces)].ravel())
-    loc = vtk.vtkStaticCellLocator()
-    loc.SetDataSet(surf)
-    loc.BuildLocator()
-    out = np.empty_like(points)
-    cp, cell, sub, d2 = [0.0, 0.0, 0.0], vtk.reference(0), vtk.reference(0), vtk.reference(0.0)
-    for k, p in enumerate(points):
-        loc.FindClosestPoint(p.tolist(), cp, cell, sub, d2)
-        out[k] = cp
-    return out
-
-
-def _closest_normals(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Outward unit normals (k, 3) of the triangles closest to each point."""
+def _closest(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The closest points (k, 3) on a triangle surface and the outward unit normals (k, 3) of the triangles
+    they lie on (VTK cell locator)."""
     import pyvista as pv
     import vtk
 
@@ -592,12 +580,12 @@ def _closest_normals(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
     loc.SetDataSet(surf)
     loc.BuildLocator()
     tri_n = _normal(np.asarray(vertices, float)[np.asarray(faces)])
-    out = np.empty_like(points)
+    out, nrm = np.empty_like(points), np.empty_like(points)
     cp, cell, sub, d2 = [0.0, 0.0, 0.0], vtk.reference(0), vtk.reference(0), vtk.reference(0.0)
     for k, p in enumerate(points):
         loc.FindClosestPoint(p.tolist(), cp, cell, sub, d2)
-        out[k] = tri_n[int(cell)]
-    return out
+        out[k], nrm[k] = cp, tri_n[int(cell)]
+    return out, nrm
 
 
 def close_wedges(
@@ -631,8 +619,7 @@ def close_wedges(
         if d.min() > tol.touch_gap or d.min() < -tol.arrangement_graze:
             continue
         near = d < tol.min_structure_gap
-        cp = _closest_points(v[near], ov, of)
-        nrm = _closest_normals(v[near], ov, of)
+        cp, nrm = _closest(v[near], ov, of)
         new = cp - tol.min_structure_gap * nrm
         moved = np.linalg.norm(new - v[near], axis=1)
         v[near] = new
@@ -653,7 +640,7 @@ def close_wedges(
             near = (d > 0) & (d < min(reach[mover], reach[other]))
             if not near.any():
                 continue
-            cp = _closest_points(v[near], ov, of)
+            cp, _ = _closest(v[near], ov, of)
             step = cp - v[near]
             step /= np.maximum(np.linalg.norm(step, axis=1, keepdims=True), 1e-300)
             new = cp + tol.arrangement_cross * step
