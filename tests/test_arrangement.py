@@ -10,6 +10,7 @@ import trimesh
 from brachyprep.pipeline.adapters import gmshio
 from brachyprep.pipeline.geometry import arrangement, quality, surfcheck
 from brachyprep.pipeline.stages.mesh import _complex
+from brachyprep.runtime.geometry import signed_volumes
 
 GLAND = trimesh.creation.icosphere(3, radius=20.0)
 BLADDER = trimesh.creation.icosphere(3, radius=15.0).apply_translation([0.0, 0.0, 28.0])
@@ -125,8 +126,7 @@ def test_a_bladder_pressed_into_the_gland_meshes_conforming_with_both_volumes(tm
     shared = tris[1 + next(k for k, q in enumerate(arr.patches) if (q.inner, q.outer) == (1, 2))]
     own = quality.face_owners(t, shared)
     assert np.all(np.sort(region[own], axis=1) == [1, 2])
-    pv = p[t]
-    vol = np.abs(np.einsum("ij,ij->i", pv[:, 1] - pv[:, 0], np.cross(pv[:, 2] - pv[:, 0], pv[:, 3] - pv[:, 0]))) / 6
+    vol = np.abs(signed_volumes(p, t))
     ref = _region_volumes(arr)
     assert vol[region == 1].sum() == pytest.approx(ref["prostate"], rel=1e-6)
     assert vol[region == 2].sum() == pytest.approx(ref["bladder"], rel=1e-6)

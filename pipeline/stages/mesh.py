@@ -63,6 +63,7 @@ from brachyprep.pipeline.geometry import arrangement, meshrepair, quality, surfc
 from brachyprep.pipeline.stages.template import TemplatePlacement
 from brachyprep.pipeline.stages.tile import SurfaceSet
 from brachyprep.runtime.errors import MeshingError
+from brachyprep.runtime.geometry import signed_volumes
 from brachyprep.runtime.tolerances import tol
 
 __all__ = ["MeshConfig", "MeshResult", "mesh", "configure", "box_bounds", "fixed_nodes"]
@@ -343,8 +344,7 @@ def _region_volumes(
 ) -> dict:
     """Each region's meshed volume (mm^3) against its structure's tiled surface, as drawn (before any
     clipping or cut): the change is what the surfaces' chords and the scene's precedence took away."""
-    p = points[tets]
-    vol = np.abs(np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))) / 6.0
+    vol = np.abs(signed_volumes(points, tets))
     drawn = {s.name: s for s in (surfaces.unresolved or surfaces.surfaces)}
     out = {}
     for i, n in enumerate(names):
