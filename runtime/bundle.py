@@ -19,6 +19,7 @@ know.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -29,6 +30,16 @@ from typing import Any
 
 import numpy as np
 
+from brachyprep.runtime.bundlecheck import (
+    ATTRIBUTES_DIGEST,
+    Streamed,
+    Walk,
+    attributes_digest,
+    range_problem,
+    stream_digest,
+    summarize,
+    walk,
+)
 from brachyprep.runtime.errors import BundleFormatError
 from brachyprep.runtime.geometry import signed_volumes
 
@@ -94,16 +105,29 @@ def sha256_of(values: Any) -> str:
 
 def match_entry(path: str) -> tuple[dict | None, dict[str, str]]:
     """The layout entry describing an HDF5 path (patterns like ``/surfaces/{name}/faces``), and the bindings."""
+    entry, bindings = _match_entry(path)
+    return entry, dict(bindings)
+
+
+@functools.cache
+def _entry_patterns() -> tuple[tuple[dict, re.Pattern], ...]:
+    return tuple(
+        (e, re.compile("^" + re.sub(r"\\\{(\w+)\\\}", r"(?P<\1>[^/]+)", re.escape(e["path"])) + "$"))
+        for e in layout()["entries"]
+        if "{" in e["path"]
+    )
+
+
+@functools.lru_cache(maxsize=4096)
+def _match_entry(path: str) -> tuple[dict | None, tuple[tuple[str, str], ...]]:
     for e in layout()["entries"]:
         if e["path"] == path:
-            return e, {}
-    for e in layout()["entries"]:
-        if "{" in e["path"]:
-            rx = "^" + re.sub(r"\\\{(\w+)\\\}", r"(?P<\1>[^/]+)", re.escape(e["path"])) + "$"
-            m = re.match(rx, path)
-            if m:
-                return e, m.groupdict()
-    return None, {}
+            return e, ()
+    for e, rx in _entry_patterns():
+        m = rx.match(path)
+        if m:
+            return e, tuple(m.groupdict().items())
+    return None, ()
 
 
 def _parent_group(path: str) -> dict | None:
@@ -112,22 +136,19 @@ def _parent_group(path: str) -> dict | None:
     return max(groups, key=lambda g: len(g["path"]), default=None)
 
 
-def _implied_groups() -> set[str]:
-    """Groups implied by the layout's dataset paths (intermediate groups of patterns included, as patterns)."""
+@functools.cache
+def _implied_groups() -> tuple[re.Pattern, ...]:
+    """Groups implied by the layout's dataset paths (intermediate groups of patterns included), as patterns."""
     out = set()
     for e in layout()["entries"]:
         parts = e["path"].strip("/").split("/")
         for i in range(1, len(parts) + (e["kind"] == "group")):
             out.add("/" + "/".join(parts[:i]))
-    return out
+    return tuple(re.compile("^" + re.sub(r"\\\{(\w+)\\\}", r"[^/]+", re.escape(g)) + "$") for g in sorted(out))
 
 
 def _group_described(path: str) -> bool:
-    for g in _implied_groups():
-        rx = "^" + re.sub(r"\\\{(\w+)\\\}", r"[^/]+", re.escape(g)) + "$"
-        if re.match(rx, path):
-            return True
-    return False
+    return any(rx.match(path) for rx in _implied_groups())
 
 
 _DIM = re.compile(r"^(\d*)([A-Za-z]+)?(?:\+(\d+))?$")
@@ -203,15 +224,72 @@ class Validation:
         return not self.violations
 
 
+def _value_problem(entry: dict, st: Streamed) -> str | None:
+    """NaN/inf or values outside the layout's bounds, from a dataset's streamed summary; or None."""
+    if st.nonfinite:
+        return f"{st.nonfinite} NaN/inf values"
+    if st.minimum <= st.maximum:
+        problem = range_problem(entry, st.minimum, st.maximum)
+        if problem:
+            return problem
+    return None
+
+
+def _attribute_problems(path: str, obj, entry: dict) -> list[str]:
+    """An object's layout attributes against their dtype kind and bounds (values are small: sizes are walked)."""
+    out = []
+    for aname, aspec in entry.get("attributes", {}).items():
+        if aname not in obj.attrs or aspec["dtype"] in ("string", "ascii"):
+            continue
+        val = np.asarray(obj.attrs[aname])
+        if val.dtype.kind not in "biuf":
+            out.append(f"{path}: attribute {aname} is not a number")
+            continue
+        if val.dtype.kind == "f" and not np.all(np.isfinite(val)):
+            out.append(f"{path}: attribute {aname} is NaN/inf")
+            continue
+        if val.size:
+            problem = range_problem(aspec, float(val.min()), float(val.max()))
+            if problem:
+                out.append(f"{path}: attribute {aname}: {problem}")
+    return out
+
+
+def _version_tuple(version: str) -> tuple[int, ...]:
+    m = re.match(r"^(\d+)\.(\d+)\.(\d+)", str(version))
+    return tuple(int(x) for x in m.groups()) if m else (0, 0, 0)
+
+
+def _digest_problem(f, w: Walk, version: str) -> str | None:
+    """The root attribute ``attributes_sha256`` against the file's attributes (required from 1.4.0 on)."""
+    stored = _attr_str(f.attrs.get(ATTRIBUTES_DIGEST, ""))
+    if not stored:
+        if _version_tuple(version) >= (1, 4, 0):
+            return f"root attribute {ATTRIBUTES_DIGEST} is missing (bundles of format 1.4.0 and later carry it)"
+        return None
+    if attributes_digest(f, w) != stored:
+        return f"attribute checksum mismatch: an attribute was changed after writing ({ATTRIBUTES_DIGEST} differs)"
+    return None
+
+
+#: at most this many paths the layout does not describe are listed by :func:`validate`
+_UNKNOWN_LISTED = 50
+
+
 def validate(path: str | Path, *, checksums: bool = True, invariants: bool = True) -> Validation:
     """Check a bundle against the layout, its checksums and the runtime's invariants.
 
     Violations found: unreadable file, wrong format or unknown major version,
-    missing required group/dataset/attribute, wrong dtype or shape (dimension
-    symbols must agree), checksum mismatch (or a chunk HDF5 cannot read), NaN
-    or inf in float data, non-right-handed or degenerate tets, indices out of
-    range.  Paths the layout does not describe are listed in ``unknown`` (not
-    violations: a newer minor version may add them).
+    links, storage or datasets that reach outside the file, declared sizes the stored
+    bytes cannot hold, oversized attributes, too many or too deeply nested objects
+    (:mod:`brachyprep.runtime.bundlecheck`; found before any value is read), missing
+    required group/dataset/attribute, wrong dtype or shape (dimension symbols must
+    agree), checksum mismatch (datasets, and all attributes at once), a chunk HDF5
+    cannot read, NaN or inf in float data, values outside the layout's bounds,
+    non-right-handed or degenerate tets, indices out of range.  Paths the layout does
+    not describe are listed in ``unknown`` (not violations: a newer minor version may
+    add them; the first 50 are listed).  Memory stays bounded: datasets are hashed in
+    row blocks.
     """
     import h5py
 
@@ -240,39 +318,47 @@ def validate(path: str | Path, *, checksums: bool = True, invariants: bool = Tru
         for name, spec in layout()["root_attributes"].items():
             if spec.get("required", True) and name not in f.attrs:
                 v.append(f"root attribute {name} is missing")
+        w = walk(f)
+        v.extend(w.problems)
+        trusted = not w.problems
+        if trusted:
+            problem = _digest_problem(f, w, ver)
+            if problem:
+                v.append(problem)
         dims = Dims()
-        seen: set[str] = set()
         datasets: dict[str, Any] = {}
-
-        def visit(name: str, obj) -> None:
-            p = "/" + name
-            if isinstance(obj, h5py.Group):
-                entry, _ = match_entry(p)
-                if entry is None and not _group_described(p):
+        unknown = 0
+        for p in sorted(w.groups):
+            entry, _ = match_entry(p)
+            if entry is None and not _group_described(p):
+                unknown += 1
+                if unknown <= _UNKNOWN_LISTED:
                     res.unknown.append(p)
-                return
+        for p, obj in sorted(w.datasets.items()):
             entry, _ = match_entry(p)
             if entry is None or entry["kind"] != "dataset":
-                res.unknown.append(p)
-                return
-            seen.add(entry["path"])
+                unknown += 1
+                if unknown <= _UNKNOWN_LISTED:
+                    res.unknown.append(p)
+                continue
             datasets[p] = (obj, entry)
-
-        f.visititems(visit)
+        if unknown > _UNKNOWN_LISTED:
+            res.unknown.append(f"... and {unknown - _UNKNOWN_LISTED} more")
+        objects = {"/": f, **w.groups, **w.datasets}
         # required entries
         for e in layout()["entries"]:
             if "{" in e["path"]:
                 continue
             parent = _parent_group(e["path"])
-            if e["path"] not in f:
+            if e["path"] not in objects:
                 if not e.get("required", True):
                     pass
                 elif parent is None or parent.get("required", True):
                     v.append(f"{e['path']}: required {e['kind']} is missing")
-                elif parent["path"] in f:
+                elif parent["path"] in objects:
                     v.append(f"{e['path']}: missing although {parent['path']} is present")
                 continue
-            obj = f[e["path"]]
+            obj = objects[e["path"]]
             for aname, aspec in e.get("attributes", {}).items():
                 if aname not in obj.attrs:
                     if aspec.get("required", True):
@@ -292,7 +378,8 @@ def validate(path: str | Path, *, checksums: bool = True, invariants: bool = Tru
                     != aspec["value"]
                 ):
                     v.append(f"{e['path']}: attribute {aname} = {_attr_str(val)!r}, expected {aspec['value']!r}")
-        # datasets: dtype, shape, checksum, finiteness
+            v.extend(_attribute_problems(e["path"], obj, e))
+        # datasets: dtype, shape, checksum, finiteness, bounds
         for p, (obj, e) in sorted(datasets.items(), key=lambda kv: layout()["entries"].index(kv[1][1])):
             if not dtype_ok(e["dtype"], obj.dtype):
                 v.append(f"{p}: dtype {obj.dtype}, expected {e['dtype']}")
@@ -303,23 +390,24 @@ def validate(path: str | Path, *, checksums: bool = True, invariants: bool = Tru
             if checksums:
                 want = _attr_str(obj.attrs.get("sha256", ""))
                 try:
-                    data = obj[()]
+                    st = stream_digest(obj)
                 except OSError as exc:
                     v.append(f"{p}: cannot be read (corrupt chunk: {exc})")
                     continue
                 if not want:
                     v.append(f"{p}: no sha256 attribute")
-                elif sha256_of(data) != want:
+                elif st.sha256 != want:
                     v.append(f"{p}: checksum mismatch (sha256 differs from the stored one)")
-                if obj.dtype.kind == "f" and not np.all(np.isfinite(data)):
-                    v.append(f"{p}: {int(np.sum(~np.isfinite(data)))} NaN/inf values")
+                problem = _value_problem(e, st)
+                if problem:
+                    v.append(f"{p}: {problem}")
         res.summary = {
             "format_version": ver,
             **{k: int(val) for k, val in dims.values.items()},
-            "kinv_mode": _attr_str(f["/fem/kinv"].attrs.get("mode", "")) if "/fem/kinv" in f else None,
+            "kinv_mode": _attr_str(w.groups["/fem/kinv"].attrs.get("mode", "")) if "/fem/kinv" in w.groups else None,
             "size_mb": path.stat().st_size / 2**20,
         }
-        if invariants and not any("missing" in m or "dtype" in m for m in v):
+        if invariants and trusted and not any("missing" in m or "dtype" in m for m in v):
             _invariants(f, dims, v)
     return res
 
@@ -413,12 +501,18 @@ def _refuse(path: Path, f) -> None:
 
 
 class Bundle:
-    """A bundle opened for reading.  Datasets are read on first use and their SHA-256 verified then.
+    """A bundle opened for reading, trusted only as far as it has been checked.
 
-    ``read(path)`` returns a whole dataset (verified); ``dataset(path)`` the lazy h5py
-    dataset (chunks verified by fletcher32 as they are read): the simulator reads the
-    rows of ``/fem/kinv/block`` it needs through it.  Use as a context manager or call
-    :meth:`close`.
+    At open (``verify=True``, the default; a few milliseconds): the format, the structure
+    (:func:`~brachyprep.runtime.bundlecheck.walk`: no link, storage or virtual dataset that
+    reaches outside the file, no declared size the stored bytes cannot hold, bounded attribute
+    sizes and object count), the checksum over all attributes and every layout attribute's
+    bounds (``/needle``'s sections, length, modulus ...).  Datasets are checked on first use:
+    ``read(path)`` returns a whole dataset after its SHA-256, finiteness and bounds are checked;
+    ``dataset(path)`` returns the lazy h5py dataset for partial reads (the simulator's rows of
+    ``/fem/kinv/block``, TRUS's tag slices) after the same checks over the whole dataset, streamed
+    in row blocks (K^-1 of the sample, 12 MB: ~0.03 s; the tag weights, 118 MB gzip: ~0.9 s).
+    Every failure is a :class:`BundleFormatError`.  Use as a context manager or call :meth:`close`.
     """
 
     def __init__(self, path: str | Path, *, verify: bool = True):
@@ -434,12 +528,54 @@ class Bundle:
             ) from None
         try:
             _refuse(self.path, self._f)
-        except BundleFormatError:
+            self.format_version = _attr_str(self._f.attrs["format_version"])
+            self._walk = walk(self._f)
+            if verify:
+                self._trust()
+        except BaseException:
             self._f.close()
             raise
         self._cache: dict[str, np.ndarray] = {}
+        self._checked: set[str] = set()
         self._edge_recovery: EdgeRecovery | None = None
-        self.format_version = _attr_str(self._f.attrs["format_version"])
+
+    def _fail(self, problems: list[str]) -> BundleFormatError:
+        more = f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""
+        return BundleFormatError(
+            f"{self.path}: {problems[0]}{more}",
+            hint="the file is damaged or was altered; run brachyprep validate on it, rebuild it",
+        )
+
+    def _trust(self) -> None:
+        problems = list(self._walk.problems)
+        if not problems:
+            problem = _digest_problem(self._f, self._walk, self.format_version)
+            if problem:
+                problems.append(problem)
+        objects = {"/": self._f, **self._walk.groups, **self._walk.datasets}
+        for p, obj in objects.items():
+            entry, _ = match_entry(p)
+            if entry is not None:
+                problems.extend(_attribute_problems(p, obj, entry))
+        if problems:
+            raise self._fail(problems)
+
+    def _check(self, path: str, ds, data: Any = None) -> None:
+        """A whole dataset's SHA-256, finiteness and bounds (streamed once, or from ``data`` when it
+        was read whole; later calls are free)."""
+        if not self.verify or path in self._checked:
+            return
+        try:
+            st = stream_digest(ds) if data is None else summarize(data)
+        except OSError as exc:
+            raise BundleFormatError(f"{self.path}: {path} is corrupt ({exc})", hint="rebuild the bundle") from None
+        if st.sha256 != _attr_str(ds.attrs.get("sha256", "")):
+            raise BundleFormatError(f"{self.path}: {path} fails its checksum", hint="the file is damaged; rebuild it")
+        entry, _ = match_entry(path)
+        problem = _value_problem(entry or {}, st)
+        if problem:
+            raise BundleFormatError(f"{self.path}: {path}: {problem}", hint="the file is damaged; rebuild it")
+        self._checked.add(path)
 
     def __enter__(self) -> Bundle:
         return self
@@ -451,29 +587,32 @@ class Bundle:
         self._f.close()
 
     def __contains__(self, path: str) -> bool:
-        return path in self._f
+        return path in self._walk.datasets or path in self._walk.groups
 
     def attrs(self, path: str = "/") -> dict:
-        return {
-            k: (_attr_str(a) if isinstance(a, (bytes, str, np.bytes_)) else a) for k, a in self._f[path].attrs.items()
-        }
+        obj = self._f if path == "/" else (self._walk.groups.get(path) or self._walk.datasets.get(path))
+        if obj is None:
+            raise BundleFormatError(f"{self.path}: {path} is missing", hint="rebuild the bundle")
+        return {k: (_attr_str(a) if isinstance(a, (bytes, str, np.bytes_)) else a) for k, a in obj.attrs.items()}
 
     def dataset(self, path: str):
-        if path not in self._f:
+        """The lazy h5py dataset at ``path``, its whole content checked first (see the class docstring)."""
+        ds = self._walk.datasets.get(path)
+        if ds is None:
             raise BundleFormatError(f"{self.path}: dataset {path} is missing", hint="rebuild the bundle")
-        return self._f[path]
+        self._check(path, ds)
+        return ds
 
     def read(self, path: str) -> np.ndarray:
         if path not in self._cache:
-            ds = self.dataset(path)
+            ds = self._walk.datasets.get(path)
+            if ds is None:
+                raise BundleFormatError(f"{self.path}: dataset {path} is missing", hint="rebuild the bundle")
             try:
                 data = ds[()]
             except OSError as exc:
                 raise BundleFormatError(f"{self.path}: {path} is corrupt ({exc})", hint="rebuild the bundle") from None
-            if self.verify and sha256_of(data) != _attr_str(ds.attrs.get("sha256", "")):
-                raise BundleFormatError(
-                    f"{self.path}: {path} fails its checksum", hint="the file is damaged; rebuild it"
-                )
+            self._check(path, ds, data)
             if isinstance(data, bytes):
                 data = data.decode()
             elif isinstance(data, np.ndarray) and data.dtype.kind == "O":
@@ -572,7 +711,7 @@ class Bundle:
     def K(self):
         import scipy.sparse as sp
 
-        shape = tuple(int(s) for s in self._f["/fem/K"].attrs["shape"])
+        shape = tuple(int(s) for s in self.attrs("/fem/K")["shape"])
         return sp.csr_matrix(
             (self.read("/fem/K/data"), self.read("/fem/K/indices"), self.read("/fem/K/indptr")), shape=shape
         )

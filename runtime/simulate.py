@@ -220,6 +220,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         self._knot_nominal[:, 2] = self.needle.knot_z
         self.gain = float(needle_gain)
         self.coupling_iterations = int(coupling_iterations)
+        b.dataset("/fem/kinv/block")  # checked whole now (streamed), so a damaged K^-1 stops us before step 1
         stored = b.kinv_nodes()
         self._col = {int(v): j for j, v in enumerate(stored)}
         self._stored = np.zeros(len(self.points), bool)

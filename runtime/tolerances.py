@@ -236,5 +236,17 @@ class Tolerances:
     #: Largest extent of one structure's contours along any axis: a pelvis is ~400 mm across.
     max_structure_extent: float = 1000.0
 
+    # -- trust bounds on a bundle file (runtime/bundlecheck.py): a file beyond them is refused
+    # -- before any value is read.
+    #: A dataset may declare at most this many times the bytes it stores (deflate's ceiling is ~1032).
+    bundle_max_compression: float = 1100.0
+    #: Largest attribute (bytes): the bundle's largest is a ~100-byte method string.
+    bundle_max_attribute_bytes: int = 65536
+    #: Most objects (groups + datasets) and deepest group nesting a bundle may have (the sample: ~90, 3).
+    bundle_max_objects: int = 20000
+    bundle_max_depth: int = 8
+    #: Datasets are hashed in row blocks of at most this many bytes (bounded memory for K^-1, tags).
+    bundle_stream_bytes: int = 1 << 26
+
 
 tol = Tolerances()

@@ -93,6 +93,7 @@ class TrusSynthesizer:
         self.spacing = np.asarray(bundle.read("/images/pixel_spacing"), float)  # (row, column) mm
         self.stride = int(bundle.attrs("/tags")["stride"])
         self.tag_element = bundle.dataset("/tags/element")  # read per slice on demand
+        bundle.dataset("/tags/weights")  # read per slice on demand; checked whole now, before any frame
         ta = bundle.attrs("/template")
         self.probe_xy = np.asarray(ta["probe_xy"], float) if "probe_xy" in ta else None
         self.neighbours = face_neighbours(self.tets)

@@ -18,6 +18,7 @@ import pytest
 from brachyprep.cli.main import main
 from brachyprep.pipeline.engine.build import build
 from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, layout, open_bundle, sha256_of, validate
+from brachyprep.runtime.bundlecheck import ATTRIBUTES_DIGEST, attributes_digest
 from brachyprep.runtime.errors import BundleFormatError
 from brachyprep.samples.generate import sample_dir
 
@@ -38,7 +39,7 @@ def test_round_trip_matches_the_stage_artifacts(built):
     a = built.artifacts
     m, k, t, cs = a["renumber"], a["kinv"], a["tag"], a["extract"]
     with open_bundle(built.outdir / BUNDLE_FILE_NAME) as b:
-        assert b.attrs()["format"] == "brachyprep-bundle" and b.format_version == "1.3.0"
+        assert b.attrs()["format"] == "brachyprep-bundle" and b.format_version == "1.4.0"
         assert np.array_equal(b.points, m.points) and np.array_equal(b.tets, m.tets)
         assert np.array_equal(b.region, m.region) and b.region_names == list(m.region_names)
         assert np.array_equal(np.nonzero(b.read("/VTKHDF/PointData/fixed"))[0], np.sort(m.fixed))
@@ -203,14 +204,15 @@ def test_the_validator_catches_each_corruption(copy, case, expect):
 
 def test_validate_cli_exit_codes_and_listing(copy, capsys):
     assert main(["validate", str(copy)]) == 0
-    assert "valid brachyprep bundle 1.3.0" in capsys.readouterr().out
+    assert "valid brachyprep bundle 1.4.0" in capsys.readouterr().out
     _flip_byte(copy, "/VTKHDF/Points")
     with h5py.File(copy, "r+") as f:
         del f["/regions/names"]
     assert main(["validate", str(copy)]) == 2
     err = capsys.readouterr().err
     assert (
-        "2 violation(s)" in err
+        "3 violation(s)" in err
+        and "attribute checksum mismatch" in err
         and "/regions/names: required dataset is missing" in err
         and "/VTKHDF/Points: checksum" in err
     )
@@ -230,6 +232,10 @@ def test_the_runtime_refuses_a_new_major_and_a_corrupt_dataset(copy):
     with h5py.File(copy, "r+") as f:
         f.attrs["format_version"] = "1.7.0"  # a newer minor only adds: still readable
         f.create_dataset("/future/extra", data=np.arange(3))
+    with pytest.raises(BundleFormatError, match="attribute checksum mismatch"):
+        open_bundle(copy)  # changed after writing: the attributes' checksum no longer matches
+    with h5py.File(copy, "r+") as f:
+        f.attrs[ATTRIBUTES_DIGEST] = attributes_digest(f)  # what a newer writer would have written
     with open_bundle(copy) as b:
         assert b.format_version == "1.7.0"
     assert validate(copy).unknown == ["/future", "/future/extra"]

@@ -45,6 +45,7 @@ from brachyprep.pipeline.stages.tag import VoxelTags
 from brachyprep.pipeline.stages.template import TemplatePlacement
 from brachyprep.pipeline.stages.tile import SurfaceSet
 from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, FORMAT, FORMAT_VERSION, Dims, dtype_ok, match_entry, sha256_of
+from brachyprep.runtime.bundlecheck import ATTRIBUTES_DIGEST, attributes_digest
 from brachyprep.runtime.errors import BundleFormatError, InternalError
 from brachyprep.runtime.tolerances import tol
 
@@ -352,6 +353,8 @@ def write_bundle(
             w.group("/provenance")
             w.put("/provenance/record_json", json.dumps(provenance, sort_keys=True, default=str))
             count = w.count
+            f.flush()
+            f.attrs[ATTRIBUTES_DIGEST] = attributes_digest(f)  # last: it covers every other attribute
             sizes = {}
             for name, obj in f.items():
                 tot = 0
