@@ -33,6 +33,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--jobs", type=int, default=1, metavar="N", help="independent stages run at once (default 1)")
     p.add_argument("--cache-dir", type=Path, help="stage cache folder (default: OUT/.cache)")
+    p.add_argument(
+        "--record-patient-dir",
+        action="store_true",
+        help="write the patient folder's path into build.json (default: a keyed hash; folders are often named "
+        "after the patient)",
+    )
 
 
 def _hooks(args: argparse.Namespace) -> tuple[RunnerHooks, object | None]:
@@ -71,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
             until=args.until,
             jobs=args.jobs,
             hooks=hooks,
+            record_patient_dir=args.record_patient_dir,
         )
     if args.json:
         record = json.loads(result.build_json.read_text())

@@ -2,11 +2,22 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
+
 import pytest
 
 from brachyprep.pipeline.engine.build import build
 from brachyprep.runtime.bundle import BUNDLE_FILE_NAME
 from brachyprep.samples.generate import sample_dir
+
+
+def pytest_configure(config):
+    """Cache entries are authenticated with a per-user key (pipeline/engine/cache.py); the tests use their
+    own, so they never touch the user's ~/.config (CLI subprocesses inherit it)."""
+    from brachyprep.pipeline.engine.cache import KEY_ENV
+
+    os.environ.setdefault(KEY_ENV, os.path.join(tempfile.mkdtemp(prefix="brachyprep-test-key-"), "cache.key"))
 
 
 @pytest.fixture(scope="session")

@@ -246,7 +246,7 @@ def test_no_patient_identity_in_the_bundle(tmp_path):
 
     src = tmp_path / "DOEHOFFMANN_JANEQ_MRN4711XYZ"  # patient dirs are often named after the patient
     shutil.copytree(sample_dir(), src)
-    uids = set()
+    uids, others = set(), set()
     for p in src.glob("*.dcm"):
         ds = pydicom.dcmread(p)
         ds.PatientName = "DOEHOFFMANN^JANEQ"
@@ -254,6 +254,7 @@ def test_no_patient_identity_in_the_bundle(tmp_path):
         ds.PatientBirthDate = "19591231"
         ds.InstitutionName = "ST ELSEWHERE HOSPITAL"
         uids.add(str(ds.StudyInstanceUID))
+        others.update(str(ds.get(k, "")) for k in ("SeriesInstanceUID", "SOPInstanceUID", "FrameOfReferenceUID"))
         ds.save_as(p)
     r = build(src, outdir=tmp_path / "out")
     path = r.outdir / BUNDLE_FILE_NAME
@@ -274,9 +275,18 @@ def test_no_patient_identity_in_the_bundle(tmp_path):
     # long strings only: 3-byte ones occur by chance in 100 MB of compressed data
     for secret in [b"DOEHOFFMANN", b"JANEQ", b"MRN4711XYZ", b"19591231", b"ST ELSEWHERE", *(u.encode() for u in uids)]:
         assert secret not in blob, secret
+    from brachyprep.pipeline.geometry.contours import uid_digest
     from brachyprep.pipeline.stages.bundle import study_hash
 
-    assert len(study) == 64 and study == study_hash(uids)[0]
+    assert len(study) == 64 and study == study_hash(uid_digest(u) for u in uids)[0]
+    # nor outside it: build.json and the cache entries hold no folder path (named after the patient) nor UID
+    written = [r.build_json, *sorted((r.outdir / ".cache").rglob("*.art"))]
+    for p in written:
+        data = p.read_bytes()
+        for secret in [b"DOEHOFFMANN", b"MRN4711XYZ", *(u.encode() for u in uids | others if u)]:
+            assert secret not in data, (p.name, secret)
+    record = json.loads(r.build_json.read_text())
+    assert len(record["patient_dir_hash"]) == 64 and "<PATIENT_DIR>/scene.toml" == record["scene"]["source"]
 
 
 def test_an_interrupted_write_leaves_the_previous_bundle_and_no_partial_file(built, tmp_path):

@@ -76,7 +76,8 @@ def test_the_wheel_alone_builds_the_sample_outside_the_repository(wheel, tmp_pat
     assert proc.returncode == 0, proc.stderr
     record = json.loads((work / "brachyprep-out" / "trus_phantom" / "build.json").read_text())
     assert record["status"] == "ok"
-    assert record["patient_dir"].startswith(str(site))
+    assert "patient_dir" not in record and len(record["patient_dir_hash"]) == 64
+    assert str(site) not in json.dumps(record)  # the sample lives in the wheel's folder: named nowhere
 
 
 def test_runtime_imports_with_only_numpy_scipy_h5py():

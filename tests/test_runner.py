@@ -132,6 +132,53 @@ def test_corrupt_or_truncated_cache_entries_are_rebuilt_not_served(tmp_path):
     assert store.load("mesh", first.records["mesh"].key) is not None  # rewritten whole
 
 
+def _forge(path, stage: str, key: str, payload: bytes, secret: bytes) -> None:
+    """Write a well-formed entry (checksum right) authenticated with ``secret``."""
+    import hashlib
+
+    from brachyprep.pipeline.engine import cache
+
+    digest = hashlib.sha256(payload).digest()
+    path.write_bytes(
+        cache._HEADER.pack(cache._MAGIC, digest, cache._mac(secret, stage, key, digest), len(payload)) + payload
+    )
+
+
+class _Evil:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_a_shared_cache_is_not_an_execution_path_nor_a_way_to_change_results(tmp_path):
+    import pickle
+
+    from brachyprep.pipeline.engine.cache import cache_key
+
+    calls: list[str] = []
+    stages = _toy_dag(calls)
+    src = ListSource([1, 2, 3])
+    first = run_build(src, scene_from_mapping({}), tmp_path, stages=stages)
+    store = ArtifactStore(tmp_path / ".cache")
+    k_mesh, k_kinv = first.records["mesh"].key, first.records["kinv"].key
+    # someone without the key: a changed result (x 3, checksum recomputed) is not served
+    _forge(store.path("kinv", k_kinv), "kinv", k_kinv, pickle.dumps(first.artifacts["kinv"] * 3), b"not the key" * 3)
+    # someone with the key (leaked, or a team's shared one): a payload that runs a command is not run
+    marker = tmp_path / "pwned"
+    _forge(store.path("mesh", k_mesh), "mesh", k_mesh, pickle.dumps(_Evil(marker)), cache_key())
+    calls.clear()
+    r = run_build(src, scene_from_mapping({}), tmp_path, stages=stages)
+    assert not marker.exists()
+    assert r.ran == ["mesh", "kinv"] and r.artifacts["bundle"] == first.artifacts["bundle"]
+    # an entry moved to another slot is not served either (the HMAC names stage and key)
+    store.path("tag", first.records["tag"].key).write_bytes(store.path("kinv", k_kinv).read_bytes())
+    assert store.load("tag", first.records["tag"].key) is None
+
+
 def test_cache_save_is_atomic_no_temp_files_left(tmp_path):
     store = ArtifactStore(tmp_path)
     store.save("s", "k", {"a": 1})

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from brachyprep.pipeline.adapters.dicomio import PatientDir
 from brachyprep.pipeline.engine import dag
+from brachyprep.pipeline.engine.privacy import PATIENT_DIR_TOKEN, site_hmac
 from brachyprep.pipeline.engine.runner import BuildResult, RunnerHooks, run_build
 from brachyprep.pipeline.engine.scene import SCENE_FILE_NAME, Scene, load_scene, scene_from_mapping
 
@@ -80,8 +81,14 @@ def build(
     jobs: int = 1,
     hooks: RunnerHooks | None = None,
     scene_overrides: dict | None = None,
+    record_patient_dir: bool = False,
 ) -> BuildResult:
-    """Build the simulation bundle for one patient directory (see README)."""
+    """Build the simulation bundle for one patient directory (see README).
+
+    ``build.json`` records the patient folder as ``patient_dir_hash`` (keyed like the bundle's
+    study_hash) and writes ``<PATIENT_DIR>`` wherever its path would appear, unless
+    ``record_patient_dir`` (then ``patient_dir`` holds the path as given).
+    """
     source = PatientDir(Path(patient_dir))
     scene = resolve_scene(source.root, scene_file, scene_overrides)
     stages = load_stages()
@@ -96,5 +103,18 @@ def build(
         jobs=jobs,
         hooks=hooks,
         stages=stages,
-        extra_record={"patient_dir": str(source.root)},
+        extra_record=_patient_record(source.root, record_patient_dir),
+        redact_paths={} if record_patient_dir else _patient_paths(source.root),
     )
+
+
+def _patient_record(root: Path, record_path: bool) -> dict:
+    if record_path:
+        return {"patient_dir": str(root)}
+    digest, mode = site_hmac(str(Path(root).resolve()).encode())
+    return {"patient_dir_hash": digest, "patient_dir_hash_salt": mode}
+
+
+def _patient_paths(root: Path) -> dict[str, str]:
+    """The spellings of the patient folder that may appear in messages -> the token."""
+    return {str(root): PATIENT_DIR_TOKEN, str(Path(root).resolve()): PATIENT_DIR_TOKEN}

@@ -2,25 +2,39 @@
 
 An entry is one file ``<root>/<stage>/<key>.art``::
 
-    b"BPCACHE1" | sha256(payload) (32 bytes) | len(payload) (8 bytes, little endian) | payload
+    b"BPCACHE2" | sha256(payload) (32 bytes) | HMAC-SHA256(cache key, stage NUL key NUL sha256) (32 bytes)
+                | len(payload) (8 bytes, little endian) | payload
 
 where ``payload`` is the pickled artifact.  Writes go to a temporary file in the
 same folder and are renamed into place, so a reader sees a whole entry or none.
 A truncated or corrupted entry (bad magic, wrong length, checksum mismatch,
 unpicklable) is reported, deleted and treated as a miss, never served.
 
-The cache holds only artifacts this process (or an earlier build on this
-machine) wrote; it is not a format for exchange, so pickle is acceptable here.
+A cache folder may be shared (``--cache-dir``), so an entry is not trusted for being there:
+
+- **authenticated**: the HMAC is keyed by a secret that is not in the cache folder (a per-user
+  file, ``~/.config/brachyprep/cache.key``, made on first use with mode 0600; ``BRACHYPREP_CACHE_KEY``
+  names another file, e.g. one a team shares).  An entry someone without the key wrote or changed
+  (K^-1 x 3 with a recomputed checksum) fails it and is rebuilt.  The HMAC binds the entry to its
+  stage and key, so entries cannot be swapped between slots either;
+- **not executable**: payloads are unpickled by :class:`_ArtifactUnpickler`, which resolves only
+  dataclass and enum types, numpy's array/dtype reconstructors and scipy.sparse matrix types, and
+  imports nothing new: a payload naming ``os.system`` (or anything else) is refused and rebuilt.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import enum
 import hashlib
+import hmac
+import io
 import logging
 import os
 import pickle
+import secrets
 import struct
+import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,12 +44,108 @@ import numpy as np
 
 from brachyprep.runtime.errors import CacheError
 
-__all__ = ["ArtifactStore", "CachedArtifact", "artifact_digest", "freeze"]
+__all__ = ["ArtifactStore", "CachedArtifact", "artifact_digest", "freeze", "cache_key", "KEY_ENV"]
 
 log = logging.getLogger(__name__)
 
-_MAGIC = b"BPCACHE1"
-_HEADER = struct.Struct("<8s32sQ")
+_MAGIC = b"BPCACHE2"
+_HEADER = struct.Struct("<8s32s32sQ")
+#: the environment variable naming the cache key file
+KEY_ENV = "BRACHYPREP_CACHE_KEY"
+_KEY_BYTES = 32
+_process_key: bytes | None = None
+
+#: what a cache payload may name besides dataclass/enum types: numpy's and scipy's reconstructors
+_ALLOWED = {
+    ("numpy", "dtype"),
+    ("numpy", "ndarray"),
+    ("numpy._core.numeric", "_frombuffer"),
+    ("numpy.core.numeric", "_frombuffer"),
+    ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy.core.multiarray", "_reconstruct"),
+    ("numpy._core.multiarray", "scalar"),
+    ("numpy.core.multiarray", "scalar"),
+    ("builtins", "set"),
+    ("builtins", "frozenset"),
+    ("builtins", "complex"),
+    ("builtins", "slice"),
+    ("collections", "OrderedDict"),
+}
+
+
+class _ArtifactUnpickler(pickle.Unpickler):
+    """Resolves only the names an artifact needs (see the module docstring); never imports a module."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        mod = sys.modules.get(module)
+        obj = getattr(mod, name, None) if mod is not None and "." not in name else None
+        if obj is not None and (module, name) in _ALLOWED:
+            return obj
+        if isinstance(obj, type):
+            if dataclasses.is_dataclass(obj) or issubclass(obj, enum.Enum):
+                return obj
+            if module.startswith("scipy.sparse"):
+                import scipy.sparse as sp
+
+                if issubclass(obj, (sp.spmatrix, sp.sparray)):
+                    return obj
+        raise pickle.UnpicklingError(f"refused: the payload names {module}.{name}, which no artifact holds")
+
+
+def _loads(payload: bytes) -> Any:
+    return _ArtifactUnpickler(io.BytesIO(payload)).load()
+
+
+def _key_path() -> Path:
+    env = os.environ.get(KEY_ENV)
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CONFIG_HOME") or str(Path.home() / ".config")
+    return Path(base) / "brachyprep" / "cache.key"
+
+
+def cache_key() -> bytes:
+    """The secret that authenticates cache entries (see the module docstring); made on first use.
+
+    If it can be neither read nor made (a read-only home), a per-process key is used with a warning:
+    the cache then serves only entries this process wrote.
+    """
+    global _process_key
+    path = _key_path()
+    try:
+        return _read_or_make_key(path)
+    except OSError as exc:
+        if _process_key is None:
+            log.warning(
+                "cache key %s cannot be read or made (%s): cached stages from earlier builds will be rebuilt; "
+                "set %s to a writable file",
+                path,
+                exc,
+                KEY_ENV,
+            )
+            _process_key = secrets.token_bytes(_KEY_BYTES)
+        return _process_key
+
+
+def _read_or_make_key(path: Path) -> bytes:
+    try:
+        key = path.read_bytes()
+    except FileNotFoundError:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        except FileExistsError:  # another build made it just now
+            return _read_or_make_key(path)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(secrets.token_bytes(_KEY_BYTES))
+        key = path.read_bytes()
+    if len(key) < 16:
+        raise OSError(f"{path} holds {len(key)} bytes, too short for a key")
+    return key
+
+
+def _mac(key: bytes, stage: str, slot: str, digest: bytes) -> bytes:
+    return hmac.new(key, stage.encode() + b"\0" + slot.encode() + b"\0" + digest, hashlib.sha256).digest()
 
 
 @dataclass(frozen=True)
@@ -110,17 +220,19 @@ class ArtifactStore:
         if len(blob) < _HEADER.size:
             problem = "truncated header"
         else:
-            magic, digest, length = _HEADER.unpack_from(blob)
+            magic, digest, mac, length = _HEADER.unpack_from(blob)
             payload = blob[_HEADER.size :]
             if magic != _MAGIC:
-                problem = "bad magic"
+                problem = "bad magic (another format version)"
             elif len(payload) != length:
                 problem = f"truncated payload ({len(payload)} of {length} bytes)"
             elif hashlib.sha256(payload).digest() != digest:
                 problem = "checksum mismatch"
+            elif not hmac.compare_digest(mac, _mac(cache_key(), stage, key, digest)):
+                problem = "not authenticated (written without this cache's key, or altered)"
         if problem is None:
             try:
-                value = pickle.loads(payload)
+                value = _loads(payload)
             except Exception as exc:  # noqa: BLE001 - any unpickling failure means a stale entry
                 problem = f"cannot unpickle ({type(exc).__name__}: {exc})"
         if problem is not None:
@@ -142,7 +254,7 @@ class ArtifactStore:
             fd, tmp = tempfile.mkstemp(prefix=f".{key}.", suffix=".tmp", dir=path.parent)
             try:
                 with os.fdopen(fd, "wb") as fh:
-                    fh.write(_HEADER.pack(_MAGIC, digest, len(payload)))
+                    fh.write(_HEADER.pack(_MAGIC, digest, _mac(cache_key(), stage, key, digest), len(payload)))
                     fh.write(payload)
                     fh.flush()
                     os.fsync(fh.fileno())

@@ -35,6 +35,7 @@ from typing import Any, Protocol
 from brachyprep.pipeline.engine import dag
 from brachyprep.pipeline.engine.cache import ArtifactStore
 from brachyprep.pipeline.engine.fsutil import atomic_write_bytes, atomic_write_text
+from brachyprep.pipeline.engine.privacy import redact
 from brachyprep.pipeline.engine.scene import Scene, canonical_json
 from brachyprep.runtime.errors import BrachyprepError, ConfigError, InternalError
 from brachyprep.runtime.version import package_version
@@ -173,6 +174,7 @@ def run_build(
     hooks: RunnerHooks | None = None,
     stages: dict[str, dag.Stage] | None = None,
     extra_record: dict[str, Any] | None = None,
+    redact_paths: dict[str, str] | None = None,
 ) -> BuildResult:
     """Run the registered stages (or those needed for ``until``) and write ``build.json``.
 
@@ -185,6 +187,8 @@ def run_build(
     force : ignore cache hits (entries are still rewritten).
     until : run only this stage and its ancestors.
     jobs : stages allowed to run at once (independent branches such as kinv/tag).
+    redact_paths : strings replaced in ``build.json`` (the patient folder's path -> a token); UIDs in
+        it are always hashed (:func:`~brachyprep.pipeline.engine.privacy.redact`).
     """
     stages = dag.STAGES if stages is None else stages
     hooks = hooks or RunnerHooks()
@@ -294,7 +298,9 @@ def run_build(
         "warnings": [f"{n}: {w}" for n, r in records.items() for w in r.warnings],
         **(extra_record or {}),
     }
-    path = atomic_write_text(outdir / BUILD_JSON, json.dumps(record, indent=1, sort_keys=False, default=str) + "\n")
+    text = json.dumps(record, indent=1, sort_keys=False, default=str)
+    paths = {json.dumps(k)[1:-1]: json.dumps(v)[1:-1] for k, v in (redact_paths or {}).items()}
+    path = atomic_write_text(outdir / BUILD_JSON, redact(text, paths) + "\n")
     if error is not None:
         if isinstance(error, BrachyprepError):
             error.build_json = path  # the failed build's record, for the CLI's --json error object

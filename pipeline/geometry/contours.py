@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = [
+    "uid_digest",
     "by_name",
     "Loop",
     "Plane",
@@ -24,6 +25,15 @@ __all__ = [
 
 #: Lines of more segments than this are searched through an R-tree of their segments.
 _TREE_FROM = 2000
+
+
+def uid_digest(uid: str) -> str:
+    """A DICOM UID as stored in artifacts: the first 32 hex digits of SHA-256("brachyprep-uid" NUL uid), or ""
+    for none.  Equal UIDs keep equal digests (series, frame of reference and study comparisons still work),
+    and nothing written (cache entries, bundle, build.json) holds the UID itself."""
+    import hashlib
+
+    return hashlib.sha256(b"brachyprep-uid\0" + uid.encode()).hexdigest()[:32] if uid else ""
 
 
 def by_name(items, name: str):
@@ -225,7 +235,7 @@ class ContourSet:
     images: ReferenceImages | None
     rtstruct: str  # relative path of the RTSTRUCT used
     roi_names: tuple[str, ...]  # every ROI name in the RTSTRUCT
-    study_uids: tuple[str, ...] = ()  # StudyInstanceUID(s), for salted hashing later, never stored raw
+    study_uids: tuple[str, ...] = ()  # uid_digest of the StudyInstanceUID(s), for the salted study_hash
     warnings: tuple[str, ...] = ()
     notices: tuple[str, ...] = ()
 

@@ -22,7 +22,6 @@ burned-in text; brachyprep does not scrub pixels.)
 from __future__ import annotations
 
 import hashlib
-import hmac
 import json
 import logging
 import os
@@ -36,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from brachyprep.pipeline.engine.dag import register_stage
+from brachyprep.pipeline.engine.privacy import SALT_ENV, site_hmac
 from brachyprep.pipeline.engine.scene import Scene, canonical_json
 from brachyprep.pipeline.geometry.contours import ContourSet
 from brachyprep.pipeline.stages.kinv import KinvResult
@@ -54,8 +54,6 @@ __all__ = ["BundleConfig", "BundleInfo", "bundle", "configure", "write_bundle", 
 log = logging.getLogger(__name__)
 
 #: Environment variable holding the site's secret salt for the study hash.
-SALT_ENV = "BRACHYPREP_SALT"
-_DEFAULT_SALT = b"brachyprep-study-hash-v1"
 
 
 @dataclass(frozen=True)
@@ -99,14 +97,11 @@ class BundleInfo:
 
 
 def study_hash(uids, salt: bytes | None = None) -> tuple[str, str]:
-    """(hex HMAC-SHA256 of the sorted UIDs, 'site' or 'default'); ('', mode) without UIDs."""
-    env = os.environ.get(SALT_ENV)
-    mode = "site" if (salt is not None or env) else "default"
-    key = salt if salt is not None else (env.encode() if env else _DEFAULT_SALT)
+    """(hex HMAC-SHA256 of the sorted UIDs (as `uid_digest` gives them), 'site' or 'default'); ('', mode)
+    without UIDs."""
     uids = sorted(set(str(u) for u in uids if u))
-    if not uids:
-        return "", mode
-    return hmac.new(key, "\n".join(uids).encode(), hashlib.sha256).hexdigest(), mode
+    digest, mode = site_hmac("\n".join(uids).encode(), salt)
+    return (digest if uids else ""), mode
 
 
 class _Writer:

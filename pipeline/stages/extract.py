@@ -29,6 +29,7 @@ from brachyprep.pipeline.geometry.contours import (
     ReferenceImages,
     Structure,
     signed_area,
+    uid_digest,
 )
 from brachyprep.runtime.errors import ContourError, DicomInputError
 from brachyprep.runtime.tolerances import tol
@@ -162,8 +163,8 @@ def _pick_series(files: PatientFiles, rt: DicomFile, cfg: ExtractConfig, issues:
         uid = next(iter(by_series))
         if ref_series and uid not in ref_series:
             issues.repairable(
-                f"{rt.relpath}: the RTSTRUCT references series {sorted(ref_series)}, but the only image series is "
-                f"{uid}; using it",
+                f"{rt.relpath}: the RTSTRUCT references {len(ref_series)} other image series than the only one "
+                f"found ({len(by_series[uid])} files); using it",
                 DicomInputError,
             )
         return by_series[uid]
@@ -301,14 +302,14 @@ def _image_geometry(series: list[DicomFile], issues: Issues) -> ReferenceImages:
     intercept = float(getattr(first.dataset, "RescaleIntercept", 0.0) or 0.0)
     geom = ImageGeometry(
         modality=_modality(first.dataset),
-        series_uid=str(getattr(first.dataset, "SeriesInstanceUID", "")),
-        frame_of_reference_uid=str(getattr(first.dataset, "FrameOfReferenceUID", "")),
+        series_uid=uid_digest(str(getattr(first.dataset, "SeriesInstanceUID", ""))),
+        frame_of_reference_uid=uid_digest(str(getattr(first.dataset, "FrameOfReferenceUID", ""))),
         rows=rows,
         columns=cols,
         pixel_spacing=(float(spacing[0]), float(spacing[1])),
         slice_z=local[:, 2].copy(),
         slice_offset=local[:, :2].copy(),
-        sop_instance_uids=tuple(str(getattr(f.dataset, "SOPInstanceUID", "")) for f in series),
+        sop_instance_uids=tuple(uid_digest(str(getattr(f.dataset, "SOPInstanceUID", ""))) for f in series),
         patient_from_scene=pfs,
     )
     return ReferenceImages(geometry=geom, pixels=pixels, rescale=(slope, intercept))
@@ -596,11 +597,11 @@ def _structure(
         images is not None
         and roi_for
         and images.geometry.frame_of_reference_uid
-        and roi_for != images.geometry.frame_of_reference_uid
+        and uid_digest(roi_for) != images.geometry.frame_of_reference_uid
     ):
         issues.repairable(
-            f"{rt.relpath}: ROI '{roi_name}' frame of reference {roi_for} differs from the image series' "
-            f"{images.geometry.frame_of_reference_uid}",
+            f"{rt.relpath}: ROI '{roi_name}' has another frame of reference (FrameOfReferenceUID) than the image "
+            "series",
             DicomInputError,
             hint="export the structure set together with its images",
         )
@@ -805,7 +806,7 @@ def extract(files: PatientFiles, cfg: ExtractConfig) -> ContourSet:
             structures.append(s)
     study = sorted(
         {
-            str(getattr(f.dataset, "StudyInstanceUID", ""))
+            uid_digest(str(getattr(f.dataset, "StudyInstanceUID", "")))
             for f in ([rt] + (series or []))
             if "StudyInstanceUID" in f.dataset
         }
