@@ -1,4 +1,5 @@
-"""Bundle write: size and time with and without compression, and validation / open time, on the sample.
+"""Bundle write: size and time with and without compression, validation / open time, and what trusting it
+costs (the checks at open and before use), on the sample.
 
     python benchmarks/bench_bundle.py [--repeats 3]
 
@@ -60,6 +61,38 @@ def main(argv=None) -> int:
         table(
             ["compression", "file MB", "tags MB", "fem MB", "write s (median)", "validate s", "open + mesh s", "valid"],
             rows,
+        )
+    )
+    # what trusting the (gzip) bundle costs: each check on a fresh open (runtime/bundlecheck.py)
+    path = tmp / "gzip.vtkhdf"
+    from brachyprep.pipeline.engine.fsutil import sha256_file
+
+    def check(name: str):
+        def run():
+            with open_bundle(path) as b:
+                if name:
+                    b.dataset(name)
+
+        return run
+
+    t_open, _ = median_time(check(""), args.repeats)
+    t_k, _ = median_time(check("/fem/kinv/block"), args.repeats)
+    t_w, _ = median_time(check("/tags/weights"), args.repeats)
+    t_sha, _ = median_time(lambda: sha256_file(path), args.repeats)
+    with open_bundle(path) as b:
+        k_mb = b.dataset("/fem/kinv/block").nbytes / 2**20
+        w_mb = b.dataset("/tags/weights").nbytes / 2**20
+    print()
+    print(
+        table(
+            ["check (gzip bundle, medians)", "seconds", "what"],
+            [
+                ["open_bundle: structure, attribute checksum, bounds", t_open, "every open"],
+                ["+ K^-1 whole (SHA-256, finite, bounds)", t_k - t_open, f"{k_mb:.1f} MB, before the first step"],
+                ["+ tag weights whole", t_w - t_open, f"{w_mb:.1f} MB, before the first TRUS frame"],
+                ["validate (everything)", rows[-1][5], "brachyprep validate"],
+                ["SHA-256 of the file (cached bundle intact)", t_sha, f"{path.stat().st_size / 2**20:.0f} MB"],
+            ],
         )
     )
     return 0

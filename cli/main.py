@@ -9,12 +9,15 @@ are internal errors (exit 1).  ``--debug`` shows tracebacks.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import logging
+import signal
 import sys
+import threading
 
-from brachyprep.runtime.errors import BrachyprepError
+from brachyprep.runtime.errors import BrachyprepError, Interrupted
 from brachyprep.runtime.version import package_version
 
 __all__ = ["main", "entry", "SUBCOMMANDS"]
@@ -125,6 +128,28 @@ def _setup_logging(args: argparse.Namespace) -> None:
     root.propagate = False
 
 
+@contextlib.contextmanager
+def _signals_interrupt():
+    """While a command runs, SIGINT and SIGTERM raise :class:`Interrupted` in the main thread, so every
+    temporary file is removed on the way out and the exit code is 128 + the signal (130, 143).
+
+    Installed even where SIGINT was ignored at start (a background job of a non-interactive shell
+    ignores it, so Ctrl-C or ``kill -INT`` used to do nothing); restored afterwards."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, _frame):
+        raise Interrupted(signum)
+
+    old = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI in-process; return the exit code."""
     parser = make_parser()
@@ -134,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
         return int(exc.code or 0)
     _setup_logging(args)
     try:
-        return int(importlib.import_module(args._module).run(args) or 0)
+        with _signals_interrupt():
+            return int(importlib.import_module(args._module).run(args) or 0)
     except BrachyprepError as exc:
         if args.debug:
             logging.getLogger("brachyprep").exception("error")
@@ -142,9 +168,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             _json_error(args.command, exc, exc.exit_code)
         return exc.exit_code
-    except KeyboardInterrupt:
-        print(f"brachyprep {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        code = int(getattr(exc, "exit_code", 128 + signal.SIGINT))
+        print(f"brachyprep {args.command}: {exc or 'interrupted'}; temporary files removed", file=sys.stderr)
+        return code
     except Exception as exc:  # noqa: BLE001 - the CLI's last line of defence
         if args.debug:
             logging.getLogger("brachyprep").exception("internal error")

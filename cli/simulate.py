@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from brachyprep.runtime.errors import ConfigError
+from brachyprep.pipeline.engine.fsutil import ensure_writable, output_error
+from brachyprep.runtime.errors import ConfigError, OutputError
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +90,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "-o", "--out", type=Path, default=None, help="run folder (default ./brachyprep-run/<hole>-<depth>mm)"
     )
+    p.add_argument("--force", action="store_true", help="replace the run folder if it exists")
 
 
 def _png(path: Path, img: np.ndarray) -> None:
@@ -137,17 +139,25 @@ def run(args: argparse.Namespace) -> int:
     if args.trus_every < 0:
         raise ConfigError(f"--trus-every must be >= 0 (got {args.trus_every})")
     path = bundle_path(args.bundle)
-    bundle = open_bundle(path)
     out = args.out or Path("brachyprep-run") / f"{args.hole}-{args.depth:g}mm"
     out = out.resolve()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.force:
+        raise OutputError(f"run folder {out} already exists", hint="pass --force to replace it, or choose another -o")
+    ensure_writable(out.parent, "run folder")
+    bundle = open_bundle(path)
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    except OSError as exc:
+        bundle.close()
+        raise output_error(exc, out.parent, "run folder") from None
     try:
         with bundle:
             contact = args.contact or ("node" if args.remesh == "exact" else "footprint")
             extra = {} if args.footprint is None else {"footprint_sigma": args.footprint}
             sim = Simulator(bundle, needle=args.needle, remesh=args.remesh, contact=contact, **extra)
-            sim.hole_xy(args.hole)  # a bad hole fails before any work
+            warnings = sim.check_path(args.hole, args.depth)  # a bad hole or depth fails before any work
+            for w in warnings:
+                log.warning("%s", w)
             synth = None
             if args.trus_every:
                 from brachyprep.runtime.trus import TrusSynthesizer
@@ -232,6 +242,7 @@ def run(args: argparse.Namespace) -> int:
                 "trus_frames": len(trus_s),
                 "trus_ms_median": 1e3 * float(np.median(trus_s)) if trus_s else None,
                 "events": events,
+                "warnings": warnings,
             }
             (tmp / "run.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")
         if out.exists():

@@ -22,7 +22,9 @@ __all__ = [
     "FemError",
     "BundleFormatError",
     "CacheError",
+    "OutputError",
     "InternalError",
+    "Interrupted",
 ]
 
 
@@ -69,7 +71,25 @@ class CacheError(BrachyprepError):
     """The stage cache cannot be used (permissions, disk)."""
 
 
+class OutputError(BrachyprepError):
+    """An output cannot be written: the folder is read-only or locked by another build, the disk is full."""
+
+
 class InternalError(BrachyprepError):
     """A bug in brachyprep, not in the input: exit code 1."""
 
     exit_code = 1
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM arrived (raised by the CLI's handler); the exit code is 128 + the signal number.
+
+    A KeyboardInterrupt, so ``except Exception`` never swallows it and every temporary file is removed
+    on the way out."""
+
+    def __init__(self, signum: int):
+        import signal
+
+        self.signum = int(signum)
+        self.exit_code = 128 + self.signum
+        super().__init__(f"interrupted by {signal.Signals(self.signum).name}")

@@ -20,6 +20,7 @@ __all__ = [
     "weights",
     "barycentric",
     "face_neighbours",
+    "vertical_chord",
     "EDGES",
     "FACES",
 ]
@@ -108,3 +109,28 @@ def face_neighbours(tets: np.ndarray) -> np.ndarray:
     a, b = order[:-1][same], order[1:][same]
     nb[a], nb[b] = b // 4, a // 4
     return nb.reshape(k, 4)
+
+
+def vertical_chord(points: np.ndarray, tets: np.ndarray, xy) -> tuple[float, float] | None:
+    """(z_min, z_max) where the line x, y = ``xy`` (parallel to the scene z axis) meets the mesh, or None.
+
+    points : (n, 3) float64, mm, scene frame; tets : (k, 4).  From the boundary triangles (faces of one
+    tet only) that the line crosses: exact for the piecewise-linear mesh, O(k).
+    """
+    faces = np.sort(np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 2, 3]], tets[:, [0, 1, 3]], tets[:, [0, 1, 2]]]), 1)
+    uniq, count = np.unique(faces, axis=0, return_counts=True)
+    tri = points[uniq[count == 1]]  # (m, 3, 3)
+    x, y = float(xy[0]), float(xy[1])
+    a, b, c = tri[:, 0, :2], tri[:, 1, :2], tri[:, 2, :2]
+    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    ok = np.abs(det) > 0  # faces parallel to z do not bound a vertical line's chord
+    if not ok.any():
+        return None
+    det = np.where(ok, det, 1.0)
+    u = ((x - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (y - a[:, 1])) / det
+    v = ((b[:, 0] - a[:, 0]) * (y - a[:, 1]) - (x - a[:, 0]) * (b[:, 1] - a[:, 1])) / det
+    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1)
+    if not hit.any():
+        return None
+    z = tri[hit, 0, 2] + u[hit] * (tri[hit, 1, 2] - tri[hit, 0, 2]) + v[hit] * (tri[hit, 2, 2] - tri[hit, 0, 2])
+    return float(z.min()), float(z.max())

@@ -71,7 +71,7 @@ from brachyprep.runtime.contact import Contact, _ContactSet, _cross
 from brachyprep.runtime.coupling import _NeedleCoupling
 from brachyprep.runtime.errors import ConfigError
 from brachyprep.runtime.footprint import Footprint, FootprintIntegrator
-from brachyprep.runtime.geometry import weights
+from brachyprep.runtime.geometry import vertical_chord, weights
 from brachyprep.runtime.needle import NeedleModel, needle_diameter
 from brachyprep.runtime.remesh import _ExactRemeshing
 from brachyprep.runtime.tolerances import tol
@@ -343,6 +343,39 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
             )
         return self.bundle.read("/template/hole_xy")[names.index(key)]
 
+    def max_depth(self, hole: str) -> float:
+        """The deepest tip depth (mm past the entry face) at which a straight path through ``hole`` is still
+        in the tissue; ConfigError if the path misses the tissue altogether."""
+        xy = self.hole_xy(hole)
+        chord = vertical_chord(self.points, self.tets, xy)
+        if chord is None:
+            raise ConfigError(
+                f"template hole '{hole}' at x, y = {xy[0]:.1f}, {xy[1]:.1f} mm: its path misses the tissue",
+                hint=f"holes over the target: {' '.join(self.holes_over_target)}",
+            )
+        return chord[1] - float(self.box[0, 2])
+
+    @property
+    def holes_over_target(self) -> list[str]:
+        return [str(h) for h in self.bundle.read("/template/holes_over_target")]
+
+    def check_path(self, hole: str, depth: float) -> list[str]:
+        """Refuse (ConfigError) a depth beyond the tissue along ``hole``'s path, naming the maximum; return
+        warnings (a hole not over the target)."""
+        deepest = self.max_depth(hole)
+        if depth > deepest + tol.sim_depth_slack:
+            raise ConfigError(
+                f"depth {depth:g} mm through hole '{hole}': the path leaves the tissue at {deepest:.2f} mm",
+                hint=f"insert at most {deepest:.2f} mm (the mesh ends there; forces beyond it mean nothing)",
+            )
+        warnings = []
+        if str(hole).strip() not in self.holes_over_target:
+            warnings.append(
+                f"hole '{hole}' is not over the target: its path may miss it (holes over the target: "
+                f"{' '.join(self.holes_over_target)})"
+            )
+        return warnings
+
     def pose(self, hole: str, depth: float) -> tuple[np.ndarray, np.ndarray]:
         """Base position and rotation for a straight insertion through ``hole``, the tip ``depth`` mm past
         the tissue's entry face (the box face at its smallest z, where the template sits)."""
@@ -552,6 +585,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         Yields a :class:`StepResult` per step."""
         if speed <= 0:
             raise ConfigError(f"speed must be > 0 mm/step (got {speed})")
+        self.check_path(hole, depth)
         n = max(1, int(math.ceil((depth - start) / speed - 1e-9)))
         for d in np.linspace(start, depth, n + 1)[1:]:
             base, R = self.pose(hole, float(d))

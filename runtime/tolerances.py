@@ -177,12 +177,17 @@ class Tolerances:
     #: A K^-1 block up to this size (bytes) is read once and kept when many nodes' displacements are
     #: asked for (TRUS); a larger one (a full-mode bundle) has just the contact columns read each time.
     sim_block_cache_bytes: int = 512 << 20
+    #: A tip depth this far (mm) beyond where the path leaves the mesh is still accepted (rounding).
+    sim_depth_slack: float = 1e-6
     #: Displacements of more nodes than this are computed from the whole K^-1 block (read once).
     sim_row_read_nodes: int = 64
     #: TRUS synthesis: a pixel whose smallest weight in a deformed tet is above -this lies in it
     #: (float32 weights; the deformed-to-nominal map is continuous, so a pixel this far outside its
     #: tet is mapped with an error of this times the element size times the map's gradient jump).
     trus_inside: float = 1e-4
+    #: TRUS synthesis: a deformed tet whose |det J| is below this x (Frobenius norm of J)^3 is flat: no
+    #: pixel maps through it (a regular tet's ratio is ~0.07; the mesher's worst are > 1e-3).
+    trus_flat_volume: float = 1e-9
     #: TRUS synthesis: a plane this close (mm) to an acquired slice uses that slice's tag weights to skip
     #: the inside test for pixels deep inside their element.
     trus_on_slice: float = 1e-6

@@ -23,6 +23,7 @@ of fading stripes along that line, away from the probe.
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import threading
@@ -34,10 +35,12 @@ from scipy import ndimage
 from brachyprep.runtime.bundle import Bundle
 from brachyprep.runtime.errors import BundleFormatError, ConfigError
 from brachyprep.runtime.fem import subdivide_tet10, tet10_shape
-from brachyprep.runtime.geometry import face_neighbours, inverse_jacobians
+from brachyprep.runtime.geometry import face_neighbours
 from brachyprep.runtime.tolerances import tol
 
 __all__ = ["TrusSynthesizer", "face_neighbours"]
+
+log = logging.getLogger(__name__)
 
 _ORDERS = {"nearest": 0, "linear": 1, "cubic": 3}
 #: of a 10-node tet's 8 sub-tets (runtime.fem.subdivide_tet10), one of the inner four: a walk's start
@@ -253,7 +256,16 @@ class TrusSynthesizer:
                 return
             t = self.tets[need]
             pd, pn = tb["D"][t], tb["P"][t]
-            Jinv = inverse_jacobians(pd)
+            # A deformed tet squashed flat (or inverted through flat) holds no pixel: its Jacobian is singular
+            # (np.linalg.inv raised LinAlgError on it).  It gets tables that place every pixel outside it, so
+            # pixels walk on to a neighbour; the rest are inverted as usual.
+            J = np.stack([pd[:, 1] - pd[:, 0], pd[:, 2] - pd[:, 0], pd[:, 3] - pd[:, 0]], axis=2)
+            scale = np.einsum("kij,kij->k", J, J) ** 1.5  # ~ edge length^3
+            flat = ~(np.abs(np.linalg.det(J)) > tol.trus_flat_volume * scale)
+            if flat.any():
+                J[flat] = np.eye(3)
+                log.debug("TRUS: %d deformed tets are flat this frame; no pixel maps through them", int(flat.sum()))
+            Jinv = np.linalg.inv(J)
             Jn = np.stack([pn[:, 1] - pn[:, 0], pn[:, 2] - pn[:, 0], pn[:, 3] - pn[:, 0]], axis=2)
             l = -np.einsum("kij,kj->ki", Jinv, pd[:, 0])
             A = np.einsum("kij,kjl->kil", Jn, Jinv[:, :, :2])
@@ -270,6 +282,10 @@ class TrusSynthesizer:
             lam_c = np.einsum("kij,kaj->kai", Jinv, pn - pd[:, :1])
             wc = np.concatenate([1 - lam_c.sum(axis=2, keepdims=True), lam_c], axis=2) - np.eye(4)
             tb["bound"][need] = np.abs(wc).max(axis=(1, 2))
+            if flat.any():
+                Tx[flat], Ty[flat], Tc[flat] = 0.0, 0.0, np.array([-1.0, 1.0, 1.0, 0.0])  # weights < 0: outside
+                tb["Tx"][need], tb["Ty"][need], tb["Tc"][need] = Tx, Ty, Tc
+                tb["bound"][need[flat]] = np.inf  # never "surely inside"
             if "I" in tb:
                 self._index_rows(tb, need)
             tb["have"][need] = True

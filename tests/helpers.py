@@ -10,11 +10,38 @@ from brachyprep.samples.synthetic import (  # the synthetic cases live in the pa
     make_patient,
 )
 
-__all__ = ["REPO", "TESTDATA", "testdata", "copy_case", "pydicom_rtstruct", "circle", "make_patient"]
+__all__ = [
+    "REPO",
+    "TESTDATA",
+    "testdata",
+    "copy_case",
+    "pydicom_rtstruct",
+    "circle",
+    "make_patient",
+    "SLOW_BUNDLE_WRITER",
+]
 
 REPO = Path(__file__).resolve().parents[1]
 #: the real vendors' RTSTRUCT files, in the repository (origin, licence and SHA-256 beside them)
 TESTDATA = REPO / "tests" / "data" / "rtstruct"
+
+
+#: ``python -c SLOW_BUNDLE_WRITER <brachyprep CLI arguments>``: runs the CLI with a bundle writer that
+#: prints WRITING and sleeps once it is about to write K^-1, so a test can signal or kill it mid-write
+SLOW_BUNDLE_WRITER = """
+import sys, time
+from brachyprep.pipeline.stages import bundle as b
+from brachyprep.cli.main import main
+real = b.write_bundle
+def slow(*a, **k):
+    def progress(p):
+        if p == "/fem/kinv/block":
+            print("WRITING", flush=True)
+            time.sleep(600)
+    return real(*a, **{**k, "progress": progress})
+b.write_bundle = slow
+sys.exit(main(sys.argv[1:]))
+"""
 
 
 def testdata(*parts: str) -> Path:

@@ -8,12 +8,12 @@ import shutil
 import signal
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
+from helpers import SLOW_BUNDLE_WRITER
 
 from brachyprep.cli.main import main
 from brachyprep.pipeline.engine.build import build
@@ -325,23 +325,10 @@ def test_a_killed_build_keeps_the_old_bundle_and_the_next_build_cleans_up(built,
     out = tmp_path / "out"
     shutil.copytree(built.outdir, out)
     before = (out / BUNDLE_FILE_NAME).read_bytes()
-    code = textwrap.dedent("""
-        import sys, time
-        from pathlib import Path
-        from brachyprep.pipeline.stages import bundle as b
-        from brachyprep.pipeline.engine.build import build
-        real = b.write_bundle
-        def slow(*a, **k):
-            def progress(p):
-                if p == "/fem/kinv/block":
-                    print("WRITING", flush=True)
-                    time.sleep(600)
-            return real(*a, **{**k, "progress": progress})
-        b.write_bundle = slow
-        build(Path(sys.argv[1]), outdir=Path(sys.argv[2]), force=True)
-    """)
     proc = subprocess.Popen(
-        [sys.executable, "-c", code, str(sample_dir()), str(out)], stdout=subprocess.PIPE, text=True
+        [sys.executable, "-c", SLOW_BUNDLE_WRITER, "build", str(sample_dir()), "-o", str(out), "--force", "-q"],
+        stdout=subprocess.PIPE,
+        text=True,
     )
     try:
         assert proc.stdout.readline().strip() == "WRITING"

@@ -244,8 +244,10 @@ def test_simulate_writes_the_force_log_plot_and_trus_frames(sample_bundle, tmp_p
     summary = json.loads((run / "run.json").read_text())
     assert summary["steps"] == 60 and summary["trus_frames"] == 3 and summary["events"]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary folder left
-    # a second run replaces the folder whole
-    assert main(["simulate", str(sample_bundle), "--hole", "c3.5", "--depth", "5", "-o", str(run), "-q"]) == 0
+    # a second run replaces the folder whole, when asked to (--force)
+    again = ["simulate", str(sample_bundle), "--hole", "c3.5", "--depth", "5", "-o", str(run), "-q"]
+    assert main(again) == 2 and (run / "trus").exists()
+    assert main([*again, "--force"]) == 0
     assert not (run / "trus").exists() and len(list(csv.DictReader((run / "forces.csv").open()))) == 20
 
 

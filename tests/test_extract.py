@@ -226,8 +226,10 @@ def test_far_outside_the_image_and_off_slice_planes(tmp_path):
 
 def test_frame_of_reference_mismatch(tmp_path):
     make_patient(tmp_path, {"Prostate": disc_planes([0.0, 5.0])}, roi_frame_uid="1.2.3.4")
-    assert any("frame of reference 1.2.3.4 differs" in w for w in run(tmp_path).warnings)
-    with pytest.raises(DicomInputError, match="frame of reference 1.2.3.4 differs"):
+    w = run(tmp_path).warnings
+    assert any("ROI 'Prostate' has another frame of reference (FrameOfReferenceUID) than the image" in x for x in w)
+    assert not any("1.2.3.4" in x for x in w), w  # warnings are written (build.json, cache): no UID in them
+    with pytest.raises(DicomInputError, match="has another frame of reference"):
         run(tmp_path, strictness="raise")
 
 

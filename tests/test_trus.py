@@ -172,3 +172,20 @@ def test_hand_written_trilinear_and_nearest_equal_scipy_map_coordinates(synth):
     near = synth._interp(coords, "nearest")
     ref0 = ndimage.map_coordinates(vol, coords, order=0, mode="nearest")
     assert np.mean(near == ref0) > 0.999  # they may round exact halves differently
+
+
+def test_a_deformed_tet_squashed_flat_does_not_stop_the_synthesis(synth):
+    """A singular deformed Jacobian raised LinAlgError in the table fill (issue 17); a flat tet now holds
+    no pixel and the frame is made."""
+    z = float(synth.slice_z[5])
+    P, T = synth.points, synth.tets
+    c = P[T].mean(axis=1)
+    e = int(np.argmin(np.abs(c[:, 2] - z) + 1e3 * (np.abs(P[T][:, :, 2] - z).min(axis=1) > 3)))  # near the slice
+    u = np.zeros_like(P)
+    u[T[e, 3]] = P[T[e, 0]] - P[T[e, 3]]  # corner 3 onto corner 0 (two nodes relocated onto one tip image)
+    pd = (P + u)[T[e]]
+    assert np.linalg.det(np.stack([pd[1] - pd[0], pd[2] - pd[0], pd[3] - pd[0]], axis=1)) == 0.0
+    img = synth.image(z, u, order="nearest")
+    s = synth.slice_index(z)
+    assert img.shape == synth.volume[s].shape
+    assert np.mean(img == synth.volume[s]) > 0.95  # one node moved: the rest of the frame is the slice

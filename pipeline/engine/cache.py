@@ -6,7 +6,8 @@ An entry is one file ``<root>/<stage>/<key>.art``::
                 | len(payload) (8 bytes, little endian) | payload
 
 where ``payload`` is the pickled artifact.  Writes go to a temporary file in the
-same folder and are renamed into place, so a reader sees a whole entry or none.
+same folder (``.<key>.<random>.<pid>.tmp``) and are renamed into place, so a reader sees a whole entry
+or none; a temporary whose writer is gone (killed mid-write) is removed by the next save there.
 A truncated or corrupted entry (bad magic, wrong length, checksum mismatch,
 unpicklable) is reported, deleted and treated as a miss, never served.
 
@@ -42,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from brachyprep.pipeline.engine.fsutil import remove_stale_temporaries
 from brachyprep.runtime.errors import CacheError
 
 __all__ = ["ArtifactStore", "CachedArtifact", "artifact_digest", "freeze", "cache_key", "KEY_ENV"]
@@ -251,7 +253,8 @@ class ArtifactStore:
         path = self.path(stage, key)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{key}.", suffix=".tmp", dir=path.parent)
+            remove_stale_temporaries(path.parent, ".*.tmp")  # a writer killed mid-entry leaves its temporary
+            fd, tmp = tempfile.mkstemp(prefix=f".{key}.", suffix=f".{os.getpid()}.tmp", dir=path.parent)
             try:
                 with os.fdopen(fd, "wb") as fh:
                     fh.write(_HEADER.pack(_MAGIC, digest, _mac(cache_key(), stage, key, digest), len(payload)))

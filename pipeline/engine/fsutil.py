@@ -1,14 +1,171 @@
-"""Atomic file output: write to a temporary file beside the target, then rename."""
+"""File output that fails cleanly: atomic writes (a temporary file beside the target, then a rename),
+writability and free-space checks, a lock per output folder, and clean-up of temporaries that a killed
+process left.  Every failure is an :class:`~brachyprep.runtime.errors.OutputError` (exit 2) naming the
+path and the fix."""
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import logging
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_path", "sha256_file"]
+from brachyprep.runtime.errors import OutputError
+
+__all__ = [
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "atomic_path",
+    "sha256_file",
+    "ensure_writable",
+    "check_free_space",
+    "output_error",
+    "FolderLock",
+    "pid_alive",
+    "FS_ERRNOS",
+    "remove_stale_temporaries",
+]
+
+log = logging.getLogger(__name__)
+
+#: OSError numbers that are the environment's fault, not brachyprep's: reported as OutputError
+FS_ERRNOS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.ENOTDIR, errno.EISDIR}
+#: the lock file a build holds in its output folder
+LOCK_NAME = ".brachyprep.lock"
+#: free space kept beyond an output's estimated size (bytes)
+FREE_SPACE_MARGIN = 16 << 20
+
+
+def output_error(exc: OSError, path: Path | str, what: str) -> OutputError:
+    """An OutputError for an OSError met writing ``what`` at ``path`` (the fix depends on the errno)."""
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        hint = "free disk space there, or write elsewhere with -o"
+    elif exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        hint = "choose a writable folder with -o (or --cache-dir)"
+    else:
+        hint = "check the path"
+    return OutputError(f"cannot write the {what} in {path}: {exc.strerror or exc}", hint=hint)
+
+
+def ensure_writable(folder: Path, what: str, *, create: bool = True) -> Path:
+    """Make ``folder`` (and its parents) and prove a file can be made in it (root ignores permission
+    bits, so this writes one); OutputError otherwise.  ``create=False`` probes the nearest existing
+    folder on its path instead, making nothing."""
+    folder = Path(folder)
+    try:
+        if create:
+            folder.mkdir(parents=True, exist_ok=True)
+        where = folder
+        while not where.exists() and where != where.parent:
+            where = where.parent
+        fd, probe = tempfile.mkstemp(prefix=".brachyprep-probe.", dir=where)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise output_error(exc, folder, what) from None
+    return folder
+
+
+def check_free_space(folder: Path, need: int, what: str) -> None:
+    """OutputError unless ``folder``'s file system has ``need`` bytes free plus a margin.  (HDF5 does not
+    survive a full disk: after ENOSPC it can crash the process, so the bundle is refused up front.)"""
+    free = shutil.disk_usage(folder).free
+    if free < need + FREE_SPACE_MARGIN:
+        raise OutputError(
+            f"not enough free space for the {what} in {folder}: about {(need + FREE_SPACE_MARGIN) / 2**20:.0f} MB "
+            f"needed, {free / 2**20:.0f} MB free",
+            hint="free disk space there, or write elsewhere with -o",
+        )
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this id exists (on this machine)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # it exists, owned by someone else
+    return True
+
+
+class FolderLock:
+    """An exclusive lock on an output folder for one build: ``OUT/.brachyprep.lock`` holds the PID while
+    the build runs and is removed after it.
+
+    ``fcntl.flock`` where available (released by the kernel when the process dies, so a killed build
+    never leaves a stale lock: the file it leaves is locked by no one); a second build into the same
+    folder is refused with the holder's PID.  After locking, the file must still be the one at the path
+    (a finishing build may have removed it in between), else the lock is taken again.
+    """
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder)
+        self.path = self.folder / LOCK_NAME
+        self._fd: int | None = None
+
+    def __enter__(self) -> FolderLock:
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - not POSIX: no lock (documented)
+            return self
+        while True:
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as exc:
+                raise output_error(exc, self.folder, "build lock") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                try:
+                    holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+                finally:
+                    os.close(fd)
+                raise OutputError(
+                    f"{self.folder} is being written by another brachyprep process (pid {holder})",
+                    hint="wait for it to finish, or build into another folder with -o",
+                ) from None
+            try:
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)  # locked a file another build just removed: lock the current one
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._fd = fd
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._fd is not None:
+            with contextlib.suppress(OSError):
+                self.path.unlink()  # while still locked, so no one can have locked this file meanwhile
+            os.close(self._fd)
+            self._fd = None
+
+
+def remove_stale_temporaries(folder: Path, pattern: str) -> int:
+    """Remove files matching ``pattern`` in ``folder`` whose writer (the PID in the name's second-to-last
+    dot-separated field) is gone; returns how many.  Names without a PID are left alone."""
+    removed = 0
+    for p in Path(folder).glob(pattern):
+        try:
+            pid = int(p.name.split(".")[-2])
+        except (ValueError, IndexError):
+            continue
+        if pid != os.getpid() and not pid_alive(pid):
+            with contextlib.suppress(OSError):
+                p.unlink()
+                removed += 1
+                log.info("removed %s, left by an interrupted process (pid %d)", p, pid)
+    return removed
 
 
 def _file_mode() -> int:
@@ -27,7 +184,7 @@ def atomic_path(target: Path) -> Iterator[Path]:
     """
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".part", dir=target.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=f".{os.getpid()}.part", dir=target.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:

@@ -19,6 +19,7 @@ Stages never touch the file system; this module does, for them:
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -34,7 +35,15 @@ from typing import Any, Protocol
 
 from brachyprep.pipeline.engine import dag
 from brachyprep.pipeline.engine.cache import ArtifactStore
-from brachyprep.pipeline.engine.fsutil import atomic_write_bytes, atomic_write_text
+from brachyprep.pipeline.engine.fsutil import (
+    FS_ERRNOS,
+    FolderLock,
+    atomic_write_bytes,
+    atomic_write_text,
+    ensure_writable,
+    output_error,
+    remove_stale_temporaries,
+)
 from brachyprep.pipeline.engine.privacy import redact
 from brachyprep.pipeline.engine.scene import Scene, canonical_json
 from brachyprep.runtime.errors import BrachyprepError, ConfigError, InternalError
@@ -190,11 +199,34 @@ def run_build(
     redact_paths : strings replaced in ``build.json`` (the patient folder's path -> a token); UIDs in
         it are always hashed (:func:`~brachyprep.pipeline.engine.privacy.redact`).
     """
+    outdir = ensure_writable(Path(outdir), "build output")
+    with FolderLock(outdir):  # one build per output folder at a time; a second one is refused
+        return _run_build(
+            source, scene, outdir, cache_dir, force, until, jobs, hooks, stages, extra_record, redact_paths
+        )
+
+
+def _run_build(
+    source: Source,
+    scene: Scene,
+    outdir: Path,
+    cache_dir: Path | None,
+    force: bool,
+    until: str | None,
+    jobs: int,
+    hooks: RunnerHooks | None,
+    stages: dict[str, dag.Stage] | None,
+    extra_record: dict[str, Any] | None,
+    redact_paths: dict[str, str] | None,
+) -> BuildResult:
     stages = dag.STAGES if stages is None else stages
     hooks = hooks or RunnerHooks()
-    outdir = Path(outdir)
-    outdir.mkdir(parents=True, exist_ok=True)
-    store = ArtifactStore(Path(cache_dir) if cache_dir is not None else outdir / CACHE_DIR_NAME)
+    store = ArtifactStore(
+        ensure_writable(
+            Path(cache_dir) if cache_dir is not None else outdir / CACHE_DIR_NAME, "stage cache", create=False
+        )
+    )
+    remove_stale_temporaries(outdir, ".*.part")  # atomic writes a killed build left (we hold the lock)
 
     order = dag.stage_order(stages)
     if until is not None:
@@ -248,6 +280,11 @@ def run_build(
             except BrachyprepError:
                 rec.status = "failed"
                 raise
+            except OSError as exc:
+                rec.status = "failed"
+                if exc.errno in FS_ERRNOS:  # the disk or the folder, not the input nor a bug
+                    raise output_error(exc, exc.filename or outdir, f"'{name}' stage's output") from None
+                raise InternalError(f"stage '{name}' failed: {type(exc).__name__}: {exc}") from exc
             except Exception as exc:  # a bug, not bad input
                 rec.status = "failed"
                 raise InternalError(f"stage '{name}' failed: {type(exc).__name__}: {exc}") from exc
@@ -258,7 +295,10 @@ def run_build(
         rec.summary = summarise() if callable(summarise) else {}
         if stage.outputs is not None:
             for fname, data in stage.outputs(value).items():
-                atomic_write_bytes(outdir / fname, data)
+                try:
+                    atomic_write_bytes(outdir / fname, data)
+                except OSError as exc:
+                    raise output_error(exc, outdir, fname) from None
                 rec.outputs.append(fname)
         rec.seconds = time.perf_counter() - t0
         if measure:
@@ -283,10 +323,11 @@ def run_build(
     for rec in records.values():
         if rec.status == "pending":
             rec.status = "not-run"
+    interrupted = isinstance(error, KeyboardInterrupt)
     record = {
         "brachyprep_build": 1,
-        "status": "ok" if error is None else "failed",
-        "error": None if error is None else str(error),
+        "status": "ok" if error is None else "interrupted" if interrupted else "failed",
+        "error": None if error is None else (str(error) or "interrupted") if interrupted else str(error),
         "scene": {"source": scene.source, "sha256": scene.digest, "config": scene.data},
         "inputs": {"files": manifest, "sha256": source_digest},
         "versions": package_versions(),
@@ -300,7 +341,15 @@ def run_build(
     }
     text = json.dumps(record, indent=1, sort_keys=False, default=str)
     paths = {json.dumps(k)[1:-1]: json.dumps(v)[1:-1] for k, v in (redact_paths or {}).items()}
-    path = atomic_write_text(outdir / BUILD_JSON, redact(text, paths) + "\n")
+    try:
+        path = atomic_write_text(outdir / BUILD_JSON, redact(text, paths) + "\n")
+    except OSError as exc:  # a full disk: at least leave no earlier record claiming success
+        with contextlib.suppress(OSError):
+            (outdir / BUILD_JSON).unlink()
+        log.error("cannot write %s (%s); removed the earlier one", outdir / BUILD_JSON, exc.strerror or exc)
+        if error is None:
+            raise output_error(exc, outdir, BUILD_JSON) from None
+        path = outdir / BUILD_JSON
     if error is not None:
         if isinstance(error, BrachyprepError):
             error.build_json = path  # the failed build's record, for the CLI's --json error object
@@ -341,9 +390,19 @@ def _schedule(order: list[str], stages: dict[str, dag.Stage], run_one: Callable[
     with cf.ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="stage") as pool:
         pending = list(order)
         while pending or running:
-            for name in [n for n in pending if deps[n] <= done][: max(0, jobs - len(running))]:
+            ready = [n for n in pending if deps[n] <= done]
+            if not running and ready and stages[ready[0]].sink:
+                # a sink (the bundle writer) runs alone, in the main thread: a signal then interrupts its
+                # write (Python delivers signals to the main thread only) instead of waiting for it
+                pending.remove(ready[0])
+                run_one(ready[0])
+                done.add(ready[0])
+                continue
+            for name in ready[: max(0, jobs - len(running))]:
                 pending.remove(name)
                 running[pool.submit(run_one, name)] = name
+            if not running:
+                continue
             finished, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
             for fut in finished:
                 name = running.pop(fut)

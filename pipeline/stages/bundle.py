@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from brachyprep.pipeline.engine.dag import register_stage
+from brachyprep.pipeline.engine.fsutil import check_free_space, output_error, remove_stale_temporaries, sha256_file
 from brachyprep.pipeline.engine.privacy import SALT_ENV, site_hmac
 from brachyprep.pipeline.engine.scene import Scene, canonical_json
 from brachyprep.pipeline.geometry.contours import ContourSet
@@ -46,7 +47,7 @@ from brachyprep.pipeline.stages.template import TemplatePlacement
 from brachyprep.pipeline.stages.tile import SurfaceSet
 from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, FORMAT, FORMAT_VERSION, Dims, dtype_ok, match_entry, sha256_of
 from brachyprep.runtime.bundlecheck import ATTRIBUTES_DIGEST, attributes_digest
-from brachyprep.runtime.errors import BundleFormatError, InternalError
+from brachyprep.runtime.errors import InternalError
 from brachyprep.runtime.tolerances import tol
 
 __all__ = ["BundleConfig", "BundleInfo", "bundle", "configure", "write_bundle", "study_hash", "SALT_ENV"]
@@ -85,6 +86,7 @@ class BundleInfo:
     datasets: int
     sizes_mb: dict
     warnings: tuple[str, ...] = ()
+    sha256: str = ""  # of the whole file, so a cached bundle is reused only while its bytes are unchanged
 
     def summary(self) -> dict:
         return {
@@ -370,27 +372,37 @@ def write_bundle(
 
 
 def _remove_stale(outdir: Path) -> None:
-    for p in Path(outdir).glob(f".{BUNDLE_FILE_NAME}.*.tmp"):
-        try:
-            pid = int(p.name.split(".")[-2])
-        except ValueError:
-            continue
-        if pid != os.getpid():
-            p.unlink(missing_ok=True)
-            log.info("removed a stale temporary bundle %s (an interrupted build)", p.name)
+    """Temporary bundles that killed builds left (``.bundle.vtkhdf.<pid>.tmp`` whose process is gone)."""
+    remove_stale_temporaries(outdir, f".{BUNDLE_FILE_NAME}.*.tmp")
+
+
+def estimated_bytes(mesh: TetMesh, kinv: KinvResult, tags: VoxelTags, contours: ContourSet) -> int:
+    """An upper bound on the bundle's size (bytes): its arrays uncompressed (gzip makes the file smaller)."""
+    arrays = [mesh.points, mesh.tets, kinv.block, kinv.K.data, kinv.K.indices, kinv.K.indptr, tags.element]
+    arrays += [tags.weights]
+    if kinv.tets10 is not None:
+        arrays.append(kinv.tets10)
+    if contours.images is not None:
+        arrays.append(contours.images.pixels)
+    total = sum(np.asarray(a).size * 8 for a in arrays)  # written as 8-byte values at most
+    return int(total + 4 * len(mesh.tets) * 8 + (1 << 20))  # + node-element map, + strings and headers
 
 
 def intact(info: BundleInfo, outdir) -> bool:
-    """The bundle a cached BundleInfo describes is still in ``outdir``, unchanged (key and size)."""
+    """The bundle a cached BundleInfo describes is still in ``outdir``, unchanged: same size, build key and
+    SHA-256 of the whole file (~0.3 s for the sample's 115 MB), so a bundle whose K^-1 chunks were altered in
+    place is written again, not served."""
     import h5py
 
     p = Path(outdir) / info.file
     try:
-        if p.stat().st_size != info.size_bytes:
+        if p.stat().st_size != info.size_bytes or not info.sha256:
             return False
         with h5py.File(p, "r") as f:
             key = f.attrs.get("build_key", b"")
-            return (key.decode() if isinstance(key, bytes) else str(key)) == info.key
+            if (key.decode() if isinstance(key, bytes) else str(key)) != info.key:
+                return False
+        return sha256_file(p) == info.sha256
     except (OSError, ValueError):
         return False
 
@@ -413,7 +425,7 @@ def provenance_record(ctx) -> dict:
     "bundle",
     inputs=("extract", "tile", "renumber", "kinv", "tag", "report", "template"),
     configure=configure,
-    version="2",
+    version="3",
     sink=True,
     intact=intact,
 )
@@ -433,6 +445,7 @@ def bundle(
     t0 = time.perf_counter()
     out = Path(ctx.outdir) / BUNDLE_FILE_NAME
     _remove_stale(ctx.outdir)
+    check_free_space(ctx.outdir, estimated_bytes(m, kinv, tags, contours), "bundle")
     try:
         count, sizes = write_bundle(
             out,
@@ -450,12 +463,17 @@ def bundle(
             compression=cfg.compression,
         )
     except OSError as exc:
-        raise BundleFormatError(
-            f"cannot write {out}: {exc}", hint="check free disk space and permissions of the output folder"
-        ) from None
+        raise output_error(exc, ctx.outdir, "bundle") from None
     seconds = time.perf_counter() - t0
     size = out.stat().st_size
+    digest = sha256_file(out)
     log.info("bundle: %s, %.1f MB, %d datasets, %.2f s", out.name, size / 2**20, count, seconds)
     return BundleInfo(
-        file=out.name, key=ctx.key, size_bytes=size, write_seconds=seconds, datasets=count, sizes_mb=sizes
+        file=out.name,
+        key=ctx.key,
+        size_bytes=size,
+        write_seconds=seconds,
+        datasets=count,
+        sizes_mb=sizes,
+        sha256=digest,
     )

@@ -248,7 +248,7 @@ def regenerate(target) -> dict:
     """
     from pathlib import Path
 
-    from brachyprep.pipeline.engine.fsutil import atomic_write_bytes
+    from brachyprep.pipeline.engine.fsutil import atomic_write_bytes, output_error
     from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, open_bundle
     from brachyprep.runtime.errors import BundleFormatError
 
@@ -290,8 +290,11 @@ def regenerate(target) -> dict:
     pts = m["points"]
     box = np.stack([pts.min(axis=0), pts.max(axis=0)])
     data, page = build_report(pts, m["tets"], m["region"], m["region_names"], m["interfaces"], box, warnings)
-    atomic_write_bytes(outdir / "quality.json", (json.dumps(data, indent=1) + "\n").encode())
-    atomic_write_bytes(outdir / "quality.html", page)
+    try:
+        atomic_write_bytes(outdir / "quality.json", (json.dumps(data, indent=1) + "\n").encode())
+        atomic_write_bytes(outdir / "quality.html", page)
+    except OSError as exc:
+        raise output_error(exc, outdir, "quality report") from None
     return data
 
 
