@@ -507,11 +507,13 @@ class Bundle:
     (:func:`~brachyprep.runtime.bundlecheck.walk`: no link, storage or virtual dataset that
     reaches outside the file, no declared size the stored bytes cannot hold, bounded attribute
     sizes and object count), the checksum over all attributes and every layout attribute's
-    bounds (``/needle``'s sections, length, modulus ...).  Datasets are checked on first use:
+    bounds (``/needle``'s sections, length, modulus ...): 0.07 s on the sample.  Datasets are checked
+    on first use:
     ``read(path)`` returns a whole dataset after its SHA-256, finiteness and bounds are checked;
     ``dataset(path)`` returns the lazy h5py dataset for partial reads (the simulator's rows of
     ``/fem/kinv/block``, TRUS's tag slices) after the same checks over the whole dataset, streamed
-    in row blocks (K^-1 of the sample, 12 MB: ~0.03 s; the tag weights, 118 MB gzip: ~0.9 s).
+    in row blocks (K^-1 of the sample, 12 MB: 0.03 s; the tag weights, 113 MB gzip: 0.9 s;
+    benchmarks/results_bundle.md).
     Every failure is a :class:`BundleFormatError`.  Use as a context manager or call :meth:`close`.
     """
 

@@ -390,7 +390,7 @@ def estimated_bytes(mesh: TetMesh, kinv: KinvResult, tags: VoxelTags, contours: 
 
 def intact(info: BundleInfo, outdir) -> bool:
     """The bundle a cached BundleInfo describes is still in ``outdir``, unchanged: same size, build key and
-    SHA-256 of the whole file (~0.3 s for the sample's 115 MB), so a bundle whose K^-1 chunks were altered in
+    SHA-256 of the whole file (0.12 s for the sample's 115 MB), so a bundle whose K^-1 chunks were altered in
     place is written again, not served."""
     import h5py
 
