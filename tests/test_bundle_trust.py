@@ -188,3 +188,15 @@ def test_the_intact_sample_opens_and_its_checks_pass(sample_bundle):
         assert b.dataset("/fem/kinv/block").shape[0] == 3 * len(b.points)
         assert len(b.read("/regions/names")) == 4
     assert validate(sample_bundle).ok
+
+
+def test_a_1_3_bundle_without_the_attribute_checksum_is_read_a_1_4_one_is_refused(copy):
+    with h5py.File(copy, "r+") as f:
+        del f.attrs[ATTRIBUTES_DIGEST]
+    with pytest.raises(BundleFormatError, match="root attribute attributes_sha256 is missing"):
+        open_bundle(copy)
+    with h5py.File(copy, "r+") as f:
+        f.attrs["format_version"] = "1.3.0"  # written before the checksum existed: bounds still hold it
+    with open_bundle(copy) as b:
+        assert b.format_version == "1.3.0" and len(b.points) > 0
+    assert validate(copy).ok

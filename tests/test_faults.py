@@ -12,13 +12,14 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 from helpers import SLOW_BUNDLE_WRITER
 
 from brachyprep.cli.main import main
-from brachyprep.pipeline.engine.cache import ArtifactStore
+from brachyprep.pipeline.engine.cache import STALE_TEMPORARY_AGE, ArtifactStore
 from brachyprep.pipeline.engine.fsutil import FolderLock
 from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, validate
 from brachyprep.samples.generate import sample_dir
@@ -154,11 +155,16 @@ def test_temporaries_of_dead_processes_are_removed_live_ones_kept(tmp_path):
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     dead_pid = int(dead.stdout)
     stale = folder / f".k.abc123.{dead_pid}.tmp"
-    stale.write_bytes(b"x" * 1000)  # a cache write killed with -9
+    stale.write_bytes(b"x" * 1000)  # a cache write killed with -9 ...
+    recent = folder / f".k.ghi789.{dead_pid}.tmp"  # ... and one of a PID dead here: maybe another host's
+    recent.write_bytes(b"z")
+    old = time.time() - 2 * STALE_TEMPORARY_AGE
+    os.utime(stale, (old, old))
     live = folder / f".k.def456.{os.getppid()}.tmp"  # another process still writing
     live.write_bytes(b"y")
+    os.utime(live, (old, old))
     store.save("s", "k", {"a": 1})
-    assert not stale.exists() and live.exists()
+    assert not stale.exists() and recent.exists() and live.exists()
     out = tmp_path / "out"
     out.mkdir()
     part = out / f".build.json.xyz.{dead_pid}.part"

@@ -7,7 +7,8 @@ An entry is one file ``<root>/<stage>/<key>.art``::
 
 where ``payload`` is the pickled artifact.  Writes go to a temporary file in the
 same folder (``.<key>.<random>.<pid>.tmp``) and are renamed into place, so a reader sees a whole entry
-or none; a temporary whose writer is gone (killed mid-write) is removed by the next save there.
+or none; a temporary whose writer is gone (killed mid-write) and that is an hour old is removed by the next
+save there.
 A truncated or corrupted entry (bad magic, wrong length, checksum mismatch,
 unpicklable) is reported, deleted and treated as a miss, never served.
 
@@ -55,6 +56,8 @@ _HEADER = struct.Struct("<8s32s32sQ")
 #: the environment variable naming the cache key file
 KEY_ENV = "BRACHYPREP_CACHE_KEY"
 _KEY_BYTES = 32
+#: seconds after which a cache temporary of a dead process is removed
+STALE_TEMPORARY_AGE = 3600.0
 _process_key: bytes | None = None
 
 #: what a cache payload may name besides dataclass/enum types: numpy's and scipy's reconstructors
@@ -253,7 +256,9 @@ class ArtifactStore:
         path = self.path(stage, key)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            remove_stale_temporaries(path.parent, ".*.tmp")  # a writer killed mid-entry leaves its temporary
+            # a writer killed mid-entry leaves its temporary (an hour old at least: the folder may be shared
+            # with other machines, whose PIDs look dead here)
+            remove_stale_temporaries(path.parent, ".*.tmp", min_age=STALE_TEMPORARY_AGE)
             fd, tmp = tempfile.mkstemp(prefix=f".{key}.", suffix=f".{os.getpid()}.tmp", dir=path.parent)
             try:
                 with os.fdopen(fd, "wb") as fh:

@@ -151,16 +151,22 @@ class FolderLock:
             self._fd = None
 
 
-def remove_stale_temporaries(folder: Path, pattern: str) -> int:
+def remove_stale_temporaries(folder: Path, pattern: str, *, min_age: float = 0.0) -> int:
     """Remove files matching ``pattern`` in ``folder`` whose writer (the PID in the name's second-to-last
-    dot-separated field) is gone; returns how many.  Names without a PID are left alone."""
+    dot-separated field) is gone and that were last written ``min_age`` seconds ago or more; returns how
+    many.  Names without a PID are left alone.  (A folder shared between machines, such as a cache on
+    NFS, sees other hosts' PIDs as dead: its callers pass a ``min_age`` no write lasts.)"""
+    import time
+
     removed = 0
+    now = time.time()
     for p in Path(folder).glob(pattern):
         try:
             pid = int(p.name.split(".")[-2])
-        except (ValueError, IndexError):
+            age = now - p.stat().st_mtime
+        except (ValueError, IndexError, OSError):
             continue
-        if pid != os.getpid() and not pid_alive(pid):
+        if pid != os.getpid() and age >= min_age and not pid_alive(pid):
             with contextlib.suppress(OSError):
                 p.unlink()
                 removed += 1
