@@ -50,6 +50,7 @@ __all__ = [
     "bundle_path",
     "layout",
     "sha256_of",
+    "numeric_hasher",
     "match_entry",
     "Dims",
     "validate",
@@ -90,16 +91,25 @@ def _is_string_dtype(dt: np.dtype) -> bool:
     return dt.kind in "OSU" or h5py.check_string_dtype(dt) is not None
 
 
+def numeric_hasher(dtype: np.dtype) -> tuple[Any, np.dtype]:
+    """The SHA-256 state that :func:`sha256_of` starts a numeric array of ``dtype`` with (its dtype
+    header), and the little-endian dtype its bytes are hashed in; feed it C-order blocks to hash a
+    dataset piece by piece (:func:`~brachyprep.runtime.bundlecheck.stream_digest`)."""
+    dtype = np.dtype(dtype)
+    h = hashlib.sha256(str(dtype.newbyteorder("<") if dtype.byteorder == ">" else dtype.str).encode())
+    return h, dtype.newbyteorder("<")
+
+
 def sha256_of(values: Any) -> str:
     """SHA-256 of a dataset's values: little-endian C-order bytes; strings UTF-8, each + NUL."""
     a = np.asarray(values)
-    h = hashlib.sha256()
     if a.dtype.kind in "OSU":
+        h = hashlib.sha256()
         for s in a.reshape(-1):
             h.update((s.decode() if isinstance(s, bytes) else str(s)).encode() + b"\0")
     else:
-        h.update(str(a.dtype.newbyteorder("<") if a.dtype.byteorder == ">" else a.dtype.str).encode())
-        h.update(np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes())
+        h, le = numeric_hasher(a.dtype)
+        h.update(np.ascontiguousarray(a, dtype=le).tobytes())
     return h.hexdigest()
 
 
@@ -197,9 +207,14 @@ def dtype_ok(spec: str, dt: np.dtype) -> bool:
     return np.dtype(dt).name in allowed
 
 
-def _major(version: str) -> int | None:
+def _semver(version: str) -> tuple[int, int, int] | None:
     m = re.match(r"^(\d+)\.(\d+)\.(\d+)", str(version))
-    return int(m.group(1)) if m else None
+    return (int(m.group(1)), int(m.group(2)), int(m.group(3))) if m else None
+
+
+def _major(version: str) -> int | None:
+    v = _semver(version)
+    return v[0] if v else None
 
 
 def _attr_str(v: Any) -> str:
@@ -255,16 +270,11 @@ def _attribute_problems(path: str, obj, entry: dict) -> list[str]:
     return out
 
 
-def _version_tuple(version: str) -> tuple[int, ...]:
-    m = re.match(r"^(\d+)\.(\d+)\.(\d+)", str(version))
-    return tuple(int(x) for x in m.groups()) if m else (0, 0, 0)
-
-
 def _digest_problem(f, w: Walk, version: str) -> str | None:
     """The root attribute ``attributes_sha256`` against the file's attributes (required from 1.4.0 on)."""
     stored = _attr_str(f.attrs.get(ATTRIBUTES_DIGEST, ""))
     if not stored:
-        if _version_tuple(version) >= (1, 4, 0):
+        if (_semver(version) or (0, 0, 0)) >= (1, 4, 0):
             return f"root attribute {ATTRIBUTES_DIGEST} is missing (bundles of format 1.4.0 and later carry it)"
         return None
     if attributes_digest(f, w) != stored:

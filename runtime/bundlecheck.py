@@ -80,7 +80,7 @@ def _dataset_problem(ds) -> str | None:
     return None
 
 
-def _attribute_problems(path: str, obj, out: list[str]) -> None:
+def _attribute_size_problems(path: str, obj, out: list[str]) -> None:
     for name in obj.attrs:
         size = obj.attrs.get_id(name).get_storage_size()
         if size > tol.bundle_max_attribute_bytes:
@@ -92,7 +92,7 @@ def walk(f) -> Walk:
     import h5py
 
     w = Walk()
-    _attribute_problems("/", f, w.problems)
+    _attribute_size_problems("/", f, w.problems)
     stack: list[tuple[str, Any, int]] = [("/", f, 0)]
     count = 0
     while stack:
@@ -110,7 +110,7 @@ def walk(f) -> Walk:
                 w.problems.append(f"{path}: is {kind} (a bundle holds only its own objects)")
                 continue
             obj = group[name]
-            _attribute_problems(path, obj, w.problems)
+            _attribute_size_problems(path, obj, w.problems)
             if isinstance(obj, h5py.Group):
                 if depth + 1 >= tol.bundle_max_depth:
                     w.problems.append(
@@ -167,10 +167,11 @@ def stream_digest(ds) -> Streamed:
     Raises OSError when HDF5 cannot read a chunk (fletcher32 mismatch, bad compression).
     """
 
+    from brachyprep.runtime.bundle import numeric_hasher
+
     if ds.dtype.kind in "OSU" or ds.ndim == 0:
         return summarize(ds[()])
-    dt = ds.dtype.newbyteorder("<") if ds.dtype.byteorder == ">" else ds.dtype
-    h = hashlib.sha256(str(dt.str).encode())
+    h, dt = numeric_hasher(ds.dtype)
     out = Streamed("")
     row_bytes = max(1, int(np.prod(ds.shape[1:], dtype=np.int64)) * ds.dtype.itemsize)
     step = max(1, tol.bundle_stream_bytes // row_bytes)

@@ -16,6 +16,7 @@ __all__ = [
     "signed_volumes",
     "edge_lengths",
     "right_handed",
+    "jacobians",
     "inverse_jacobians",
     "weights",
     "barycentric",
@@ -66,11 +67,17 @@ def right_handed(
     return tets, int(neg.sum())
 
 
-def inverse_jacobians(corners: np.ndarray) -> np.ndarray:
-    """(k, 3, 3) inverses of the tets' Jacobians [p1 - p0, p2 - p0, p3 - p0] (as columns), from their
-    corner positions (k, 4, 3) mm: row i is the gradient (1/mm) of corner i+1's barycentric weight."""
+def jacobians(corners: np.ndarray) -> np.ndarray:
+    """(k, 3, 3) the tets' Jacobians [p1 - p0, p2 - p0, p3 - p0] (as columns), mm, from their corner
+    positions (k, 4, 3) mm."""
     c = np.asarray(corners, float)
-    return np.linalg.inv(np.stack([c[:, 1] - c[:, 0], c[:, 2] - c[:, 0], c[:, 3] - c[:, 0]], axis=2))
+    return np.stack([c[:, 1] - c[:, 0], c[:, 2] - c[:, 0], c[:, 3] - c[:, 0]], axis=2)
+
+
+def inverse_jacobians(corners: np.ndarray) -> np.ndarray:
+    """(k, 3, 3) inverses of the tets' Jacobians (:func:`jacobians`), from their corner positions
+    (k, 4, 3) mm: row i is the gradient (1/mm) of corner i+1's barycentric weight."""
+    return np.linalg.inv(jacobians(corners))
 
 
 def weights(inv: np.ndarray, p0: np.ndarray, x: np.ndarray) -> np.ndarray:

@@ -207,6 +207,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         self.friction = b.read("/regions/friction_per_mm").astype(float)
         self.puncture = b.read("/regions/puncture_force").astype(float)
         self.box = b.read("/mesh/box")
+        self._max_depth: dict[str, float] = {}  # hole -> deepest tip depth in the tissue (max_depth)
         na = b.attrs("/needle")
         self.needle_kind = needle
         self.needle = needle_model or NeedleModel.build(
@@ -345,15 +346,18 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
 
     def max_depth(self, hole: str) -> float:
         """The deepest tip depth (mm past the entry face) at which a straight path through ``hole`` is still
-        in the tissue; ConfigError if the path misses the tissue altogether."""
-        xy = self.hole_xy(hole)
-        chord = vertical_chord(self.points, self.tets, xy)
-        if chord is None:
-            raise ConfigError(
-                f"template hole '{hole}' at x, y = {xy[0]:.1f}, {xy[1]:.1f} mm: its path misses the tissue",
-                hint=f"holes over the target: {' '.join(self.holes_over_target)}",
-            )
-        return chord[1] - float(self.box[0, 2])
+        in the tissue; ConfigError if the path misses the tissue altogether.  Computed once per hole."""
+        key = str(hole).strip()
+        if key not in self._max_depth:
+            xy = self.hole_xy(hole)
+            chord = vertical_chord(self.points, self.tets, xy)
+            if chord is None:
+                raise ConfigError(
+                    f"template hole '{hole}' at x, y = {xy[0]:.1f}, {xy[1]:.1f} mm: its path misses the tissue",
+                    hint=f"holes over the target: {' '.join(self.holes_over_target)}",
+                )
+            self._max_depth[key] = chord[1] - float(self.box[0, 2])
+        return self._max_depth[key]
 
     @property
     def holes_over_target(self) -> list[str]:

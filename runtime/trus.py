@@ -35,7 +35,7 @@ from scipy import ndimage
 from brachyprep.runtime.bundle import Bundle
 from brachyprep.runtime.errors import BundleFormatError, ConfigError
 from brachyprep.runtime.fem import subdivide_tet10, tet10_shape
-from brachyprep.runtime.geometry import face_neighbours
+from brachyprep.runtime.geometry import face_neighbours, jacobians
 from brachyprep.runtime.tolerances import tol
 
 __all__ = ["TrusSynthesizer", "face_neighbours"]
@@ -259,7 +259,7 @@ class TrusSynthesizer:
             # A deformed tet squashed flat (or inverted through flat) holds no pixel: its Jacobian is singular
             # (np.linalg.inv raised LinAlgError on it).  It gets tables that place every pixel outside it, so
             # pixels walk on to a neighbour; the rest are inverted as usual.
-            J = np.stack([pd[:, 1] - pd[:, 0], pd[:, 2] - pd[:, 0], pd[:, 3] - pd[:, 0]], axis=2)
+            J = jacobians(pd)
             scale = np.einsum("kij,kij->k", J, J) ** 1.5  # ~ edge length^3
             flat = ~(np.abs(np.linalg.det(J)) > tol.trus_flat_volume * scale)
             if flat.any():

@@ -59,6 +59,7 @@ _KEY_BYTES = 32
 #: seconds after which a cache temporary of a dead process is removed
 STALE_TEMPORARY_AGE = 3600.0
 _process_key: bytes | None = None
+_keys: dict[Path, bytes] = {}  # key file -> its key, read once per process
 
 #: what a cache payload may name besides dataclass/enum types: numpy's and scipy's reconstructors
 _ALLOWED = {
@@ -117,8 +118,11 @@ def cache_key() -> bytes:
     """
     global _process_key
     path = _key_path()
+    if path in _keys:
+        return _keys[path]
     try:
-        return _read_or_make_key(path)
+        _keys[path] = _read_or_make_key(path)
+        return _keys[path]
     except OSError as exc:
         if _process_key is None:
             log.warning(

@@ -280,13 +280,10 @@ def _run_build(
             except BrachyprepError:
                 rec.status = "failed"
                 raise
-            except OSError as exc:
+            except Exception as exc:  # a bug, not bad input, unless the disk or the folder failed
                 rec.status = "failed"
-                if exc.errno in FS_ERRNOS:  # the disk or the folder, not the input nor a bug
+                if isinstance(exc, OSError) and exc.errno in FS_ERRNOS:
                     raise output_error(exc, exc.filename or outdir, f"'{name}' stage's output") from None
-                raise InternalError(f"stage '{name}' failed: {type(exc).__name__}: {exc}") from exc
-            except Exception as exc:  # a bug, not bad input
-                rec.status = "failed"
                 raise InternalError(f"stage '{name}' failed: {type(exc).__name__}: {exc}") from exc
             saved = store.save(name, rec.key, value)
             rec.digest, rec.status = saved.digest, "ran"

@@ -350,7 +350,6 @@ def write_bundle(
             w.group("/provenance")
             w.put("/provenance/record_json", json.dumps(provenance, sort_keys=True, default=str))
             count = w.count
-            f.flush()
             f.attrs[ATTRIBUTES_DIGEST] = attributes_digest(f)  # last: it covers every other attribute
             sizes = {}
             for name, obj in f.items():
@@ -389,21 +388,13 @@ def estimated_bytes(mesh: TetMesh, kinv: KinvResult, tags: VoxelTags, contours: 
 
 
 def intact(info: BundleInfo, outdir) -> bool:
-    """The bundle a cached BundleInfo describes is still in ``outdir``, unchanged: same size, build key and
-    SHA-256 of the whole file (0.12 s for the sample's 115 MB), so a bundle whose K^-1 chunks were altered in
-    place is written again, not served."""
-    import h5py
-
+    """The bundle a cached BundleInfo describes is still in ``outdir``, unchanged: same size and SHA-256 of the
+    whole file (0.12 s for the sample's 115 MB; the hash covers the build key stored in it), so a bundle whose
+    K^-1 chunks were altered in place is written again, not served."""
     p = Path(outdir) / info.file
     try:
-        if p.stat().st_size != info.size_bytes or not info.sha256:
-            return False
-        with h5py.File(p, "r") as f:
-            key = f.attrs.get("build_key", b"")
-            if (key.decode() if isinstance(key, bytes) else str(key)) != info.key:
-                return False
-        return sha256_file(p) == info.sha256
-    except (OSError, ValueError):
+        return bool(info.sha256) and p.stat().st_size == info.size_bytes and sha256_file(p) == info.sha256
+    except OSError:
         return False
 
 
