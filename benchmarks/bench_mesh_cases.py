@@ -63,21 +63,31 @@ def cases(eclipse: Path | None, oncentra: Path | None = None) -> list[tuple[str,
         ("sample, no repair", None, {"mesh": {"repair": False}}),
         ("sample, box.far_element_size 60", None, {"box": {"far_element_size": 60.0}}),
         ("sample, delaunay", None, {"mesh": {"algorithm": "delaunay"}}),
-        ("sample, surfaces remeshed", None, REMESH_ALL),
-        ("prostate alone, no fallback", None, {**PROSTATE_ALONE, "mesh": {"fallback": "none"}}),
+        ("sample, surfaces remeshed", None, {**REMESH_ALL, "mesh": {"adapt": "never"}}),
+        ("prostate alone, no fallback", None, {**PROSTATE_ALONE, "mesh": {"fallback": "none", "adapt": "never"}}),
         ("prostate alone, default", None, PROSTATE_ALONE),
     ]
+    never = {"mesh": {"adapt": "never"}}
     if eclipse is not None:
         out += [
             ("eclipse, cull 5 (default)", eclipse, {}),
-            ("eclipse, cull 5, no fallback", eclipse, {"mesh": {"fallback": "none"}}),
-            ("eclipse, cull 5, no repair, no fallback", eclipse, {"mesh": {"repair": False, "fallback": "none"}}),
-            ("eclipse, cull 3", eclipse, {"cull": {"threshold": 3.0}}),
-            ("eclipse, cull 2", eclipse, {"cull": {"threshold": 2.0}}),
+            ("eclipse, cull 5, MMG off", eclipse, never),
+            ("eclipse, cull 5, MMG off, no fallback", eclipse, {"mesh": {"fallback": "none", "adapt": "never"}}),
+            (
+                "eclipse, cull 5, no repair, no fallback",
+                eclipse,
+                {"mesh": {"repair": False, "fallback": "none", "adapt": "never"}},
+            ),
+            ("eclipse, cull 3, MMG off", eclipse, {"cull": {"threshold": 3.0}, **never}),
+            ("eclipse, cull 2, MMG off", eclipse, {"cull": {"threshold": 2.0}, **never}),
             ("eclipse + bladder (touching), cull 5 (default)", eclipse, ECLIPSE_BLADDER),
+            ("eclipse + bladder (touching), MMG off", eclipse, {**ECLIPSE_BLADDER, **never}),
         ]
     if oncentra is not None:
-        out += [("oncentra HR-CTV + rectum + bladder (touching), cull 5 (default)", oncentra, {})]
+        out += [
+            ("oncentra HR-CTV + rectum + bladder (touching), cull 5 (default)", oncentra, {}),
+            ("oncentra HR-CTV + rectum + bladder (touching), MMG off", oncentra, never),
+        ]
     return out
 
 
@@ -128,6 +138,8 @@ def measure(patient: Path, work: Path, overrides: dict, scene: Path | None) -> d
         }
     if "fallback" in rep:
         out["fallback"] = rep["fallback"]
+    if "adapt" in rep:
+        out["adapt"] = rep["adapt"]
     out["region_volume_change_pct"] = {
         n: v["change_pct"] for n, v in rep.get("regions", {}).items() if "change_pct" in v
     }
@@ -158,13 +170,26 @@ HEADERS = [
     "fallback",
     "remeshed: volume / Hausdorff",
     "region volume vs tiled, %",
+    "MMG: kept, poor tets; Hausdorff to tiled, mm",
     "mesh s",
 ]
 
 
+def adapt_cell(c: dict) -> str:
+    """MMG's part of a case (mesh summary 'adapt'): whether its mesh was kept, its poor tets, and each adapted
+    structure surface's measured Hausdorff distance to its tiled surface."""
+    a = c.get("adapt")
+    if not a:
+        return ""
+    if "failed" in a:
+        return "failed: " + a["failed"][:60]
+    dev = " ".join(f"{n} {v['hausdorff_mm']:.2f}" for n, v in (a.get("surfaces") or {}).items())
+    return f"{'kept' if a.get('kept') else 'not kept'}, {a.get('poor_tets')}" + (f"; {dev}" if dev else "")
+
+
 def row(name: str, c: dict) -> list:
     if "error" in c:
-        return [name, "does not build: " + c["error"][:100], *[""] * 9]
+        return [name, "does not build: " + c["error"][:100], *[""] * 10]
     rp = c.get("repair")
     fb = c.get("fallback")
     surf = "; ".join(
@@ -186,6 +211,7 @@ def row(name: str, c: dict) -> list:
         surf,
         ("shared interfaces: " if c.get("shared_interfaces") else "")
         + " ".join(f"{n} {v:+.1f}" for n, v in c.get("region_volume_change_pct", {}).items()),
+        adapt_cell(c),
         c["mesh_seconds"],
     ]
 

@@ -11,7 +11,7 @@ from collections.abc import Sequence
 __all__ = ["machine", "machine_info", "median_time", "table"]
 
 #: The packages a benchmark script names in its header line.
-VERSIONED = ("brachyprep", "numpy", "scipy", "gmsh", "trimesh", "manifold3d", "vtk")
+VERSIONED = ("brachyprep", "numpy", "scipy", "gmsh", "mmgpy", "trimesh", "manifold3d", "vtk")
 
 
 def median_time(fn, repeats: int = 5) -> tuple[float, object]:

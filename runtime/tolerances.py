@@ -88,6 +88,18 @@ class Tolerances:
     repair_edges: int = 3
     #: At most this many node placements are optimised in all (~1 ms each on the sample's stars).
     repair_max_runs: int = 600
+    #: mesh.adapt = "auto": a first mesh with more tets outside the repair window than this goes to MMG
+    #: at once (the repair's local moves mend a handful: the sample's 13; they take 15 s over the Eclipse
+    #: phantom's 279 and leave 36); with fewer, MMG is tried only if the repair leaves some.
+    adapt_poor_tets: int = 30
+    #: MMG's Hausdorff bound on a structure's surface is at most this times its thickness, 3 V / A (a 2 mm
+    #: urethra: 1.5 mm thick, 0.15 mm); and an adapted mesh whose structure volume moved by more than
+    #: adapt_volume_change_pct (%) from the first mesh's is not kept.
+    adapt_hausdorff_thickness: float = 0.1
+    adapt_volume_change_pct: float = 2.0
+    #: Surface nodes on an edge whose two triangles' planes meet at more than this (degrees), or on a rim
+    #: where three or more surface triangles share an edge, never slide (mesh repair with slide=True).
+    repair_feature_angle: float = 30.0
     #: Structures closer than this (mm) touch: the mesher would need a shared interface.
     touch_gap: float = 1e-3
     #: Vertices of the arrangement's pieces this close are one vertex (mm): the cut curves are computed once

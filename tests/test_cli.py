@@ -186,12 +186,13 @@ def test_build_the_eclipse_phantom_end_to_end_and_with_its_touching_bladder(tmp_
     quality = json.loads((tmp_path / "o" / "quality.json").read_text())
     assert quality["overall"]["inverted"] == 0 and all(c["conforming"] for c in quality["conformity"].values())
     assert any("no image series" in w for w in out["warnings"])
-    # culled at the thesis's 5 mm, the clinical surfaces leave poor tets: said in the build's own output and in
-    # the report
-    poor = [w for w in out["warnings"] if "tets are still outside the repair window" in w]
-    assert (
-        len(poor) == 1 and "lower cull.threshold" in poor[0] and poor[0].removeprefix("mesh: ") in quality["warnings"]
-    )
+    # culled at the thesis's 5 mm, gmsh alone leaves poor tets between the PTV and the rectum (1.3 mm apart); MMG's
+    # surfaces, graded to the gap, meet every target: no warning, in the build's output or the report
+    assert not [w for w in out["warnings"] + quality["warnings"] if "repair window" in w]
+    o = quality["overall"]
+    assert o["dihedral_min_deg"] >= 15.0 and o["dihedral_max_deg"] <= 150.0 and o["aspect_ratio_max"] <= 10.0
+    record = json.loads((tmp_path / "o" / "build.json").read_text())
+    assert record["stages"]["mesh"]["summary"]["surfaces"]["adapt"]["kept"]
     # the bladder touches the PTV (tile cut a 1.4 mm^3 overlap away): one shared interface, conforming
     scene.write_text(
         scene.read_text() + '[structures.bladder]\naliases = ["Bladder"]\nmaterial = "tissue"\nrequired = false\n'

@@ -166,11 +166,24 @@ def test_the_prostate_alone_falls_back_to_delaunay_and_meets_the_targets(tmp_pat
     assert len(m.points) <= 570  # the thesis's count for this case
     assert s["dihedral_min_deg"] >= 15.0 and s["dihedral_max_deg"] <= 150.0 and s["aspect_ratio_max"] <= 10.0
     assert all(c["conforming"] for c in m.conformity.values())
+    assert "adapt" not in res.artifacts["mesh"].surface_report  # the cheaper link sufficed
     none = build(
-        sample_dir(), outdir=tmp_path / "none", until="mesh", scene_overrides={**over, "mesh": {"fallback": "none"}}
+        sample_dir(),
+        outdir=tmp_path / "none",
+        until="mesh",
+        scene_overrides={**over, "mesh": {"fallback": "none", "adapt": "never"}},
     )
     assert "fallback" not in none.artifacts["mesh"].surface_report
     assert none.artifacts["mesh"].surface_report["repair"]["bad_after"] > 0
+    # without the fallback algorithm, MMG is the next link: it meets the targets too
+    mmg = build(
+        sample_dir(), outdir=tmp_path / "mmg", until="renumber", scene_overrides={**over, "mesh": {"fallback": "none"}}
+    )
+    rep = mmg.artifacts["mesh"].surface_report
+    assert rep["adapt"]["kept"] and rep["adapt"]["poor_tets"] == 0 and rep["adapt"]["poor_tets_before"] > 0
+    s = quality.summary(mmg.artifacts["renumber"].points, mmg.artifacts["renumber"].tets)
+    assert s["dihedral_min_deg"] >= 15.0 and s["dihedral_max_deg"] <= 150.0 and s["aspect_ratio_max"] <= 10.0
+    assert all(c["conforming"] for c in mmg.artifacts["renumber"].conformity.values())
 
 
 def test_repair_leaves_surfaces_regions_and_volumes_alone(tmp_path):
@@ -423,9 +436,14 @@ def test_the_eclipse_phantom_culled_at_2_mm_meets_every_quality_target(tmp_path)
 
 def test_the_patch_at_6_mm_culling_holds_triangles_and_left_poor_tets_are_warned(tmp_path):
     """Culled at 6 mm, the thesis's node patch held 3 nodes (a near-point support whose displacements were
-    3.9 times the 5 mm build's); as an area of triangles it holds whole facets whatever the culling.  One
-    tet keeps an aspect ratio over the repair's aim: a warning naming the fix."""
+    3.9 times the 5 mm build's); as an area of triangles it holds whole facets whatever the culling.  With
+    the surfaces as tiled (mesh.adapt = "never") one tet keeps an aspect ratio over the repair's aim: a
+    warning naming the fix; at the default MMG remeshes the surfaces and none is left."""
     over = {"cull": {"threshold": 6.0}, "fixed": {"method": "prostate_patch", "structures": []}}
+    res = build(sample_dir(), outdir=tmp_path / "c6d", until="mesh", scene_overrides=over)
+    assert not [w for w in res.artifacts["mesh"].warnings if "repair window" in w]
+    assert res.artifacts["mesh"].surface_report["adapt"]["kept"]
+    over["mesh"] = {"adapt": "never"}
     res = build(sample_dir(), outdir=tmp_path / "c6", until="mesh", scene_overrides=over)
     m = res.artifacts["mesh"]
     support = m.surface_report["support"]
@@ -434,6 +452,7 @@ def test_the_patch_at_6_mm_culling_holds_triangles_and_left_poor_tets_are_warned
     assert (
         poor.startswith("1 tet is still outside")
         and "aspect ratio up to 10.5" in poor
+        and 'mesh.adapt = "auto"' in poor
         and "lower cull.threshold" in poor
     )
 

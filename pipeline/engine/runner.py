@@ -68,6 +68,7 @@ _VERSIONED_PACKAGES = (
     "meshio",
     "trimesh",
     "manifold3d",
+    "mmgpy",
     "pyvista",
     "vtk",
     "jsonschema",

@@ -35,7 +35,7 @@ from brachyprep.pipeline.geometry import surfcheck
 from brachyprep.runtime.errors import MeshingError
 from brachyprep.runtime.tolerances import tol
 
-__all__ = ["Patch", "Arrangement", "arrange", "region_rule"]
+__all__ = ["Patch", "Arrangement", "arrange", "region_rule", "from_mesh", "structure_surfaces"]
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +107,36 @@ class Arrangement:
             else:
                 orphans.append(members)
         return pieces, orphans
+
+
+def from_mesh(
+    points: np.ndarray, tris: np.ndarray, inner: np.ndarray, outer: np.ndarray, region_names: Sequence[str]
+) -> tuple[Arrangement, np.ndarray]:
+    """The arrangement a volume mesh's region boundaries form (after MMG remeshed it), and its box faces.
+
+    tris (f, 3), inner (f,), outer (f,): :func:`brachyprep.pipeline.adapters.mmgio.boundary_faces` (outer -1:
+    the box's faces).  One patch per edge-connected piece of each pair of regions, named after its inner
+    region; returns (arrangement, the box's face triangles)."""
+    patches = []
+    on = outer >= 0
+    for a, b in sorted(set(zip(outer[on].tolist(), inner[on].tolist()))):
+        t = tris[on & (outer == a) & (inner == b)]
+        comp = _components(t)
+        for c in np.unique(comp):
+            patches.append(Patch(tris=t[comp == c], inner=b, outer=a, origin=region_names[b]))
+    return Arrangement(points=points, patches=tuple(patches), region_names=tuple(region_names)), tris[~on]
+
+
+def structure_surfaces(arr: Arrangement, inside: dict[str, str]) -> dict[str, list[int]]:
+    """Per structure, the patches that bound it together with what lies inside it (a urethra inside the
+    prostate is part of the prostate's solid, so the prostate's surface is its capsule, not the urethra's
+    wall): the patches between that solid and everything else, a touching neighbour's contact patch included."""
+    names = arr.region_names
+    out = {}
+    for r, n in enumerate(names[1:], start=1):
+        solid = {r} | {names.index(m) for m, c in inside.items() if c == n and m in names}
+        out[n] = [i for i, p in enumerate(arr.patches) if (p.inner in solid) != (p.outer in solid)]
+    return out
 
 
 def region_rule(order: Sequence[str], inside: dict[str, str], leaves: dict[str, str]):

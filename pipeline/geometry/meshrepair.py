@@ -10,8 +10,13 @@ local operation itself: split an interior edge of a poor tet at a new node,
 place that node where the worst dihedral of the tets around it is largest
 (Nelder-Mead over its three coordinates, from the edge midpoint), and keep the
 split only if the worst element around the edge got better.  Surface triangles
-are never touched, so interfaces stay conforming; new nodes are interior to one
-region.
+are never split, so interfaces stay conforming; new nodes are interior to one
+region.  With ``slide=True`` a surface node that is on no feature (a rim where three
+or more surface patches meet, an edge sharper than ``tol.repair_feature_angle``) may
+also move, within the surface: its position is the closest point, on the surface as
+it was handed in, to a step in its tangent plane, so the surface keeps its shape and
+both regions on it keep the node (a thin surface triangle is then widened by the node
+opposite its short edge, which no interior move can do).
 
 Input/output: points (n, 3) float64 mm; tets (k, 4) int64 (any handedness);
 region (k,) int; surface triangles (t, 3) of every interface and the box.
@@ -28,7 +33,7 @@ from brachyprep.pipeline.geometry import quality
 from brachyprep.runtime.geometry import EDGES, right_handed
 from brachyprep.runtime.tolerances import tol
 
-__all__ = ["RepairReport", "repair"]
+__all__ = ["RepairReport", "repair", "poor_count"]
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +66,12 @@ def _badness(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
             tol.repair_aspect_weight * (aspect - tol.repair_max_aspect),
         ]
     )
+
+
+def poor_count(points: np.ndarray, tets: np.ndarray) -> int:
+    """How many tets lie outside the repair's window (dihedral angles, aspect ratio; tol.repair_*)."""
+    T, _ = right_handed(np.asarray(points, float), tets, degenerate=0.0)
+    return int(np.sum(_badness(points, T) > 0))
 
 
 #: For each edge of EDGES, the two faces (opposite the other two vertices) that meet at it.
@@ -183,6 +194,145 @@ def _split_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: 
     return None
 
 
+def _closest_on(x: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """The point of the triangles tri (m, 3, 3), mm, closest to x (3,): their planes' feet where those lie
+    inside, else the closest point of their edges (vectorised, for a node's dozen reference triangles)."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    n = np.cross(b - a, c - a)
+    nn = np.einsum("mi,mi->m", n, n)
+    foot = x - (np.einsum("mi,mi->m", x - a, n) / nn)[:, None] * n
+    inside = np.ones(len(tri), bool)
+    for u, v in ((a, b), (b, c), (c, a)):
+        inside &= np.einsum("mi,mi->m", np.cross(v - u, foot - u), n) >= 0.0
+    cand = [foot[inside]]
+    for u, v in ((a, b), (b, c), (c, a)):
+        d = v - u
+        s = np.clip(np.einsum("mi,mi->m", x - u, d) / np.maximum(np.einsum("mi,mi->m", d, d), 1e-300), 0.0, 1.0)
+        cand.append(u + s[:, None] * d)
+    q = np.concatenate(cand)
+    return q[np.argmin(np.einsum("mi,mi->m", q - x, q - x))]
+
+
+class _Slider:
+    """Surface nodes that may slide within their surface (see module docstring): for each, the reference
+    triangles it may move over (its two-ring on the surface handed in) and its tangent plane."""
+
+    def __init__(self, P: np.ndarray, tris: np.ndarray, exclude: np.ndarray):
+        key = np.sort(tris, axis=1)
+        tris = tris[np.unique(key, axis=0, return_index=True)[1]]
+        self.P0, self.tris = P.copy(), tris
+        e = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
+        owner = np.tile(np.arange(len(tris)), 3)
+        ue, inv, cnt = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+        inv = inv.ravel()
+        p = P[tris]
+        fn = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+        feature = cnt != 2
+        two = np.nonzero(cnt == 2)[0]
+        order = np.argsort(inv, kind="stable")
+        starts = np.searchsorted(inv[order], two)
+        f0, f1 = owner[order][starts], owner[order][starts + 1]  # the two triangles of each manifold edge
+        # the two may be wound either way (patches of different regions): compare their lines, not their sides
+        feature[two] = np.abs(np.einsum("mi,mi->m", fn[f0], fn[f1])) < np.cos(np.radians(tol.repair_feature_angle))
+        pinned = np.zeros(len(P), bool)
+        pinned[ue[feature].ravel()] = True
+        pinned[exclude] = True
+        self.free = np.zeros(len(P), bool)
+        self.free[np.unique(tris)] = True
+        self.free &= ~pinned
+        self._vt: dict[int, np.ndarray] = {}
+        order = np.argsort(tris.ravel(), kind="stable")
+        self._flat, self._starts = order // 3, np.searchsorted(tris.ravel()[order], np.arange(len(P) + 1))
+
+    def _ring(self, v: int) -> np.ndarray:
+        return self._flat[self._starts[v] : self._starts[v + 1]]
+
+    def chart(self, v: int) -> tuple[np.ndarray, np.ndarray]:
+        """(m, 3, 3) reference triangles of node v's two-ring and (2, 3) tangent directions."""
+        one = self._ring(v)
+        two = np.unique(np.concatenate([self._ring(int(w)) for w in np.unique(self.tris[one])]))
+        p = self.P0[self.tris[one]]
+        n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]).sum(axis=0)
+        n /= max(float(np.linalg.norm(n)), 1e-300)
+        t1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+        t1 /= np.linalg.norm(t1)
+        return self.P0[self.tris[two]], np.stack([t1, np.cross(n, t1)])
+
+
+def _slide_one(P: np.ndarray, T: np.ndarray, k: int, slider: _Slider, budget: _Budget) -> tuple[int, np.ndarray] | None:
+    """Slide one surface corner of tet k within its surface to where the worst tet around it is best."""
+    for v in T[k]:
+        v = int(v)
+        if v >= len(slider.free) or not slider.free[v]:
+            continue
+        ref, tang = slider.chart(v)
+        star = T[np.any(T == v, axis=1)]
+        ids = np.unique(star)
+        local = np.searchsorted(ids, star)
+        P_loc = P[ids].copy()
+        iv = int(np.searchsorted(ids, v))
+        x_base = P[v].copy()
+
+        def place(y, ref=ref, tang=tang, x_base=x_base):
+            return _closest_on(x_base + y @ tang, ref)
+
+        def score(y, local=local, P_loc=P_loc, iv=iv):
+            P_loc[iv] = place(y)
+            return -_worst_of(P_loc[local])
+
+        y0 = np.zeros(2)
+        res = budget.minimize(score, y0, _simplex(y0, P[star]))
+        if res is not None and np.isfinite(res.fun):
+            x = place(res.x)
+            Q = P.copy()
+            Q[v] = x
+            if _acceptable(_worst_of(P[star], parts=True), _worst_of(Q[star], parts=True)) and np.sum(
+                _badness(Q, star) > 0
+            ) <= np.sum(_badness(P, star) > 0):
+                return v, x
+    return None
+
+
+def _insert_one(P: np.ndarray, T: np.ndarray, k: int, budget: _Budget) -> tuple | None:
+    """Split tet k into four at a new node inside it, placed where the worst of the four is best: the one
+    operation that mends a tet lying alone across a wide angle at a surface edge (a contact rim, where the
+    two organs' surfaces meet at nearly 180 degrees and neither edge nor node may move).  Returns as
+    :func:`_split_one`, or None."""
+    tet = T[k]
+    children = np.repeat(tet[None, :], 4, axis=0)
+    children[np.arange(4), np.arange(4)] = -1
+    P_loc = np.vstack([P[tet], np.zeros((1, 3))])
+    local = np.where(children < 0, 4, _position(tet, children))
+
+    def score(x, local=local, P_loc=P_loc):
+        P_loc[-1] = x
+        return -_worst_of(P_loc[local])
+
+    x0 = P[tet].mean(axis=0)
+    if not np.isfinite(score(x0)):
+        return None
+    res = budget.minimize(score, x0, _simplex(x0, P[tet][None]))
+    if res is None or not np.isfinite(res.fun):
+        return None
+    Q = np.vstack([P, res.x[None, :]])
+    c = np.where(children < 0, len(P), children)
+    star = np.array([k])
+    if _acceptable(_worst_of(P[T[star]], parts=True), _worst_of(Q[c], parts=True)) and np.sum(
+        _badness(Q, c) > 0
+    ) <= np.sum(_badness(P, T[star]) > 0):
+        return res.x, star, children
+    return None
+
+
+def _position(tet: np.ndarray, children: np.ndarray) -> np.ndarray:
+    """Each child corner's index among the tet's own four corners (-1 stays -1's slot, overwritten)."""
+    out = np.zeros_like(children)
+    for j in range(4):
+        out[children == tet[j]] = j
+    return out
+
+
 def _free_axes(P: np.ndarray, fixed: np.ndarray, box: np.ndarray | None, on_box: np.ndarray) -> np.ndarray:
     """(n, 3) bool: the coordinates each node may move along without changing any surface:
     none for nodes of kept surfaces, the in-plane ones for box-face nodes, all for interior nodes."""
@@ -236,12 +386,14 @@ def repair(
     box: np.ndarray | None = None,
     box_tris: np.ndarray | None = None,
     max_nodes: int | None = None,
+    slide: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, RepairReport]:
     """Improve poor tets (see module docstring) by moving free nodes and splitting interior edges.
 
     surface_tris : the triangles (t, 3) of every kept surface; their nodes never move.
     box, box_tris : the box's (2, 3) corners and its face triangles; their nodes slide within
-        their faces only.  Returns (points, tets, region, report); tets come back right-handed.
+        their faces only.  slide : surface nodes off features may move within their surface.
+        Returns (points, tets, region, report); tets come back right-handed.
     Tets that cannot be improved are left as they are (the quality report and its targets show them).
     """
     max_nodes = tol.repair_max_nodes if max_nodes is None else max_nodes
@@ -260,6 +412,11 @@ def repair(
         for a, b in ((0, 1), (1, 2), (2, 0)):
             e = np.sort(np.asarray(tri)[:, [a, b]], axis=1)
             surf_edges.update(map(tuple, e.tolist()))
+    slider = (
+        _Slider(P, np.concatenate([np.asarray(t, np.int64) for t in surface_tris]), on_box)
+        if slide and surface_tris
+        else None
+    )
     bad0 = _badness(P, T)
     d0 = quality.dihedral_angles(P, T)
     added = moved = 0
@@ -280,7 +437,17 @@ def repair(
                 hopeless[star] = False
                 moved += 1
                 continue
+            move = _slide_one(P, T, k, slider, budget) if slider is not None else None
+            if move is not None:
+                P[move[0]] = move[1]
+                star = np.nonzero(np.any(T == move[0], axis=1))[0]
+                badv[star] = _badness(P, T[star])
+                hopeless[star] = False
+                moved += 1
+                continue
         split = _split_one(P, T, R, k, surf_edges, budget) if added < max_nodes else None
+        if split is None and slide and added < max_nodes:
+            split = _insert_one(P, T, k, budget)
         if split is None:
             hopeless[k] = True
             continue
@@ -290,7 +457,7 @@ def repair(
         keep = np.ones(len(T), bool)
         keep[star] = False
         T = np.concatenate([T[keep], children])
-        R = np.concatenate([R[keep], np.tile(R[star], 2)])
+        R = np.concatenate([R[keep], np.tile(R[star], len(children) // len(star))])
         badv = np.concatenate([badv[keep], _badness(P, children)])
         hopeless = np.concatenate([hopeless[keep], np.zeros(len(children), bool)])
         added += 1

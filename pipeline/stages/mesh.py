@@ -56,7 +56,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from brachyprep.pipeline.adapters import gmshio
+from brachyprep.pipeline.adapters import gmshio, mmgio
 from brachyprep.pipeline.engine.dag import register_stage
 from brachyprep.pipeline.engine.scene import Scene
 from brachyprep.pipeline.geometry import arrangement, meshrepair, quality, surfcheck
@@ -89,6 +89,11 @@ class MeshConfig:
     optimize: bool = True
     repair: bool = True
     fallback: str = "delaunay"  # algorithm tried when the repair leaves poor tets; "none": never
+    adapt: str = "auto"  # MMG remeshing: "auto" (when poor tets are left) | "always" | "never"
+    hausdorff: float = 1.0  # mm, MMG's surface bound
+    gap_factor: float = 1.0  # surface triangles <= this x the distance to the nearest other surface
+    min_size: float = 0.5  # mm, the adapted mesh's smallest target edge
+    gradation: float = 1.3
     fixed_method: str = "box_faces"
     patch_radius: float = 8.0
     box_faces: tuple[str, ...] = ("zmin", "zmax", "ymin")
@@ -117,6 +122,11 @@ def configure(scene: Scene) -> MeshConfig:
         optimize=bool(m["optimize"]),
         repair=bool(m["repair"]),
         fallback=m["fallback"],
+        adapt=m["adapt"],
+        hausdorff=float(m["hausdorff"]),
+        gap_factor=float(m["gap_factor"]),
+        min_size=float(m["min_size"]),
+        gradation=float(m["gradation"]),
         fixed_method=fx["method"],
         patch_radius=float(fx["patch_radius"]),
         box_faces=tuple(fx["box_faces"]),
@@ -259,6 +269,12 @@ def _surface_deviation(new: tuple[np.ndarray, np.ndarray], old: tuple[np.ndarray
         "volume_change_pct": 100.0 * (v1 - v0) / v0,
         "triangles": int(len(new[1])),
     }
+
+
+def _compact(points: np.ndarray, tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A surface's own vertices and its triangles into them."""
+    used, inv = np.unique(tris, return_inverse=True)
+    return points[used], inv.reshape(tris.shape)
 
 
 def _mesher_failure(surfaces: SurfaceSet, tried: list[str], err: MeshingError) -> MeshingError:
@@ -451,7 +467,7 @@ def _corridor(surfaces: SurfaceSet, cfg: MeshConfig, placement: TemplatePlacemen
     return corridor, {"holes": sorted(holes), "size_mm": corridor.size, "reach_mm": corridor.reach}
 
 
-@register_stage("mesh", inputs=("tile", "template"), configure=configure, version="5")
+@register_stage("mesh", inputs=("tile", "template"), configure=configure, version="6")
 def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) -> MeshResult:
     """Conforming tetrahedral mesh of the box and every scene structure (gmsh advancing front)."""
     t0 = time.perf_counter()
@@ -516,97 +532,232 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
             )
         corridor, corridor_info = _corridor(surfaces, cfg, placement)
 
-    def volume_mesh(algorithm: str):
-        kw = dict(
-            algorithm=algorithm,
-            optimize=cfg.optimize,
-            size_max=max(cfg.box_size, cfg.box_far_size),
-            corridor=corridor,
-            grading=grading if cfg.box_far_size > cfg.box_size else None,
-        )
+    kw = dict(
+        optimize=cfg.optimize,
+        size_max=max(cfg.box_size, cfg.box_far_size),
+        corridor=corridor,
+        grading=grading if cfg.box_far_size > cfg.box_size else None,
+    )
+
+    def first_mesh(algorithm: str):
         if arr is None:
-            out = gmshio.mesh_regions_isolated(surf_list, volumes, **kw)
-        else:
-            pts_, patches_, loops_, of_ = _complex(arr, surf_list[0])
-            out = gmshio.mesh_arrangement_isolated(pts_, patches_, loops_, volumes, volume_region=of_, **kw)
+            return gmshio.mesh_regions_isolated(surf_list, volumes, algorithm=algorithm, **kw)
+        pts_, patches_, loops_, of_ = _complex(arr, surf_list[0])
+        return gmshio.mesh_arrangement_isolated(
+            pts_, patches_, loops_, volumes, volume_region=of_, algorithm=algorithm, **kw
+        )
+
+    def repaired(out, slide: bool = False):
         if not cfg.repair:
             return out, None
-        p, t, r, rep = meshrepair.repair(out[0], out[1], out[2], out[3][1:], box=box, box_tris=out[3][0])
+        p, t, r, rep = meshrepair.repair(out[0], out[1], out[2], out[3][1:], box=box, box_tris=out[3][0], slide=slide)
         return (p, t, r, out[3]), rep
 
+    def volume_mesh(algorithm: str):
+        return repaired(first_mesh(algorithm))
+
+    def on_mmg_surfaces(arr2, box_tris, algorithm: str):
+        pts_, patches_, loops_, of_ = _complex(arr2, (np.zeros((0, 3)), box_tris))
+        out = gmshio.mesh_arrangement_isolated(
+            pts_, patches_, loops_, volumes, volume_region=of_, algorithm=algorithm, **kw
+        )
+        return repaired(out, slide=True)
+
+    mmg_surfaces: list = []  # MMG's arrangement and box faces, once made: the fallback meshes them again
+
+    def adapted(raw, algorithm: str):
+        """MMG on the first mesh (before its repair), then gmsh again on MMG's surfaces (fewer nodes and
+        better tets than MMG's own volume, measured), then the repair with sliding surface nodes."""
+        t_a = time.perf_counter()
+        region_sizes = np.array([cfg.box_size] + [sizes[n] for n in names])
+        h = mmgio.size_map(raw[0], raw[1], raw[2], region_sizes, gap_factor=cfg.gap_factor, min_size=cfg.min_size)
+        hd = np.full(len(names) + 1, cfg.hausdorff)
+        for i, n in enumerate(names):
+            s_ = surfaces.surface(n)
+            area = float(_triangle_areas(s_.vertices, s_.faces).sum())
+            thickness = 3.0 * abs(surfcheck.volume(s_.vertices, s_.faces)) / max(area, 1e-300)
+            hd[1 + i] = min(cfg.hausdorff, tol.adapt_hausdorff_thickness * thickness)
+        P, T, R = mmgio.adapt_isolated(raw[0], raw[1], raw[2], h, hausdorff=hd, gradation=cfg.gradation)
+        P, moved = mmgio.project_back(P, T, R, raw[0], raw[1], raw[2])
+        arr2, box_tris = arrangement.from_mesh(P, *mmgio.boundary_faces(T, R), ("box",) + tuple(names))
+        v0 = np.bincount(raw[2], np.abs(signed_volumes(raw[0], raw[1])), minlength=len(names) + 1)
+        arr2 = mmgio.restore_volumes(arr2, v0)
+        mesh_, rep_ = on_mmg_surfaces(arr2, box_tris, algorithm)
+        v1 = np.bincount(mesh_[2], np.abs(signed_volumes(mesh_[0], mesh_[1])), minlength=len(names) + 1)
+        change = 100.0 * (v1[1:] - v0[1:]) / v0[1:]
+        worst = int(np.argmax(np.abs(change)))
+        if abs(change[worst]) > tol.adapt_volume_change_pct:
+            raise MeshingError(
+                f"MMG's remeshing changed the volume of '{names[worst]}' by {change[worst]:+.1f} % (more than "
+                f"{tol.adapt_volume_change_pct:g} %)"
+            )
+        info = {
+            "nodes_mmg": int(len(P)),
+            "nodes": int(len(mesh_[0])),
+            "hausdorff_bound_mm": dict(zip(("box", *names), hd.tolist())),
+            "volume_change_pct": dict(zip(names, change.tolist())),
+            "projected_max_mm": float(moved.max()),
+            "gap_factor": cfg.gap_factor,
+            "min_size_mm": cfg.min_size,
+            "seconds": time.perf_counter() - t_a,
+        }
+        mmg_surfaces.append((arr2, box_tris))
+        return mesh_, rep_, arr2, info
+
     try:
-        (pts, tets, region, tris), rep = volume_mesh(cfg.algorithm)
+        raw = first_mesh(cfg.algorithm)
         primary_failed = None
+        first_algorithm = cfg.algorithm
     except MeshingError as e:
         if cfg.fallback in ("none", cfg.algorithm):
             raise _mesher_failure(surfaces, [cfg.algorithm], e) from None
         log.info("mesh: %s failed (%s); trying %s", cfg.algorithm, e.message, cfg.fallback)
         try:
-            (pts, tets, region, tris), rep = volume_mesh(cfg.fallback)
+            raw = first_mesh(cfg.fallback)
         except MeshingError as e2:
             raise _mesher_failure(surfaces, [cfg.algorithm, cfg.fallback], e2) from None
         primary_failed = e.message
+        first_algorithm = cfg.fallback
         report["fallback"] = {"algorithm": cfg.fallback, "kept": True, cfg.algorithm + "_failed": e.message}
+
+    # The chain, each link tried only while poor tets are left, the best mesh kept (fewer poor tets, then the
+    # larger minimum dihedral): gmsh + repair -> the fallback algorithm + repair -> MMG + gmsh + repair ->
+    # the fallback algorithm on MMG's surfaces.  A first mesh far from the targets (more than
+    # tol.adapt_poor_tets poor tets: contour nodes across a narrow gap) goes to MMG at once.
+    def score(r_):
+        return (r_.bad_after, -r_.min_dihedral_after)
+
+    raw_poor = meshrepair.poor_count(raw[0], raw[1])
+    adapt_first = cfg.adapt == "always" or (cfg.adapt == "auto" and raw_poor > tol.adapt_poor_tets)
+    kept = None  # (mesh, repair report, arrangement of its surface triangles or None, adapted?)
+    if not adapt_first:
+        kept = (*repaired(raw), arr, False)
+
+    def poor_left() -> bool:
+        return kept is None or (kept[1] is not None and kept[1].bad_after > 0)
+
+    def consider(name: str, cand) -> None:
+        nonlocal kept
+        better = kept is None or cand[1] is None or kept[1] is None or score(cand[1]) < score(kept[1])
+        if better:
+            kept = cand
+        log.info(
+            "mesh: %s leaves %s poor tets: %s",
+            name,
+            cand[1].bad_after if cand[1] is not None else "(no repair)",
+            "kept" if better else "not kept",
+        )
+
+    fallback_ok = primary_failed is None and cfg.fallback not in ("none", cfg.algorithm) and cfg.repair
+    if not adapt_first and poor_left() and fallback_ok:
+        # The advancing front leaves a small region nearly empty of nodes (the prostate alone: a few interior
+        # nodes), and tets spanning it between four surface nodes are beyond local repair; the same
+        # surfaces meshed by the fallback algorithm are kept instead when that is better.
+        before = kept[1].bad_after
+        try:
+            cand = (*volume_mesh(cfg.fallback), arr, False)
+        except MeshingError as e:  # the fallback failing leaves the first mesh, poor tets and all
+            log.info("mesh: the %s fallback failed (%s); keeping %s", cfg.fallback, e.message, cfg.algorithm)
+            report["fallback"] = {"algorithm": cfg.fallback, "kept": False, "failed": e.message}
+        else:
+            consider(cfg.fallback, cand)
+            report["fallback"] = {
+                "algorithm": cfg.fallback,
+                "poor_tets": cand[1].bad_after,
+                "kept": kept is cand,
+                "poor_tets_of_" + cfg.algorithm: before,
+            }
+    if cfg.adapt != "never" and poor_left() and (adapt_first or cfg.adapt == "auto"):
+        try:
+            a_mesh, a_rep, a_arr, adapt_info = adapted(raw, first_algorithm)
+        except MeshingError as e:
+            log.info("mesh: the MMG remeshing failed (%s); keeping gmsh's mesh", e.message)
+            report["adapt"] = {"kept": False, "failed": e.message}
+        else:
+            before = kept[1].bad_after if kept is not None and kept[1] is not None else None
+            cand = (a_mesh, a_rep, a_arr, True)
+            if kept is None and a_rep is not None and a_rep.bad_after > raw_poor and cfg.adapt == "auto":
+                kept = (*repaired(raw), arr, False)  # MMG made it worse (a urethra wider than the apex)
+            consider("MMG", cand)
+            adapt_info.update(
+                kept=kept is cand,
+                poor_tets=a_rep.bad_after if a_rep is not None else None,
+                poor_tets_gmsh_unrepaired=raw_poor,
+                poor_tets_before=before,
+            )
+            report["adapt"] = adapt_info
+            if kept is cand and poor_left() and cfg.fallback not in ("none", first_algorithm) and cfg.repair:
+                try:
+                    cand2 = (*on_mmg_surfaces(*mmg_surfaces[0], cfg.fallback), a_arr, True)
+                except MeshingError as e:
+                    log.info("mesh: %s on MMG's surfaces failed (%s)", cfg.fallback, e.message)
+                else:
+                    consider(f"{cfg.fallback} on MMG's surfaces", cand2)
+                    adapt_info.update(fallback=cfg.fallback, fallback_poor_tets=cand2[1].bad_after)
+                    adapt_info["fallback_kept"] = kept is cand2
+    if kept is None:  # MMG failed where it went first
+        kept = (*repaired(raw), arr, False)
+    (pts, tets, region, tris), rep, mesh_arr, _ = kept
     if rep is not None:
         report["repair"] = rep.as_dict()
-        if rep.bad_after and primary_failed is None and cfg.fallback not in ("none", cfg.algorithm):
-            # The advancing front leaves a small region nearly empty of nodes (the prostate alone: a few interior
-            # nodes), and tets spanning it between four surface nodes are beyond local repair; the same
-            # surfaces meshed by the fallback algorithm are kept instead when that is better.
-            try:
-                alt, alt_rep = volume_mesh(cfg.fallback)
-            except MeshingError as e:  # the fallback failing leaves the first mesh, poor tets and all
-                log.info("mesh: the %s fallback failed (%s); keeping %s", cfg.fallback, e.message, cfg.algorithm)
-                alt, alt_rep = None, None
-                report["fallback"] = {"algorithm": cfg.fallback, "kept": False, "failed": e.message}
-            better = alt_rep is not None and (alt_rep.bad_after, -alt_rep.min_dihedral_after) < (
-                rep.bad_after,
-                -rep.min_dihedral_after,
-            )
-            if alt_rep is not None:
-                report["fallback"] = {
-                    "algorithm": cfg.fallback,
-                    "poor_tets": alt_rep.bad_after,
-                    "kept": bool(better),
-                    "poor_tets_of_" + cfg.algorithm: rep.bad_after,
-                }
-                log.info(
-                    "mesh: %s left %d poor tets after the repair; %s leaves %d: keeping %s",
-                    cfg.algorithm,
-                    rep.bad_after,
-                    cfg.fallback,
-                    alt_rep.bad_after,
-                    cfg.fallback if better else cfg.algorithm,
-                )
-            if better and alt is not None and alt_rep is not None:
-                (pts, tets, region, tris), rep = alt, alt_rep
-                report["repair"] = rep.as_dict()
     if rep is not None and rep.bad_after:
         tried = report.get("fallback", {}).get("algorithm")
+        mmg = "adapt" in report and "failed" not in report["adapt"]
         aspect = float(quality.metrics(pts, tets)["aspect_ratio"].max())
+        if mmg:
+            where = (
+                "Such tets lie where structures touch or leave one another at a grazing angle (the rims of a "
+                "contact patch, a urethra wider than the gland's apex), which MMG's remeshing keeps as drawn; "
+                "check quality.html before simulating, and the contours there"
+            )
+        else:
+            where = (
+                "Such tets lie along kept surfaces whose contour nodes are too far apart for the space around them "
+                '(a nearby structure or box face); set mesh.adapt = "auto" or "always" (MMG remeshes the surfaces '
+                "to the gaps), or lower cull.threshold, and check quality.html before simulating"
+            )
         warnings.append(
             f"{rep.bad_after} tet{'s are' if rep.bad_after > 1 else ' is'} still outside the repair window "
             f"({tol.repair_min_dihedral:g}-{tol.repair_max_dihedral:g} deg dihedral, aspect ratio "
             f"{tol.repair_max_aspect:g}) after the repair"
-            + (f" and the {tried} fallback" if tried else "")
+            + (f", the {tried} fallback" if tried else "")
+            + (" and MMG's remeshing" if mmg else "")
             + f": dihedral {rep.min_dihedral_after:.1f}-{rep.max_dihedral_after:.1f} deg, aspect ratio up to "
-            f"{aspect:.1f}. Such tets lie along kept surfaces whose contour nodes are too far apart for the space "
-            "around them (a nearby structure or box face); lower cull.threshold (the Eclipse phantom, PTV and rectum "
-            "1.3 mm apart, meets every target at 2 mm) and check quality.html before simulating"
+            f"{aspect:.1f}. " + where
         )
     if corridor_info:
         report["needle_corridor"] = corridor_info
     if grown:
         report["box_grown_mm"] = grown
-    if arr is None:
+    if mesh_arr is None:
         interfaces = {n: tris[1 + i] for i, n in enumerate(names)}
-    else:
+    elif mesh_arr is arr:
         interfaces = {
             n: np.concatenate(
                 [tris[1 + k] for k, p in enumerate(arr.patches) if p.origin == n] or [np.zeros((0, 3), np.int64)]
             )
             for n in names
         }
+    else:  # MMG's patches: each structure's whole boundary (a contact patch belongs to both structures)
+        interfaces = {
+            n: np.concatenate([tris[1 + k] for k in ks] or [np.zeros((0, 3), np.int64)])
+            for n, ks in arrangement.structure_surfaces(mesh_arr, inside).items()
+        }
+        # against the surfaces MMG was given (the tiled ones, or their arrangement where structures touch) and
+        # against the tiled surfaces as tile resolved them (the arrangement's moves included)
+        raw_arr, _ = arrangement.from_mesh(raw[0], *mmgio.boundary_faces(raw[1], raw[2]), ("box",) + tuple(names))
+        given = arrangement.structure_surfaces(raw_arr, inside)
+        report["adapt"]["surfaces"] = {}
+        for s_ in surfaces.surfaces:
+            n = s_.name
+            if not len(interfaces[n]) or not given[n]:
+                continue
+            ref = _compact(raw[0], np.concatenate([raw_arr.patches[k].tris for k in given[n]]))
+            dev = _surface_deviation(_compact(pts, interfaces[n]), ref)
+            dev["hausdorff_to_tiled_mm"] = _surface_deviation(_compact(pts, interfaces[n]), (s_.vertices, s_.faces))[
+                "hausdorff_mm"
+            ]
+            report["adapt"]["surfaces"][n] = dev
     report["regions"] = _region_volumes(pts, tets, region, ("box",) + tuple(names), surfaces)
     materials = dict(cfg.materials)
     region_names = ("box",) + tuple(names)
