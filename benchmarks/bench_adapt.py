@@ -20,7 +20,6 @@ meshing seconds vary by ~20 % between runs on this machine).
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 from pathlib import Path
 
@@ -32,7 +31,7 @@ from brachyprep.benchmarks.bench_mesh_cases import (
     measure,
     row,
 )
-from brachyprep.benchmarks.common import machine_info, table
+from brachyprep.benchmarks.common import emit, machine_info
 
 CHAINS = {
     "gmsh bare": {"mesh": {"repair": False, "fallback": "none", "adapt": "never"}},
@@ -86,9 +85,7 @@ def main(argv=None) -> int:
                 name = f"{case} / {chain}"
                 results[name] = c
                 rows.append(row(name, c))
-    print(table(HEADERS, rows))
-    if args.json is not None:
-        args.json.write_text(json.dumps(results, indent=1, sort_keys=True) + "\n")
+    emit(HEADERS, rows, results, args.json)
     return 0
 
 

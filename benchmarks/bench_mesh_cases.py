@@ -18,13 +18,12 @@ tests/test_docs.py to check the page's prose against.
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from brachyprep.benchmarks.common import machine_info, table
+from brachyprep.benchmarks.common import emit, machine_info
 
 #: The Eclipse phantom's structures by their names in its RTSTRUCT (as tests/test_cli.py builds it).
 ECLIPSE_SCENE = """[structures.prostate]
@@ -236,9 +235,7 @@ def main(argv=None) -> int:
             c = measure(patient or sample_dir(), work / f"c{k}", over, scenes.get(patient))
             results[name] = c
             rows.append(row(name, c))
-    print(table(HEADERS, rows))
-    if args.json is not None:
-        args.json.write_text(json.dumps(results, indent=1, sort_keys=True) + "\n")
+    emit(HEADERS, rows, results, args.json)
     return 0
 
 

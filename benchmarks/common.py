@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import statistics
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 __all__ = ["machine", "machine_info", "median_time", "table"]
 
@@ -64,3 +66,10 @@ def table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
     lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
     lines += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]
     return "\n".join(lines)
+
+
+def emit(headers: list, rows: list, results: dict, json_path: Path | None) -> None:
+    """Print a bench's table, and write its numbers as JSON where asked (sorted keys, one line per value)."""
+    print(table(headers, rows))
+    if json_path is not None:
+        json_path.write_text(json.dumps(results, indent=1, sort_keys=True) + "\n")

@@ -59,21 +59,22 @@ def test_an_unknown_variation_is_refused(tmp_path):
 
 #: What each variation does at the default scene today (benchmarks/results_anatomy.md, seed 1):
 #: "ok" meets every target; "poor" builds with tets outside the targets; "refused" is a one-line error.
-#: Every variation builds: structures that touch or leave their container get shared interfaces.
+#: Every variation builds: structures that touch or leave their container get shared interfaces, and where
+#: gmsh leaves poor tets MMG remeshes the surfaces (mesh.adapt = "auto").
 EXPECTED = {
-    "plain": "poor",  # 1 tet, aspect 10.7: made independently of the sample, it misses a target the sample meets
-    "urethra_touching": "poor",  # grazes the capsule: pulled 0.5 mm inside it; 22 tets outside the targets
-    "urethra_exits_apex": "poor",  # shared interfaces: 5 tets outside the targets
-    "urethra_exits_base": "ok",  # shared interfaces, every target met
-    "bilobed_base": "poor",
-    "missing_plane": "poor",
-    "uneven_spacing": "poor",
-    "tiny_apex": "poor",
-    "rectum_close": "poor",
-    "bladder_touching": "poor",  # shared contact patch; the rim's tets are poor (127): the open part of issue 16
+    "plain": "poor",  # 1 tet, aspect 10.7 (gmsh's mesh: MMG's left more here, so it is not kept)
+    "urethra_touching": "ok",  # grazes the capsule: pulled 0.5 mm inside it; MMG: every target (22 poor before)
+    "urethra_exits_apex": "ok",  # shared interfaces, MMG
+    "urethra_exits_base": "ok",
+    "bilobed_base": "ok",
+    "missing_plane": "ok",
+    "uneven_spacing": "ok",
+    "tiny_apex": "ok",
+    "rectum_close": "poor",  # 1 tet (12.6 deg) between the rectum 1 mm behind the gland and the capsule
+    "bladder_touching": "poor",  # shared contact patch; 6 tets at its rim stay poor (127 before MMG)
     "noisy": "ok",
-    "oblique": "poor",
-    "tiny_gland": "poor",  # the urethra is wider than the apex and runs out of it: 246 poor tets
+    "oblique": "ok",
+    "tiny_gland": "poor",  # the urethra is wider than the apex and runs out of it: 246 poor tets, MMG no better
     "huge_gland": "ok",
 }
 

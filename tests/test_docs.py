@@ -93,17 +93,21 @@ def test_the_mesh_page_prose_is_the_committed_mesh_cases():
     default, bare, far = c["sample, default"], c["sample, no repair"], c["sample, box.far_element_size 60"]
     remeshed = c["sample, surfaces remeshed"]["surfaces"]
     alone, alone_bare = c["prostate alone, default"], c["prostate alone, no fallback"]
-    ecl, ecl_front, ecl_bare = (
+    ecl, ecl_off, ecl_front, ecl_bare = (
         c["eclipse, cull 5 (default)"],
-        c["eclipse, cull 5, no fallback"],
+        c["eclipse, cull 5, MMG off"],
+        c["eclipse, cull 5, MMG off, no fallback"],
         c["eclipse, cull 5, no repair, no fallback"],
     )
+    c2 = c["eclipse, cull 2, MMG off"]
     ebn, oncn = (
         "eclipse + bladder (touching), cull 5 (default)",
         "oncentra HR-CTV + rectum + bladder (touching), cull 5 (default)",
     )
     eb, onc = c[ebn], c[oncn]
+    ebo, onco = c["eclipse + bladder (touching), MMG off"], c["oncentra HR-CTV + rectum + bladder (touching), MMG off"]
     assert eb["shared_interfaces"] and onc["shared_interfaces"] and not ecl["shared_interfaces"]
+    a, surf = ecl["adapt"], ecl["adapt"]["surfaces"]
     expected = [
         " / ".join(f"{remeshed[n]['volume_change_pct']:.2f} %" for n in ("prostate", "urethra", "rectum")),
         " / ".join(f"{remeshed[n]['hausdorff_mm']:.2f}" for n in ("prostate", "urethra", "rectum")) + " mm",
@@ -121,16 +125,26 @@ def test_the_mesh_page_prose_is_the_committed_mesh_cases():
         f"({alone_bare['interior_nodes_prostate']} nodes inside the prostate off its surface)",
         f"{alone_bare['repair']['bad_after']} poor tets stay, {angles('prostate alone, no fallback')}",
         f"gives {alone['nodes']} nodes at {angles('prostate alone, default')}, aspect {alone['max_aspect']:.2f}",
-        f"{ecl['repair']['bad_after']} poor tets left instead of the front's {ecl_front['repair']['bad_after']}",
-        f"{ecl['nodes']} nodes, {angles('eclipse, cull 5 (default)')}, aspect {ecl['max_aspect']:.2f}",
-        f"{angles('eclipse, cull 5, no repair, no fallback')}, aspect {ecl_bare['max_aspect']:.2f}",
+        f"bulges up to {a['projected_max_mm']:.1f} mm off the tiled facets",
+        f"MMG's volume has {a['nodes_mmg']} nodes, gmsh's on its surfaces {a['nodes']}",
+        f"over the Eclipse phantom's {ecl_bare['outside_targets']})",
+        f"has {a['poor_tets_gmsh_unrepaired']} tets outside the repair window",
+        f"fallback: {angles('eclipse, cull 5, no repair, no fallback')}, aspect {ecl_bare['max_aspect']:.2f})",
+        f"every target: {ecl['nodes']} nodes, {angles('eclipse, cull 5 (default)')}, aspect {ecl['max_aspect']:.2f}, "
         f"in {ecl['mesh_seconds']:.1f} s of meshing",
-        f"({angles('eclipse, cull 2')}, aspect {c['eclipse, cull 2']['max_aspect']:.2f}",
-        f"{c['eclipse, cull 2']['nodes']} nodes, through the fallback",
-        f"({eb['nodes']} nodes, conforming) with {eb['outside_targets']} tets outside the targets ({angles(ebn)})",
-        f"Bladder with {onc['outside_targets']} ({angles(oncn)}), against {ecl['outside_targets']} for",
+        f"within {surf['prostate']['hausdorff_mm']:.2f} / {surf['rectum']['hausdorff_mm']:.2f} mm of the tiled ones",
+        f"keeps {ecl_off['repair']['bad_after']} poor tets, against the front's {ecl_front['repair']['bad_after']}: "
+        f"{ecl_off['nodes']} nodes, {angles('eclipse, cull 5, MMG off')}, aspect {ecl_off['max_aspect']:.2f}, in "
+        f"{ecl_off['mesh_seconds']:.1f} s",
+        f"({angles('eclipse, cull 2, MMG off')}, aspect {c2['max_aspect']:.2f}, {c2['nodes']} nodes, through the "
+        "fallback",
+        f"leaves {eb['outside_targets']} tets outside the targets ({angles(ebn)}, {eb['nodes']} nodes, conforming) "
+        f"where gmsh alone left {ebo['outside_targets']}",
+        f"Bladder {onc['outside_targets']} ({angles(oncn)}) where gmsh alone left {onco['outside_targets']}",
+        f"mesh in {eb['mesh_seconds']:.1f} and {onc['mesh_seconds']:.1f} s",
     ]
     missing = [e for e in expected if e not in page]
     assert not missing, missing
-    assert c["eclipse, cull 2"]["outside_targets"] == 0 and c["eclipse, cull 3"]["repair"]["bad_after"] == 1
-    assert c["eclipse, cull 2"]["fallback"]["kept"] and ecl["fallback"]["kept"]
+    assert c2["outside_targets"] == 0 and c["eclipse, cull 3, MMG off"]["repair"]["bad_after"] == 1
+    assert c2["fallback"]["kept"] and ecl_off["fallback"]["kept"]
+    assert ecl["outside_targets"] == 0 and a["kept"] and a["poor_tets_gmsh_unrepaired"] > 30

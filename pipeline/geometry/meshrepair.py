@@ -156,6 +156,14 @@ def _acceptable(old: tuple, new: tuple) -> bool:
     return min(new) > min(old) + tol.repair_angle and all(n >= min(o, 0.0) for o, n in zip(old, new))
 
 
+def _improves(P: np.ndarray, old: np.ndarray, Q: np.ndarray, new: np.ndarray) -> bool:
+    """Whether the tets ``new`` over points Q may replace the tets ``old`` over P: :func:`_acceptable`, and no
+    more of them poor."""
+    return _acceptable(_worst_of(P[old], parts=True), _worst_of(Q[new], parts=True)) and np.sum(
+        _badness(Q, new) > 0
+    ) <= np.sum(_badness(P, old) > 0)
+
+
 def _split_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: set, budget: _Budget) -> tuple | None:
     """Try the interior edges of tet k, longest first; return (new node, star tet indices, children with
     -1 for the new node) for the first split that improves the worst tet around the edge, else None."""
@@ -187,9 +195,7 @@ def _split_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: 
         if res is not None and np.isfinite(res.fun):
             Q = np.vstack([P, res.x[None, :]])
             c = np.where(children < 0, len(P), children)
-            if _acceptable(_worst_of(P[T[star]], parts=True), _worst_of(Q[c], parts=True)) and np.sum(
-                _badness(Q, c) > 0
-            ) <= np.sum(_badness(P, T[star]) > 0):
+            if _improves(P, T[star], Q, c):
                 return res.x, star, children
     return None
 
@@ -287,9 +293,7 @@ def _slide_one(P: np.ndarray, T: np.ndarray, k: int, slider: _Slider, budget: _B
             x = place(res.x)
             Q = P.copy()
             Q[v] = x
-            if _acceptable(_worst_of(P[star], parts=True), _worst_of(Q[star], parts=True)) and np.sum(
-                _badness(Q, star) > 0
-            ) <= np.sum(_badness(P, star) > 0):
+            if _improves(P, star, Q, star):
                 return v, x
     return None
 
@@ -318,9 +322,7 @@ def _insert_one(P: np.ndarray, T: np.ndarray, k: int, budget: _Budget) -> tuple 
     Q = np.vstack([P, res.x[None, :]])
     c = np.where(children < 0, len(P), children)
     star = np.array([k])
-    if _acceptable(_worst_of(P[T[star]], parts=True), _worst_of(Q[c], parts=True)) and np.sum(
-        _badness(Q, c) > 0
-    ) <= np.sum(_badness(P, T[star]) > 0):
+    if _improves(P, T[star], Q, c):
         return res.x, star, children
     return None
 
@@ -370,9 +372,7 @@ def _relocate_one(
             x[axes] = res.x
             Q = P.copy()
             Q[v] = x
-            if _acceptable(_worst_of(P[star], parts=True), _worst_of(Q[star], parts=True)) and np.sum(
-                _badness(Q, star) > 0
-            ) <= np.sum(_badness(P, star) > 0):
+            if _improves(P, star, Q, star):
                 return int(v), x
     return None
 
@@ -430,14 +430,8 @@ def repair(
         k = int(cand[np.argmax(badv[cand])])
         if moved < tol.repair_max_moves:
             move = _relocate_one(P, T, k, _free_axes(P, fixed, box, on_box), budget)
-            if move is not None:
-                P[move[0]] = move[1]
-                star = np.nonzero(np.any(T == move[0], axis=1))[0]
-                badv[star] = _badness(P, T[star])
-                hopeless[star] = False
-                moved += 1
-                continue
-            move = _slide_one(P, T, k, slider, budget) if slider is not None else None
+            if move is None and slider is not None:
+                move = _slide_one(P, T, k, slider, budget)
             if move is not None:
                 P[move[0]] = move[1]
                 star = np.nonzero(np.any(T == move[0], axis=1))[0]

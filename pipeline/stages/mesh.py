@@ -649,7 +649,8 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
         )
 
     fallback_ok = primary_failed is None and cfg.fallback not in ("none", cfg.algorithm) and cfg.repair
-    if not adapt_first and poor_left() and fallback_ok:
+
+    def try_fallback() -> None:
         # The advancing front leaves a small region nearly empty of nodes (the prostate alone: a few interior
         # nodes), and tets spanning it between four surface nodes are beyond local repair; the same
         # surfaces meshed by the fallback algorithm are kept instead when that is better.
@@ -667,6 +668,9 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
                 "kept": kept is cand,
                 "poor_tets_of_" + cfg.algorithm: before,
             }
+
+    if not adapt_first and poor_left() and fallback_ok:
+        try_fallback()
     if cfg.adapt != "never" and poor_left() and (adapt_first or cfg.adapt == "auto"):
         try:
             a_mesh, a_rep, a_arr, adapt_info = adapted(raw, first_algorithm)
@@ -695,8 +699,10 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
                     consider(f"{cfg.fallback} on MMG's surfaces", cand2)
                     adapt_info.update(fallback=cfg.fallback, fallback_poor_tets=cand2[1].bad_after)
                     adapt_info["fallback_kept"] = kept is cand2
-    if kept is None:  # MMG failed where it went first
+    if kept is None:  # MMG failed where it went first: gmsh's repair, then the fallback algorithm
         kept = (*repaired(raw), arr, False)
+        if poor_left() and fallback_ok:
+            try_fallback()
     (pts, tets, region, tris), rep, mesh_arr, _ = kept
     if rep is not None:
         report["repair"] = rep.as_dict()
