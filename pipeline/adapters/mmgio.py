@@ -37,6 +37,10 @@ log = logging.getLogger(__name__)
 
 #: The MMG reference of the box's outer faces (interfaces get 1 + 100 * outer + inner).
 BOX_FACE_REF = 1_000_000
+#: The gap at a surface node is found among this many nearest surface nodes (beyond them the gap is wider than
+#: the surface's own node spacing, which then sizes it anyway); one bit per kind of interface patch.
+GAP_NEIGHBOURS = 64
+MAX_PATCH_KINDS = 62
 
 
 def boundary_faces(tets: np.ndarray, region: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -85,18 +89,18 @@ def size_map(
             np.add.at(total, tets[:, v], L[:, j])
             np.add.at(count, tets[:, v], 1.0)
     box_only = ~np.isfinite(h)
-    h[box_only] = np.minimum(total[box_only] / np.maximum(count[box_only], 1.0), sizes[0] * 1e3)
+    h[box_only] = total[box_only] / np.maximum(count[box_only], 1.0)
     if gap_factor > 0:
         tris, inner, outer = boundary_faces(tets, region)
         on = outer >= 0  # interfaces only: the box's faces are kept box.min_clearance away
         tris, pair = tris[on], inner[on] * 1000 + outer[on]
         kinds, code = np.unique(pair, return_inverse=True)
-        if len(kinds) <= 62:  # one bit per patch kind (the scenes have a handful)
+        if len(kinds) <= MAX_PATCH_KINDS:  # the scenes have a handful
             bits = np.zeros(n, np.int64)
             for k in range(3):
                 np.bitwise_or.at(bits, tris[:, k], np.left_shift(np.int64(1), code.astype(np.int64)))
             sv = np.unique(tris)
-            kq = min(64, len(sv))
+            kq = min(GAP_NEIGHBOURS, len(sv))
             dist, idx = cKDTree(points[sv]).query(points[sv], k=kq)
             apart = (bits[sv][:, None] & bits[sv[idx]]) == 0
             has = apart.any(axis=1)

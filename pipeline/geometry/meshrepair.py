@@ -205,7 +205,7 @@ def _closest_on(x: np.ndarray, tri: np.ndarray) -> np.ndarray:
     inside, else the closest point of their edges (vectorised, for a node's dozen reference triangles)."""
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
     n = np.cross(b - a, c - a)
-    nn = np.einsum("mi,mi->m", n, n)
+    nn = np.maximum(np.einsum("mi,mi->m", n, n), 1e-300)  # a degenerate triangle: its edges still count
     foot = x - (np.einsum("mi,mi->m", x - a, n) / nn)[:, None] * n
     inside = np.ones(len(tri), bool)
     for u, v in ((a, b), (b, c), (c, a)):
