@@ -10,7 +10,7 @@ from helpers import testdata
 
 from brachyprep.pipeline.adapters import mmgio
 from brachyprep.pipeline.engine.build import build
-from brachyprep.pipeline.geometry import meshrepair, quality
+from brachyprep.pipeline.geometry import quality, surfcheck
 from brachyprep.runtime.errors import MeshingError
 from brachyprep.runtime.geometry import right_handed, signed_volumes
 from brachyprep.samples.generate import sample_dir
@@ -76,7 +76,7 @@ def test_the_closest_point_on_triangles_matches_trimesh():
     for _ in range(50):
         tri = rng.normal(size=(7, 3, 3)) * 3.0
         x = rng.normal(size=3) * 4.0
-        ours = meshrepair._closest_on(x, tri)
+        ours = surfcheck.closest_points(x[None], tri[None])[0]
         theirs = trimesh.triangles.closest_point(tri, np.repeat(x[None], len(tri), axis=0))
         best = theirs[np.argmin(np.linalg.norm(theirs - x, axis=1))]
         assert np.linalg.norm(ours - x) == pytest.approx(np.linalg.norm(best - x), abs=1e-9)

@@ -28,6 +28,7 @@ import logging
 
 import numpy as np
 
+from brachyprep.pipeline.geometry import surfcheck
 from brachyprep.runtime.errors import MeshingError
 from brachyprep.runtime.geometry import EDGES, right_handed
 
@@ -35,12 +36,18 @@ __all__ = ["boundary_faces", "size_map", "adapt", "adapt_isolated", "project_bac
 
 log = logging.getLogger(__name__)
 
-#: The MMG reference of the box's outer faces (interfaces get 1 + 100 * outer + inner).
+#: The MMG reference of the box's outer faces (an interface's is :func:`pair_ref` of its two regions).
 BOX_FACE_REF = 1_000_000
 #: The gap at a surface node is found among this many nearest surface nodes (beyond them the gap is wider than
 #: the surface's own node spacing, which then sizes it anyway); one bit per kind of interface patch.
 GAP_NEIGHBOURS = 64
 MAX_PATCH_KINDS = 62
+
+
+def pair_ref(inner: np.ndarray, outer: np.ndarray) -> np.ndarray:
+    """One positive integer per (inner, outer) pair of regions (fewer than 100 regions), the kind of an interface
+    patch: the MMG triangle reference, decoded by ``divmod(ref - 1, 100) = (outer, inner)``."""
+    return 1 + 100 * np.asarray(outer) + np.asarray(inner)
 
 
 def boundary_faces(tets: np.ndarray, region: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -93,7 +100,7 @@ def size_map(
     if gap_factor > 0:
         tris, inner, outer = boundary_faces(tets, region)
         on = outer >= 0  # interfaces only: the box's faces are kept box.min_clearance away
-        tris, pair = tris[on], inner[on] * 1000 + outer[on]
+        tris, pair = tris[on], pair_ref(inner[on], outer[on])
         kinds, code = np.unique(pair, return_inverse=True)
         if len(kinds) <= MAX_PATCH_KINDS:  # the scenes have a handful
             bits = np.zeros(n, np.int64)
@@ -127,7 +134,7 @@ def adapt(
 
     T, _ = right_handed(np.asarray(points, float), np.asarray(tets, np.int64), degenerate=0.0)
     tris, inner, outer = boundary_faces(T, region)
-    refs = np.where(outer < 0, BOX_FACE_REF, 1 + 100 * outer + inner)
+    refs = np.where(outer < 0, BOX_FACE_REF, pair_ref(inner, outer))
     try:
         m = mmgpy.MmgMesh3D()
         m.set_mesh_size(vertices=len(points), tetrahedra=len(T), triangles=len(tris))
@@ -164,27 +171,6 @@ def adapt_isolated(*args, **kwargs) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return run_isolated(adapt, *args, what="remeshing with MMG", **kwargs)
 
 
-def _closest_points(x: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """(n, 3): for each point x[i], the closest point of its candidate triangles tri[i] (n, k, 3, 3), mm."""
-    a, b, c = tri[:, :, 0], tri[:, :, 1], tri[:, :, 2]
-    xx = x[:, None, :]
-    n = np.cross(b - a, c - a)
-    nn = np.maximum(np.einsum("nki,nki->nk", n, n), 1e-300)
-    foot = xx - (np.einsum("nki,nki->nk", xx - a, n) / nn)[..., None] * n
-    inside = np.ones(a.shape[:2], bool)
-    for u, v in ((a, b), (b, c), (c, a)):
-        inside &= np.einsum("nki,nki->nk", np.cross(v - u, foot - u), n) >= 0.0
-    cands = [np.where(inside[..., None], foot, np.inf)]
-    for u, v in ((a, b), (b, c), (c, a)):
-        d = v - u
-        t = np.clip(np.einsum("nki,nki->nk", xx - u, d) / np.maximum(np.einsum("nki,nki->nk", d, d), 1e-300), 0, 1)
-        cands.append(u + t[..., None] * d)
-    q = np.concatenate(cands, axis=1)  # (n, 4k, 3)
-    dist = np.einsum("nki,nki->nk", q - xx, q - xx)
-    dist = np.where(np.isfinite(dist), dist, np.inf)
-    return q[np.arange(len(x)), np.argmin(dist, axis=1)]
-
-
 def project_back(
     points: np.ndarray,
     tets: np.ndarray,
@@ -204,8 +190,7 @@ def project_back(
     tris, inner, outer = boundary_faces(tets, region)
     rt, ri, ro = boundary_faces(ref_tets, ref_region)
     on, ron = outer >= 0, ro >= 0
-    kind = inner * 1000 + outer
-    rkind = ri * 1000 + ro
+    kind, rkind = pair_ref(inner, outer), pair_ref(ri, ro)
     out = np.asarray(points, float).copy()
     moved = np.zeros(len(points))
     best = np.full(len(points), np.inf)
@@ -218,7 +203,7 @@ def project_back(
         kq = min(candidates, len(ref))
         _, idx = tree.query(points[v], k=kq)
         idx = idx.reshape(len(v), kq)
-        q = _closest_points(points[v], ref[idx])
+        q = surfcheck.closest_points(points[v], ref[idx])
         d = np.linalg.norm(q - points[v], axis=1)
         closer = d < best[v]
         out[v[closer]] = q[closer]
@@ -253,14 +238,8 @@ def restore_volumes(arr, target: np.ndarray, iterations: int | None = None):
             if not tris or target[r] <= 0:
                 continue
             t = np.concatenate(tris)
-            q = P[t]
-            fn = 0.5 * np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0])
-            area = float(np.linalg.norm(fn, axis=1).sum())
-            vn = np.zeros_like(P)
-            for k in range(3):
-                np.add.at(vn, t[:, k], fn)
+            vn, area = surfcheck.vertex_normals(P, t)
             nodes = np.unique(t)
             nodes = nodes[kinds[nodes] == 1]
-            n = vn[nodes] / np.maximum(np.linalg.norm(vn[nodes], axis=1, keepdims=True), 1e-300)
-            P[nodes] += ((target[r] - vol[r]) / max(area, 1e-300)) * n
+            P[nodes] += ((target[r] - vol[r]) / max(area, 1e-300)) * vn[nodes]
     return out

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from brachyprep.pipeline.geometry import quality
+from brachyprep.pipeline.geometry import quality, surfcheck
 from brachyprep.runtime.geometry import EDGES, right_handed
 from brachyprep.runtime.tolerances import tol
 
@@ -200,25 +200,6 @@ def _split_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: 
     return None
 
 
-def _closest_on(x: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """The point of the triangles tri (m, 3, 3), mm, closest to x (3,): their planes' feet where those lie
-    inside, else the closest point of their edges (vectorised, for a node's dozen reference triangles)."""
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    n = np.cross(b - a, c - a)
-    nn = np.maximum(np.einsum("mi,mi->m", n, n), 1e-300)  # a degenerate triangle: its edges still count
-    foot = x - (np.einsum("mi,mi->m", x - a, n) / nn)[:, None] * n
-    inside = np.ones(len(tri), bool)
-    for u, v in ((a, b), (b, c), (c, a)):
-        inside &= np.einsum("mi,mi->m", np.cross(v - u, foot - u), n) >= 0.0
-    cand = [foot[inside]]
-    for u, v in ((a, b), (b, c), (c, a)):
-        d = v - u
-        s = np.clip(np.einsum("mi,mi->m", x - u, d) / np.maximum(np.einsum("mi,mi->m", d, d), 1e-300), 0.0, 1.0)
-        cand.append(u + s[:, None] * d)
-    q = np.concatenate(cand)
-    return q[np.argmin(np.einsum("mi,mi->m", q - x, q - x))]
-
-
 class _Slider:
     """Surface nodes that may slide within their surface (see module docstring): for each, the reference
     triangles it may move over (its two-ring on the surface handed in) and its tangent plane."""
@@ -247,7 +228,6 @@ class _Slider:
         self.free = np.zeros(len(P), bool)
         self.free[np.unique(tris)] = True
         self.free &= ~pinned
-        self._vt: dict[int, np.ndarray] = {}
         order = np.argsort(tris.ravel(), kind="stable")
         self._flat, self._starts = order // 3, np.searchsorted(tris.ravel()[order], np.arange(len(P) + 1))
 
@@ -281,7 +261,7 @@ def _slide_one(P: np.ndarray, T: np.ndarray, k: int, slider: _Slider, budget: _B
         x_base = P[v].copy()
 
         def place(y, ref=ref, tang=tang, x_base=x_base):
-            return _closest_on(x_base + y @ tang, ref)
+            return surfcheck.closest_points((x_base + y @ tang)[None], ref[None])[0]
 
         def score(y, local=local, P_loc=P_loc, iv=iv):
             P_loc[iv] = place(y)
@@ -306,8 +286,9 @@ def _insert_one(P: np.ndarray, T: np.ndarray, k: int, budget: _Budget) -> tuple 
     tet = T[k]
     children = np.repeat(tet[None, :], 4, axis=0)
     children[np.arange(4), np.arange(4)] = -1
-    P_loc = np.vstack([P[tet], np.zeros((1, 3))])
-    local = np.where(children < 0, 4, _position(tet, children))
+    ids = np.sort(tet)
+    P_loc = np.vstack([P[ids], np.zeros((1, 3))])
+    local = np.where(children < 0, 4, np.searchsorted(ids, children))
 
     def score(x, local=local, P_loc=P_loc):
         P_loc[-1] = x
@@ -325,14 +306,6 @@ def _insert_one(P: np.ndarray, T: np.ndarray, k: int, budget: _Budget) -> tuple 
     if _improves(P, T[star], Q, c):
         return res.x, star, children
     return None
-
-
-def _position(tet: np.ndarray, children: np.ndarray) -> np.ndarray:
-    """Each child corner's index among the tet's own four corners (-1 stays -1's slot, overwritten)."""
-    out = np.zeros_like(children)
-    for j in range(4):
-        out[children == tet[j]] = j
-    return out
 
 
 def _free_axes(P: np.ndarray, fixed: np.ndarray, box: np.ndarray | None, on_box: np.ndarray) -> np.ndarray:

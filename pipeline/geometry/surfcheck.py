@@ -211,3 +211,38 @@ def boolean(
     ma, mb = to_manifold(*a), to_manifold(*b)
     out = {"union": ma + mb, "difference": ma - mb, "intersection": ma ^ mb}[op]
     return from_manifold(out)
+
+
+def closest_points(x: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(n, 3): for each point x[i], the closest point of its candidate triangles tri[i] (n, k, 3, 3), mm: the
+    triangles' planes' feet where those lie inside them, else the closest point of their edges (a degenerate
+    triangle counts by its edges).  Vectorised for many points with a few dozen candidates each."""
+    a, b, c = tri[:, :, 0], tri[:, :, 1], tri[:, :, 2]
+    xx = x[:, None, :]
+    n = np.cross(b - a, c - a)
+    nn = np.maximum(np.einsum("nki,nki->nk", n, n), 1e-300)
+    foot = xx - (np.einsum("nki,nki->nk", xx - a, n) / nn)[..., None] * n
+    inside = np.ones(a.shape[:2], bool)
+    for u, v in ((a, b), (b, c), (c, a)):
+        inside &= np.einsum("nki,nki->nk", np.cross(v - u, foot - u), n) >= 0.0
+    cands = [np.where(inside[..., None], foot, np.inf)]
+    for u, v in ((a, b), (b, c), (c, a)):
+        d = v - u
+        t = np.clip(np.einsum("nki,nki->nk", xx - u, d) / np.maximum(np.einsum("nki,nki->nk", d, d), 1e-300), 0, 1)
+        cands.append(u + t[..., None] * d)
+    q = np.concatenate(cands, axis=1)  # (n, 4k, 3)
+    dist = np.einsum("nki,nki->nk", q - xx, q - xx)
+    dist = np.where(np.isfinite(dist), dist, np.inf)
+    return q[np.arange(len(x)), np.argmin(dist, axis=1)]
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, float]:
+    """(n, 3) unit area-weighted vertex normals of a triangle surface (zero rows for unused vertices) and its
+    total area, mm^2: what a normal offset that gives a surface back a volume needs."""
+    p = vertices[faces]
+    fn = 0.5 * np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    vn = np.zeros_like(np.asarray(vertices, float))
+    for k in range(3):
+        np.add.at(vn, faces[:, k], fn)
+    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+    return vn, float(np.linalg.norm(fn, axis=1).sum())

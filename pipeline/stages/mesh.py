@@ -241,13 +241,7 @@ def _remesh_volume_preserving(
     if surfcheck.volume(pts, tris) < 0:
         tris = tris[:, ::-1].copy()
     for _ in range(tol.remesh_volume_iterations):
-        p = pts[tris]
-        fn = 0.5 * np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])  # area-weighted outward normals
-        vn = np.zeros_like(pts)
-        for k in range(3):
-            np.add.at(vn, tris[:, k], fn)
-        vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
-        area = float(np.linalg.norm(fn, axis=1).sum())
+        vn, area = surfcheck.vertex_normals(pts, tris)  # area-weighted outward normals
         delta = (v0 - surfcheck.volume(pts, tris)) / area
         pts = pts + delta * vn
     log.info(
