@@ -42,7 +42,7 @@ CHAINS = {
 }
 
 #: Generated patients (samples.synthetic.anatomy_patient, seed 1) the anatomy bench found hardest.
-SYNTHETIC = ("urethra_touching", "bladder_touching", "rectum_close", "tiny_gland")
+SYNTHETIC = ("urethra_touching", "bladder_touching", "rectum_close", "tiny_gland", "tiny_gland_urethra_out")
 
 
 def _merge(a: dict, b: dict) -> dict:

@@ -95,6 +95,7 @@ def measure(patient: Path, work: Path, overrides: dict, scene: Path | None) -> d
     from brachyprep.pipeline.engine.build import build
     from brachyprep.pipeline.geometry import quality
     from brachyprep.runtime.errors import BrachyprepError
+    from brachyprep.runtime.tolerances import tol
 
     try:
         r = build(
@@ -117,7 +118,11 @@ def measure(patient: Path, work: Path, overrides: dict, scene: Path | None) -> d
         "max_dihedral": float(q["max_dihedral"].max()),
         "max_aspect": float(q["aspect_ratio"].max()),
         "outside_targets": int(
-            np.sum((q["min_dihedral"] < 15.0) | (q["max_dihedral"] > 150.0) | (q["aspect_ratio"] > 10.0))
+            np.sum(
+                (q["min_dihedral"] < tol.target_min_dihedral)
+                | (q["max_dihedral"] > tol.target_max_dihedral)
+                | (q["aspect_ratio"] > tol.target_max_aspect)
+            )
         ),
         "radius_edge_over_2": int(np.sum(q["radius_edge"] > 2.0)),
         "mesh_seconds": float(r.records["mesh"].seconds),
@@ -183,7 +188,13 @@ def adapt_cell(c: dict) -> str:
     if "failed" in a:
         return "failed: " + a["failed"][:60]
     dev = " ".join(f"{n} {v['hausdorff_mm']:.2f}" for n, v in (a.get("surfaces") or {}).items())
-    return f"{'kept' if a.get('kept') else 'not kept'}, {a.get('poor_tets')}" + (f"; {dev}" if dev else "")
+    tries = a.get("attempts") or []
+    ridges = (
+        " (ridges " + ", ".join(f"{t['ridge_angle_deg']:g} deg: {t.get('poor_tets', 'failed')}" for t in tries) + ")"
+        if len(tries) > 1
+        else ""
+    )
+    return f"{'kept' if a.get('kept') else 'not kept'}, {a.get('poor_tets')}{ridges}" + (f"; {dev}" if dev else "")
 
 
 def row(name: str, c: dict) -> list:

@@ -65,6 +65,11 @@ class Tolerances:
     #: A tet whose |volume| is below this times its mean edge length cubed is degenerate.
     #: (A regular tet has 0.118; a 2-degree sliver about 1e-3.)
     degenerate_tet: float = 1e-8
+    #: The mesh-quality targets: every tet's dihedral angles within these (degrees), its aspect ratio below
+    #: this (what the chain's later links are for; the reports and benches count the tets outside them).
+    target_min_dihedral: float = 15.0
+    target_max_dihedral: float = 150.0
+    target_max_aspect: float = 10.0
     #: Mesh repair aims every tet's dihedral angles into this window (degrees); the mesh-quality
     #: targets are 15 / 150, so the aim leaves a margin.
     repair_min_dihedral: float = 16.0
@@ -97,9 +102,16 @@ class Tolerances:
     #: adapt_volume_change_pct (%) from the first mesh's is not kept.
     adapt_hausdorff_thickness: float = 0.1
     adapt_volume_change_pct: float = 2.0
+    #: MMG keeps a surface edge whose faces turn by more than its ridge angle (degrees, MMG's -ar) as a ridge:
+    #: it runs at each angle in turn while poor tets are left.  Its default, 45, keeps the creases the wedge
+    #: closing leaves near a contact rim, and the needle tets at them; 80 smooths those (the box's edges, 90,
+    #: stay) for more nodes (benchmarks/results_mesh_cases.md).
+    adapt_ridge_angles: tuple[float, ...] = (45.0, 80.0)
     #: Surface nodes on an edge whose two triangles' planes meet at more than this (degrees), or on a rim
     #: where three or more surface triangles share an edge, never slide (mesh repair with slide=True).
     repair_feature_angle: float = 30.0
+    #: ... except an edge of a surface triangle with a corner below this (degrees): its normal is noise.
+    repair_needle_angle: float = 10.0
     #: Structures closer than this (mm) touch: the mesher would need a shared interface.
     touch_gap: float = 1e-3
     #: Vertices of the arrangement's pieces this close are one vertex (mm): the cut curves are computed once

@@ -142,6 +142,7 @@ VARIATIONS = (
     "oblique",
     "tiny_gland",
     "huge_gland",
+    "tiny_gland_urethra_out",
 )
 
 #: The scene the variations build with: the sample's structures, plus a bladder where one is drawn.
@@ -190,7 +191,8 @@ def anatomy_patient(root: Path, variation: str = "plain", seed: int = 0) -> Path
     the apex or the base; the two basal planes bilobed (two loops each); one mid-gland plane with no
     prostate contour; uneven plane spacing (2-7 mm); a 3-point apex contour 2 mm wide; the rectum
     1 mm behind the gland; a bladder touching the base; densely clicked contours with 0.4 mm noise;
-    image planes tilted 12 degrees about x; a 16 mm gland; a 64 mm gland.
+    image planes tilted 12 degrees about x; a 16 mm gland; a 64 mm gland; a 16 mm gland whose urethra
+    sits where a typical gland's would, so it runs along the capsule and out of the gland.
     """
     if variation not in VARIATIONS:
         raise ValueError(f"unknown variation {variation!r}; one of {', '.join(VARIATIONS)}")
@@ -198,7 +200,7 @@ def anatomy_patient(root: Path, variation: str = "plain", seed: int = 0) -> Path
     root = Path(root)
     cx, cy = 60.0 + rng.uniform(-3, 3), 45.0 + rng.uniform(-2, 2)
     half_w, half_h = rng.uniform(18.0, 23.0), rng.uniform(13.0, 16.0)
-    if variation == "tiny_gland":
+    if variation in ("tiny_gland", "tiny_gland_urethra_out"):
         half_w, half_h = 8.0, 6.5
     elif variation == "huge_gland":
         half_w, half_h = 32.0, 24.0
@@ -225,8 +227,11 @@ def anatomy_patient(root: Path, variation: str = "plain", seed: int = 0) -> Path
             prostate[z] = [lobe + [cx - off, cy], lobe + [cx + off, cy]]
         else:
             prostate[z] = [g + [cx, cy]]
-        # the urethra: 5 mm anterior of the centre (y < 0), inside the gland
-        ux, uy = cx + 0.5, cy - 4.0
+        # the urethra: 4 mm anterior of the centre (y < 0) in a gland of 13 mm half-height or more, closer in
+        # proportion in a smaller one, so it runs inside the gland; tiny_gland_urethra_out keeps the 4 mm, and
+        # a 16 mm gland's urethra then runs along its anterior capsule and out of it at apex and base
+        u_off = 4.0 if variation == "tiny_gland_urethra_out" else 4.0 * min(1.0, half_h / 13.0)
+        ux, uy = cx + 0.5, cy - u_off
         if variation == "urethra_touching" and 3 <= k <= 5:
             front = -g[:, 1].min()  # the capsule's anterior extent on this plane
             uy = cy - front + ur  # the urethra's anterior edge on the capsule

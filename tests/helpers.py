@@ -66,3 +66,16 @@ def pydicom_rtstruct() -> Path:
 
 
 testdata.__test__ = False  # a helper, not a test
+
+
+#: The Eclipse phantom's structures by their RTSTRUCT names: the PTV as the prostate, and its rectum.
+ECLIPSE_SCENE = '[structures.prostate]\naliases = ["PTV"]\n[structures.rectum]\naliases = ["Rectum"]\n'
+
+
+def build_eclipse(tmp_path: Path, extra: str = "", until: str = "renumber"):
+    """Build the Eclipse phantom (tests/data) with :data:`ECLIPSE_SCENE` plus ``extra`` scene TOML lines."""
+    from brachyprep.pipeline.engine.build import build
+
+    scene = tmp_path / "scene.toml"
+    scene.write_text(ECLIPSE_SCENE + extra)
+    return build(testdata("eclipse_prostate_phantom"), scene_file=scene, outdir=tmp_path / "o", until=until)

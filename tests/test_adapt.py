@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import testdata
+from helpers import build_eclipse
 
 from brachyprep.pipeline.adapters import mmgio
 from brachyprep.pipeline.engine.build import build
@@ -82,6 +82,33 @@ def test_the_closest_point_on_triangles_matches_trimesh():
         assert np.linalg.norm(ours - x) == pytest.approx(np.linalg.norm(best - x), abs=1e-9)
 
 
+def _grid_surface(bump: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray, int]:
+    """A 4 x 4 mm grid of unit squares in z = 0, two triangles each, its middle node moved to ``bump`` (mm)."""
+    g = np.stack(np.meshgrid(np.arange(5.0), np.arange(5.0), indexing="ij"), -1).reshape(-1, 2)
+    P = np.c_[g, np.zeros(len(g))]
+    tris = []
+    for i in range(4):
+        for j in range(4):
+            a, b, c, d = i * 5 + j, (i + 1) * 5 + j, (i + 1) * 5 + j + 1, i * 5 + j + 1
+            tris += [[a, b, c], [a, c, d]]
+    P[12] = bump
+    return P, np.array(tris), 12
+
+
+def test_a_node_that_makes_a_needle_triangle_may_slide_and_a_real_crease_pins_it():
+    """The node nearly on a mesh edge (0.05 mm in, 0.05 mm up) makes a 2.5 deg needle whose normal turns by
+    more than the 30 deg feature angle: that edge is no feature, so the node may slide off it (before, it pinned
+    itself there: a contact rim's poor tets on the Eclipse phantom).  A 0.6 mm bump with no needle stays a
+    feature."""
+    from brachyprep.pipeline.geometry import meshrepair
+
+    P, tris, v = _grid_surface((2.0, 1.05, 0.05))
+    assert surfcheck.triangle_min_angles(P, tris[np.any(tris == v, axis=1)]).min() < 3.0
+    assert meshrepair._Slider(P, tris, np.zeros(0, np.int64)).free[v]
+    P, tris, v = _grid_surface((2.0, 2.0, 0.6))
+    assert not meshrepair._Slider(P, tris, np.zeros(0, np.int64)).free[v]
+
+
 def test_mmg_errors_are_ours():
     pts, tets, layer = lattice(2, 2, 2)
     with pytest.raises(MeshingError, match="MMG could not remesh"):
@@ -132,9 +159,7 @@ def test_the_eclipse_phantom_meets_every_target_at_the_default_scene(tmp_path):
     """PTV and rectum 1.3 mm apart, culled at the thesis's 5 mm: gmsh's first mesh has ~380 tets outside the
     repair window, so it goes to MMG at once, whose surfaces are graded to the gap; the result meets every
     target in well under half the nodes culling at 2 mm needed."""
-    scene = tmp_path / "scene.toml"
-    scene.write_text('[structures.prostate]\naliases = ["PTV"]\n[structures.rectum]\naliases = ["Rectum"]\n')
-    res = build(testdata("eclipse_prostate_phantom"), scene_file=scene, outdir=tmp_path / "o", until="renumber")
+    res = build_eclipse(tmp_path)
     m = res.artifacts["renumber"]
     rep = res.artifacts["mesh"].surface_report
     assert rep["adapt"]["kept"] and rep["adapt"]["poor_tets_gmsh_unrepaired"] > 100
@@ -143,3 +168,21 @@ def test_the_eclipse_phantom_meets_every_target_at_the_default_scene(tmp_path):
     assert len(m.points) < 3056  # culling at 2 mm: 3056 nodes
     for name, dev in rep["adapt"]["surfaces"].items():
         assert dev["hausdorff_mm"] < 1.5 and abs(dev["volume_change_pct"]) < 2.0, (name, dev)
+    assert [a["ridge_angle_deg"] for a in rep["adapt"]["attempts"]] == [45.0]  # no poor tets left: one MMG run
+
+
+@pytest.mark.slow
+def test_the_touching_bladder_rim_mends_with_mmg_smoothing_the_creases(tmp_path):
+    """The Eclipse Bladder touches the PTV: MMG at its default ridge angle (45 deg) keeps the creases the wedge
+    closing leaves near the contact rim, and 21 tets poor there; at 80 deg it smooths them and 7 are left
+    (benchmarks/results_mesh_cases.md), conforming, the box's 90 deg edges kept."""
+    res = build_eclipse(tmp_path, '[structures.bladder]\naliases = ["Bladder"]\nmaterial = "tissue"\n')
+    m = res.artifacts["renumber"]
+    rep = res.artifacts["mesh"].surface_report["adapt"]
+    by_angle = {a["ridge_angle_deg"]: a for a in rep["attempts"]}
+    assert by_angle[45.0]["poor_tets"] > 15 and by_angle[80.0]["kept"] and rep["ridge_angle_deg"] == 80.0
+    assert _poor(m) <= 10 and all(c["conforming"] for c in m.conformity.values())
+    lo, hi = res.artifacts["mesh"].box
+    on_box = np.isclose(m.points, lo).any(axis=1) | np.isclose(m.points, hi).any(axis=1)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    assert on_box.sum() > 8 and all(np.isclose(m.points, c).all(axis=1).any() for c in corners)  # box kept

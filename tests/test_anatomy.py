@@ -30,6 +30,8 @@ def test_each_variation_is_in_the_extracted_contours(tmp_path):
         "urethra_exits_base",
         "bladder_touching",
         "urethra_touching",
+        "tiny_gland",
+        "tiny_gland_urethra_out",
     ):
         seen[v] = _structures(tmp_path / v, v)
     pz = {v: [p.z for p in s["prostate"].planes] for v, s in seen.items()}
@@ -50,6 +52,10 @@ def test_each_variation_is_in_the_extracted_contours(tmp_path):
     gland = s["prostate"].planes[k].loops[0].points
     ure = s["urethra"].planes[k].loops[0].points
     assert abs(ure[:, 1].min() - gland[:, 1].min()) < 0.3
+    # the small gland's urethra lies inside it at mid-gland; placed as in a typical gland, it runs out anteriorly
+    for v, outside in (("tiny_gland", False), ("tiny_gland_urethra_out", True)):
+        gland, ure = (seen[v][n].planes[5].loops[0].points for n in ("prostate", "urethra"))
+        assert (ure[:, 1].min() < gland[:, 1].min()) == outside, v
 
 
 def test_an_unknown_variation_is_refused(tmp_path):
@@ -62,25 +68,33 @@ def test_an_unknown_variation_is_refused(tmp_path):
 #: Every variation builds: structures that touch or leave their container get shared interfaces, and where
 #: gmsh leaves poor tets MMG remeshes the surfaces (mesh.adapt = "auto").
 EXPECTED = {
-    "plain": "poor",  # 1 tet, aspect 10.7 (gmsh's mesh: MMG's left more here, so it is not kept)
+    "plain": "poor",  # 1 tet, aspect 10.7 (gmsh's mesh: MMG's, at both ridge angles, were no better)
     "urethra_touching": "ok",  # grazes the capsule: pulled 0.5 mm inside it; MMG: every target (22 poor before)
-    "urethra_exits_apex": "ok",  # shared interfaces, MMG
+    "urethra_exits_apex": "ok",  # shared interfaces, MMG (seed 2 keeps 1 tet at 13.3 deg)
     "urethra_exits_base": "ok",
     "bilobed_base": "ok",
     "missing_plane": "ok",
     "uneven_spacing": "ok",
     "tiny_apex": "ok",
-    "rectum_close": "poor",  # 1 tet (12.6 deg) between the rectum 1 mm behind the gland and the capsule
-    "bladder_touching": "poor",  # shared contact patch; 6 tets at its rim stay poor (127 before MMG)
+    "rectum_close": "ok",  # the rectum 1 mm behind the gland: MMG grades the gap
+    "bladder_touching": "ok",  # shared contact patch: MMG with ridges at 80 deg (seed 2 keeps 3 at its rim)
     "noisy": "ok",
     "oblique": "ok",
-    "tiny_gland": "poor",  # the urethra is wider than the apex and runs out of it: 246 poor tets, MMG no better
+    "tiny_gland": "poor",  # 7 mm elements in a 16 mm gland whose urethra leaves it at apex and base: 94 poor
     "huge_gland": "ok",
+    "tiny_gland_urethra_out": "poor",  # the urethra runs along the capsule and out of it: 211 poor, MMG no better
 }
 
 
 #: The variations whose structures touch or leave their container: meshed through shared interfaces.
-SHARED = {"urethra_touching", "urethra_exits_apex", "urethra_exits_base", "bladder_touching", "tiny_gland"}
+SHARED = {
+    "urethra_touching",
+    "urethra_exits_apex",
+    "urethra_exits_base",
+    "bladder_touching",
+    "tiny_gland",
+    "tiny_gland_urethra_out",
+}
 
 
 @pytest.mark.slow
@@ -90,7 +104,9 @@ def test_each_variation_builds_end_to_end_as_the_bench_says(tmp_path, variation)
 
     patient = anatomy_patient(tmp_path / "p", variation, seed=1)
     try:
-        r = build(patient, outdir=tmp_path / "out")
+        # End to end, with TET4's K^-1: the table is about the mesh, and on adapted meshes (up to 3500 nodes,
+        # the finer ones near the needle paths) the default tet10 K^-1 takes up to 7 minutes here: issue 18's.
+        r = build(patient, outdir=tmp_path / "out", scene_overrides={"kinv": {"element": "tet4"}})
     except BrachyprepError as e:
         outcome, detail = "refused", str(e)
         assert "\n" not in detail and "(fix: " in detail and "gmsh" not in detail, detail  # ours, one line
@@ -106,3 +122,17 @@ def test_each_variation_builds_end_to_end_as_the_bench_says(tmp_path, variation)
             changes = {n: v["change_pct"] for n, v in rep["regions"].items() if "change_pct" in v}
             assert abs(changes["prostate"]) < 20.0 and all(abs(v) < 5.0 for n, v in changes.items() if n != "prostate")
     assert outcome == EXPECTED[variation], detail
+
+
+@pytest.mark.slow
+def test_the_same_contours_mesh_to_the_same_arrays_whatever_the_folder(tmp_path):
+    """gmsh numbers its nodes and orders its tets differently from run to run (its sets are ordered by memory
+    address); the repair and MMG follow that order, so a touching bladder meshed to 1340-1561 nodes and 6-10
+    poor tets with the folder name alone changed.  The mesher's output is put in one canonical order."""
+    meshes = []
+    for name in ("first", "second-folder"):
+        patient = anatomy_patient(tmp_path / name, "bladder_touching", seed=1)
+        meshes.append(build(patient, outdir=tmp_path / f"{name}-out", until="mesh").artifacts["mesh"])
+    a, b = meshes
+    assert np.array_equal(a.points, b.points) and np.array_equal(a.tets, b.tets)
+    assert np.array_equal(a.region, b.region)

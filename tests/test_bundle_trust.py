@@ -98,10 +98,12 @@ def test_a_soft_link_and_a_broken_link_are_listed_not_crashed_on(copy):
 
 
 def test_k_inverse_rewritten_in_place_stops_the_simulator_before_the_first_step(copy):
-    """fletcher32 is recomputed by HDF5 on a rewrite, the SHA-256 is not: the runtime must hash K^-1."""
+    """fletcher32 is recomputed by HDF5 on a rewrite, the SHA-256 is not: the runtime must hash K^-1.
+    The rows scaled are a free node's (a fixed node's rows are zero and would not change)."""
     with h5py.File(copy, "r+") as f:
         ds = f["/fem/kinv/block"]
-        ds[0:3, :] = ds[0:3, :] * 1.5
+        k = int(np.argmax(np.abs(ds[()]).max(axis=1)))
+        ds[k, :] = ds[k, :] * 1.5
     with open_bundle(copy) as b, pytest.raises(BundleFormatError, match="/fem/kinv/block fails its checksum"):
         Simulator(b)
 

@@ -127,7 +127,8 @@ def test_the_mesh_page_prose_is_the_committed_mesh_cases():
         f"gives {alone['nodes']} nodes at {angles('prostate alone, default')}, aspect {alone['max_aspect']:.2f}",
         f"bulges up to {a['projected_max_mm']:.1f} mm off the tiled facets",
         f"MMG's volume has {a['nodes_mmg']} nodes, gmsh's on its surfaces {a['nodes']}",
-        f"over the Eclipse phantom's {ecl_bare['outside_targets']})",
+        f"{ecl_front['repair']['bad_after']} poor tets stay, against the {ecl_bare['outside_targets']} of the "
+        "unrepaired mesh",
         f"has {a['poor_tets_gmsh_unrepaired']} tets outside the repair window",
         f"fallback: {angles('eclipse, cull 5, no repair, no fallback')}, aspect {ecl_bare['max_aspect']:.2f})",
         f"every target: {ecl['nodes']} nodes, {angles('eclipse, cull 5 (default)')}, aspect {ecl['max_aspect']:.2f}, "

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
-from helpers import testdata
+from helpers import build_eclipse
 
 from brachyprep.pipeline.engine.build import build
 from brachyprep.pipeline.geometry import meshrepair, quality
@@ -99,6 +100,33 @@ def test_mixed_orientation_and_degenerate_element():
     flat[0], flat[1] = [0, 0, 0], [1, 0, 0]
     with pytest.raises(MeshingError, match=r"1 degenerate tetrahedra \(near-zero volume\), e\.g\. element \d+"):
         right_handed(flat, bad)
+
+
+def test_the_mesher_output_order_is_canonical_and_keeps_orientation():
+    """gmsh orders its elements by memory address: any even permutation of a tet's nodes and any row order
+    give the same canonical rows, with each tet's signed volume and each triangle's normal kept."""
+    from brachyprep.pipeline.adapters.gmshio import _canonical_rows
+    from brachyprep.runtime.geometry import signed_volumes
+
+    rng = np.random.default_rng(3)
+    pts = rng.normal(size=(40, 3))
+    tets = np.array([rng.choice(40, 4, replace=False) for _ in range(60)])
+    perms = np.array(list(itertools.permutations(range(4))))
+    even = perms[[sum(p[i] > p[j] for i in range(4) for j in range(i + 1, 4)) % 2 == 0 for p in perms]]
+    shuffled = tets[np.arange(60)[:, None], even[rng.integers(0, len(even), 60)]][rng.permutation(60)]
+    a, b = _canonical_rows(tets), _canonical_rows(shuffled)
+    assert np.array_equal(a, b)
+    assert np.all(a[:, 0] == a.min(axis=1)) and np.all(a[:, 1] == a[:, 1:].min(axis=1))
+    vol = dict(zip(map(lambda t: frozenset(t.tolist()), tets), np.sign(signed_volumes(pts, tets))))
+    assert all(np.sign(v) == vol[frozenset(t.tolist())] for t, v in zip(a, signed_volumes(pts, a)))
+    tris = tets[:, :3]
+    rolled = np.roll(tris, 1, axis=1)[::-1]
+    assert np.array_equal(_canonical_rows(tris), _canonical_rows(rolled))
+    n = np.cross(pts[tris[:, 1]] - pts[tris[:, 0]], pts[tris[:, 2]] - pts[tris[:, 0]])
+    c = _canonical_rows(tris)
+    m = np.cross(pts[c[:, 1]] - pts[c[:, 0]], pts[c[:, 2]] - pts[c[:, 0]])
+    key = {tuple(sorted(t)): v for t, v in zip(tris.tolist(), n)}
+    assert all(np.allclose(key[tuple(sorted(t))], v) for t, v in zip(c.tolist(), m))
 
 
 def test_rcm_reduces_bandwidth_and_node_elements_csr():
@@ -403,15 +431,10 @@ def test_a_surface_gmsh_cannot_parametrise_is_one_line_naming_the_structure(tmp_
     """The Eclipse phantom's tiled rectum is not a union of disks at gmsh's 40 degree feature angle:
     its remeshing fails inside gmsh (measured: 'Wrong topology of boundary mesh for parametrization').
     That is a MeshingError naming the structure and the way out, not an internal failure."""
-    scene = tmp_path / "scene.toml"
-    scene.write_text(
-        '[structures.prostate]\naliases = ["PTV"]\n[structures.rectum]\naliases = ["Rectum"]\n'
-        'required = false\nsurface = "remesh"\n'
-    )
     with pytest.raises(
         MeshingError, match=r"structure 'rectum': surface = \"remesh\": gmsh could not parametrise"
     ) as exc:
-        build(testdata("eclipse_prostate_phantom"), scene_file=scene, outdir=tmp_path / "o", until="mesh")
+        build_eclipse(tmp_path, 'required = false\nsurface = "remesh"\n', until="mesh")
     assert exc.value.hint == 'set structures.rectum.surface = "keep" (the tiled triangles)'
 
 
@@ -420,12 +443,7 @@ def test_the_eclipse_phantom_culled_at_2_mm_meets_every_quality_target(tmp_path)
     """Clinical contours (PTV and rectum 1.3 mm apart).  At the thesis's 5 mm culling 51 tets stay poor,
     mostly between a kept surface and its neighbour or a box face (measured: 10 span the gap); at 2 mm the
     surfaces have the nodes the space needs, and the repaired mesh meets every mesh quality target."""
-    scene = tmp_path / "scene.toml"
-    scene.write_text(
-        '[structures.prostate]\naliases = ["PTV"]\n[structures.rectum]\naliases = ["Rectum"]\n'
-        "required = false\n[cull]\nthreshold = 2.0\n"
-    )
-    res = build(testdata("eclipse_prostate_phantom"), scene_file=scene, outdir=tmp_path / "o", until="renumber")
+    res = build_eclipse(tmp_path, "required = false\n[cull]\nthreshold = 2.0\n")
     m = res.artifacts["renumber"]
     s = quality.summary(m.points, m.tets)
     assert s["dihedral_min_deg"] >= 15.0 and s["dihedral_max_deg"] <= 150.0 and s["aspect_ratio_max"] <= 10.0

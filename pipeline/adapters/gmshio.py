@@ -93,10 +93,37 @@ def _add_discrete_surface(gmsh, vertices: np.ndarray, faces: np.ndarray) -> int:
     return tag
 
 
+def _canonical_rows(elems: np.ndarray) -> np.ndarray:
+    """Elements (k, 3) or (k, 4) in one canonical order that keeps each one's orientation: a triangle
+    rotated to start at its smallest node, a tet's even permutation with its smallest node first and
+    the smallest of the other three second; then the rows sorted."""
+    e = np.asarray(elems, np.int64)
+    if len(e) == 0:
+        return e
+    rows = np.arange(len(e))[:, None]
+    if e.shape[1] == 3:
+        e = e[rows, (np.argmin(e, axis=1)[:, None] + np.arange(3)) % 3]
+    else:
+        # the even permutations that put vertex i first: (i, then a cyclic order of the other three)
+        even = np.array([[0, 1, 2, 3], [1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0]])
+        e = e[rows, even[np.argmin(e, axis=1)]]
+        tail = e[:, 1:]
+        tail = tail[rows, (np.argmin(tail, axis=1)[:, None] + np.arange(3)) % 3]
+        e = np.concatenate([e[:, :1], tail], axis=1)
+    return e[np.lexsort(e.T[::-1])]
+
+
 def _collect(
-    gmsh, dim: int, elem_type: int, entities: Sequence[int] | None = None
+    gmsh, dim: int, elem_type: int, entities: Sequence[int] | None = None, given: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, list]:
-    """All nodes (compacted) and the elements of one type, per entity."""
+    """All nodes (compacted) and the elements of one type, per entity.
+
+    gmsh numbers the nodes, the caller's own among them, and orders its elements differently from run
+    to run (its sets are ordered by memory address), and everything downstream (the repair's visiting
+    order, MMG) follows the numbering.  So the nodes at the caller's ``given`` points ((g, 3), mm) come
+    first in the order given, the created ones after them sorted by coordinates, and each entity's
+    elements are in :func:`_canonical_rows` order: the same input gives the same arrays in every process.
+    """
     tags, coords, _ = gmsh.model.mesh.getNodes()
     order = np.argsort(tags)
     tags, coords = tags[order], coords.reshape(-1, 3)[order]
@@ -107,9 +134,13 @@ def _collect(
         _, enodes = gmsh.model.mesh.getElementsByType(elem_type, e)
         per_entity.append(np.searchsorted(tags, enodes).reshape(-1, nn))
     used = np.unique(np.concatenate([p.ravel() for p in per_entity])) if per_entity else np.zeros(0, np.int64)
+    rank = {p.tobytes(): i for i, p in enumerate(np.asarray(given if given is not None else np.zeros((0, 3)), float))}
+    where = np.array([rank.get(coords[u].tobytes(), -1) for u in used], np.int64)
+    own, created = used[where >= 0][np.argsort(where[where >= 0], kind="stable")], used[where < 0]
+    used = np.concatenate([own, created[np.lexsort(coords[created].T[::-1])]])
     remap = -np.ones(len(tags), np.int64)
     remap[used] = np.arange(len(used))
-    return coords[used].copy(), remap, [remap[p] for p in per_entity]
+    return coords[used].copy(), remap, [_canonical_rows(remap[p]) for p in per_entity]
 
 
 def remesh_surface(
@@ -245,7 +276,8 @@ def mesh_regions(
         gmsh.model.geo.synchronize()
         for i, (vol, vt) in enumerate(zip(volumes, vtags)):
             gmsh.model.addPhysicalGroup(3, [vt], i + 1, name=vol.name)
-        return _generate(gmsh, stags, vtags, volumes, algorithm, optimize, size_max, corridor, grading)
+        given = np.concatenate([np.asarray(v, float).reshape(-1, 3) for v, _ in surfaces])
+        return _generate(gmsh, stags, vtags, volumes, algorithm, optimize, size_max, corridor, grading, given=given)
 
 
 def mesh_arrangement(
@@ -296,7 +328,7 @@ def mesh_arrangement(
         for i, vol in enumerate(volumes):
             gmsh.model.addPhysicalGroup(3, [vt for vt, k in zip(vtags, volume_region) if k == i], i + 1, name=vol.name)
         return _generate(
-            gmsh, stags, vtags, volumes, algorithm, optimize, size_max, corridor, grading, list(volume_region)
+            gmsh, stags, vtags, volumes, algorithm, optimize, size_max, corridor, grading, list(volume_region), points
         )
 
 
@@ -311,9 +343,11 @@ def _generate(
     corridor: Corridor | None,
     grading: Grading | None,
     of: list[int] | None = None,
+    given: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
     """Size fields, options and the 3D generation for :func:`mesh_regions` / :func:`mesh_arrangement`.
-    ``of``: each gmsh volume's index into ``volumes`` (default: one volume each, in order)."""
+    ``of``: each gmsh volume's index into ``volumes`` (default: one volume each, in order); ``given``: the
+    caller's surface points (mm), which keep their order in the result (:func:`_collect`)."""
     of = list(range(len(vtags))) if of is None else of
     fields = []
     if grading is not None:
@@ -371,7 +405,7 @@ def _generate(
             f"gmsh could not mesh the volume ({algorithm}): {exc}",
             hint='check the surfaces (brachyprep build --until tile writes them) or try mesh.algorithm = "delaunay"',
         ) from None
-    pts, remap, parts = _collect(gmsh, 3, 4, vtags)
+    pts, remap, parts = _collect(gmsh, 3, 4, vtags, given)
     tets = np.concatenate(parts)
     region = np.concatenate([np.full(len(p), of[i], np.int32) for i, p in enumerate(parts)])
     tri_parts = [gmsh.model.mesh.getElementsByType(2, st)[1] for st in stags]

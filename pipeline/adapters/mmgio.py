@@ -126,10 +126,12 @@ def adapt(
     *,
     hausdorff: np.ndarray,
     gradation: float,
+    ridge_angle: float = 45.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """MMG3D remeshing to the size map ``sizes`` (n,) mm, the regions and their interfaces kept; each interface
     within ``hausdorff`` (regions,) mm of its surface, the smaller of its two regions' (index 0, the box's, also
-    bounds the box's faces).  Returns (points, tets right-handed, region)."""
+    bounds the box's faces).  A surface edge whose faces turn by more than ``ridge_angle`` (degrees; MMG's -ar,
+    45 its default) is kept as a ridge.  Returns (points, tets right-handed, region)."""
     import mmgpy
 
     T, _ = right_handed(np.asarray(points, float), np.asarray(tets, np.int64), degenerate=0.0)
@@ -152,7 +154,7 @@ def adapt(
             )
         if local:
             m.set_local_parameters(local)
-        m.remesh(verbose=-1, hausd=float(hd[0]), hgrad=float(gradation))
+        m.remesh(verbose=-1, hausd=float(hd[0]), hgrad=float(gradation), ar=float(ridge_angle))
     except Exception as exc:  # mmgpy raises RuntimeError / ValueError with MMG's words
         raise MeshingError(f"MMG could not remesh the volume: {exc}") from None
     P = np.asarray(m.get_vertices(), float)

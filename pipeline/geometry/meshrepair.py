@@ -222,6 +222,10 @@ class _Slider:
         f0, f1 = owner[order][starts], owner[order][starts + 1]  # the two triangles of each manifold edge
         # the two may be wound either way (patches of different regions): compare their lines, not their sides
         feature[two] = np.abs(np.einsum("mi,mi->m", fn[f0], fn[f1])) < np.cos(np.radians(tol.repair_feature_angle))
+        # a needle or cap triangle's normal says nothing of the surface: an edge of one is no feature (else the
+        # node that makes it, a node nearly on a rim, pins itself and stays; sliding is what mends it)
+        sharp = surfcheck.triangle_min_angles(P, tris) < tol.repair_needle_angle
+        feature[two] &= ~(sharp[f0] | sharp[f1])
         pinned = np.zeros(len(P), bool)
         pinned[ue[feature].ravel()] = True
         pinned[exclude] = True

@@ -461,7 +461,7 @@ def _corridor(surfaces: SurfaceSet, cfg: MeshConfig, placement: TemplatePlacemen
     return corridor, {"holes": sorted(holes), "size_mm": corridor.size, "reach_mm": corridor.reach}
 
 
-@register_stage("mesh", inputs=("tile", "template"), configure=configure, version="6")
+@register_stage("mesh", inputs=("tile", "template"), configure=configure, version="7")
 def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) -> MeshResult:
     """Conforming tetrahedral mesh of the box and every scene structure (gmsh advancing front)."""
     t0 = time.perf_counter()
@@ -559,9 +559,10 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
 
     mmg_surfaces: list = []  # MMG's arrangement and box faces, once made: the fallback meshes them again
 
-    def adapted(raw, algorithm: str):
-        """MMG on the first mesh (before its repair), then gmsh again on MMG's surfaces (fewer nodes and
-        better tets than MMG's own volume, measured), then the repair with sliding surface nodes."""
+    def adapted(raw, algorithm: str, ridge_angle: float):
+        """MMG on the first mesh (before its repair; ``ridge_angle``: MMG's -ar, degrees), then gmsh again on
+        MMG's surfaces (fewer nodes and better tets than MMG's own volume, measured), then the repair with
+        sliding surface nodes."""
         t_a = time.perf_counter()
         region_sizes = np.array([cfg.box_size] + [sizes[n] for n in names])
         h = mmgio.size_map(raw[0], raw[1], raw[2], region_sizes, gap_factor=cfg.gap_factor, min_size=cfg.min_size)
@@ -571,7 +572,9 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
             area = float(_triangle_areas(s_.vertices, s_.faces).sum())
             thickness = 3.0 * abs(surfcheck.volume(s_.vertices, s_.faces)) / max(area, 1e-300)
             hd[1 + i] = min(cfg.hausdorff, tol.adapt_hausdorff_thickness * thickness)
-        P, T, R = mmgio.adapt_isolated(raw[0], raw[1], raw[2], h, hausdorff=hd, gradation=cfg.gradation)
+        P, T, R = mmgio.adapt_isolated(
+            raw[0], raw[1], raw[2], h, hausdorff=hd, gradation=cfg.gradation, ridge_angle=ridge_angle
+        )
         P, moved = mmgio.project_back(P, T, R, raw[0], raw[1], raw[2])
         arr2, box_tris = arrangement.from_mesh(P, *mmgio.boundary_faces(T, R), ("box",) + tuple(names))
         v0 = np.bincount(raw[2], np.abs(signed_volumes(raw[0], raw[1])), minlength=len(names) + 1)
@@ -630,6 +633,18 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
     def poor_left() -> bool:
         return kept is None or (kept[1] is not None and kept[1].bad_after > 0)
 
+    def outside_targets() -> bool:
+        if kept is None:
+            return True
+        q = quality.metrics(kept[0][0], kept[0][1])
+        return bool(
+            np.any(
+                (q["min_dihedral"] < tol.target_min_dihedral)
+                | (q["max_dihedral"] > tol.target_max_dihedral)
+                | (q["aspect_ratio"] > tol.target_max_aspect)
+            )
+        )
+
     def consider(name: str, cand) -> None:
         nonlocal kept
         better = kept is None or cand[1] is None or kept[1] is None or score(cand[1]) < score(kept[1])
@@ -666,33 +681,50 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
     if not adapt_first and poor_left() and fallback_ok:
         try_fallback()
     if cfg.adapt != "never" and poor_left() and (adapt_first or cfg.adapt == "auto"):
-        try:
-            a_mesh, a_rep, a_arr, adapt_info = adapted(raw, first_algorithm)
-        except MeshingError as e:
-            log.info("mesh: the MMG remeshing failed (%s); keeping gmsh's mesh", e.message)
-            report["adapt"] = {"kept": False, "failed": e.message}
-        else:
+        # MMG at each ridge angle in turn while tets outside the targets are left: its default keeps the creases
+        # a contact rim's wedge closing leaves, a wider one smooths them (more nodes, so only where needed)
+        attempts: list[dict] = []
+        chosen: tuple[dict, int] | None = None
+        for ridge in tol.adapt_ridge_angles:
+            if attempts and not outside_targets():
+                break  # a wider ridge angle costs nodes: only for tets outside the targets, not the window
+            try:
+                a_mesh, a_rep, a_arr, adapt_info = adapted(raw, first_algorithm, ridge)
+            except MeshingError as e:
+                log.info("mesh: the MMG remeshing (ridges %g deg) failed (%s)", ridge, e.message)
+                attempts.append({"ridge_angle_deg": ridge, "kept": False, "failed": e.message})
+                continue
             before = kept[1].bad_after if kept is not None and kept[1] is not None else None
             cand = (a_mesh, a_rep, a_arr, True)
             if kept is None and a_rep is not None and a_rep.bad_after > raw_poor and cfg.adapt == "auto":
                 kept = (*repaired(raw), arr, False)  # MMG made it worse (a urethra wider than the apex)
-            consider("MMG", cand)
+            consider(f"MMG (ridges {ridge:g} deg)", cand)
             adapt_info.update(
+                ridge_angle_deg=ridge,
                 kept=kept is cand,
                 poor_tets=a_rep.bad_after if a_rep is not None else None,
                 poor_tets_gmsh_unrepaired=raw_poor,
                 poor_tets_before=before,
             )
-            report["adapt"] = adapt_info
-            if kept is cand and poor_left() and cfg.fallback not in ("none", first_algorithm) and cfg.repair:
-                try:
-                    cand2 = (*on_mmg_surfaces(*mmg_surfaces[0], cfg.fallback), a_arr, True)
-                except MeshingError as e:
-                    log.info("mesh: %s on MMG's surfaces failed (%s)", cfg.fallback, e.message)
-                else:
-                    consider(f"{cfg.fallback} on MMG's surfaces", cand2)
-                    adapt_info.update(fallback=cfg.fallback, fallback_poor_tets=cand2[1].bad_after)
-                    adapt_info["fallback_kept"] = kept is cand2
+            if kept is cand:
+                if chosen is not None:
+                    chosen[0]["kept"] = False
+                chosen = (adapt_info, len(mmg_surfaces) - 1)
+            attempts.append(adapt_info)
+        summary = [{k: a.get(k) for k in ("ridge_angle_deg", "nodes", "poor_tets", "kept", "failed")} for a in attempts]
+        summary = [{k: v for k, v in a.items() if v is not None} for a in summary]
+        ok = [a for a in attempts if "failed" not in a]
+        report["adapt"] = dict(chosen[0] if chosen is not None else (ok[0] if ok else attempts[-1]), attempts=summary)
+        if chosen is not None and poor_left() and cfg.fallback not in ("none", first_algorithm) and cfg.repair:
+            adapt_info = report["adapt"]
+            try:
+                cand2 = (*on_mmg_surfaces(*mmg_surfaces[chosen[1]], cfg.fallback), kept[2], True)
+            except MeshingError as e:
+                log.info("mesh: %s on MMG's surfaces failed (%s)", cfg.fallback, e.message)
+            else:
+                consider(f"{cfg.fallback} on MMG's surfaces", cand2)
+                adapt_info.update(fallback=cfg.fallback, fallback_poor_tets=cand2[1].bad_after)
+                adapt_info["fallback_kept"] = kept is cand2
     if kept is None:  # MMG failed where it went first: gmsh's repair, then the fallback algorithm
         kept = (*repaired(raw), arr, False)
         if poor_left() and fallback_ok:
