@@ -94,13 +94,15 @@ class Tolerances:
     #: At most this many node placements are optimised in all (~1 ms each on the sample's stars).
     repair_max_runs: int = 600
     #: mesh.adapt = "auto": a first mesh with more tets outside the repair window than this goes to MMG
-    #: at once (the repair's local moves mend a handful: the sample's 13; they take 15 s over the Eclipse
-    #: phantom's 279 and leave 36); with fewer, MMG is tried only if the repair leaves some.
+    #: at once (the repair's local moves mend a handful: the sample's 13; of the Eclipse phantom's 365 they
+    #: leave 233); with fewer, MMG is tried only if the repair leaves some.
     adapt_poor_tets: int = 30
     #: MMG's Hausdorff bound on a structure's surface is at most this times its thickness, 3 V / A (a 2 mm
-    #: urethra: 1.5 mm thick, 0.15 mm); and an adapted mesh whose structure volume moved by more than
-    #: adapt_volume_change_pct (%) from the first mesh's is not kept.
-    adapt_hausdorff_thickness: float = 0.1
+    #: urethra: 1.5 mm thick, 0.45 mm; its nodes go back onto the tiled surface after MMG, so the bound sets
+    #: MMG's refinement more than the distance: 0.1 gave 11 % more nodes over the generated patients and one
+    #: fewer meeting every target, benchmarks/results_anatomy.md); and an adapted mesh whose structure
+    #: volume moved by more than adapt_volume_change_pct (%) from the first mesh's is not kept.
+    adapt_hausdorff_thickness: float = 0.3
     adapt_volume_change_pct: float = 2.0
     #: MMG keeps a surface edge whose faces turn by more than its ridge angle (degrees, MMG's -ar) as a ridge:
     #: it runs at each angle in turn while poor tets are left.  Its default, 45, keeps the creases the wedge

@@ -136,7 +136,7 @@ def test_the_sample_through_mmg_meets_the_targets_on_its_surfaces(tmp_path):
     assert all(abs(v) < 0.1 for v in rep["adapt"]["volume_change_pct"].values()), rep["adapt"]["volume_change_pct"]
     # the urethra's bound follows its thickness (3 V / A), the others are capped by mesh.hausdorff
     hb = rep["adapt"]["hausdorff_bound_mm"]
-    assert hb["prostate"] == 1.0 and 0.1 < hb["urethra"] < 0.5
+    assert hb["prostate"] == 1.0 and 0.5 < hb["urethra"] < 1.0  # 0.3 x 2.7 mm
 
 
 def test_mmg_surfaces_stay_on_the_tiled_ones(tmp_path):

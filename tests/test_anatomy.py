@@ -68,7 +68,7 @@ def test_an_unknown_variation_is_refused(tmp_path):
 #: Every variation builds: structures that touch or leave their container get shared interfaces, and where
 #: gmsh leaves poor tets MMG remeshes the surfaces (mesh.adapt = "auto").
 EXPECTED = {
-    "plain": "poor",  # 1 tet, aspect 10.7 (gmsh's mesh: MMG's, at both ridge angles, were no better)
+    "plain": "ok",  # MMG (1 tet, aspect 10.7, with the urethra's Hausdorff bound at 0.1 x its thickness)
     "urethra_touching": "ok",  # grazes the capsule: pulled 0.5 mm inside it; MMG: every target (22 poor before)
     "urethra_exits_apex": "ok",  # shared interfaces, MMG (seed 2 keeps 1 tet at 13.3 deg)
     "urethra_exits_base": "ok",
@@ -77,12 +77,12 @@ EXPECTED = {
     "uneven_spacing": "ok",
     "tiny_apex": "ok",
     "rectum_close": "ok",  # the rectum 1 mm behind the gland: MMG grades the gap
-    "bladder_touching": "ok",  # shared contact patch: MMG with ridges at 80 deg (seed 2 keeps 3 at its rim)
+    "bladder_touching": "ok",  # shared contact patch: MMG (seed 2 keeps 1 tet at its rim)
     "noisy": "ok",
     "oblique": "ok",
-    "tiny_gland": "poor",  # 7 mm elements in a 16 mm gland whose urethra leaves it at apex and base: 94 poor
+    "tiny_gland": "poor",  # 7 mm elements in a 16 mm gland whose urethra leaves it at apex and base: 128 poor
     "huge_gland": "ok",
-    "tiny_gland_urethra_out": "poor",  # the urethra runs along the capsule and out of it: 211 poor, MMG no better
+    "tiny_gland_urethra_out": "poor",  # the urethra runs along the capsule and out of it: 211 poor
 }
 
 
