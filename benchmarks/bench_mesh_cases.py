@@ -95,7 +95,6 @@ def measure(patient: Path, work: Path, overrides: dict, scene: Path | None) -> d
     from brachyprep.pipeline.engine.build import build
     from brachyprep.pipeline.geometry import quality
     from brachyprep.runtime.errors import BrachyprepError
-    from brachyprep.runtime.tolerances import tol
 
     try:
         r = build(
@@ -117,13 +116,7 @@ def measure(patient: Path, work: Path, overrides: dict, scene: Path | None) -> d
         "min_dihedral": float(q["min_dihedral"].min()),
         "max_dihedral": float(q["max_dihedral"].max()),
         "max_aspect": float(q["aspect_ratio"].max()),
-        "outside_targets": int(
-            np.sum(
-                (q["min_dihedral"] < tol.target_min_dihedral)
-                | (q["max_dihedral"] > tol.target_max_dihedral)
-                | (q["aspect_ratio"] > tol.target_max_aspect)
-            )
-        ),
+        "outside_targets": int(np.sum(quality.outside_targets(q))),
         "radius_edge_over_2": int(np.sum(q["radius_edge"] > 2.0)),
         "mesh_seconds": float(r.records["mesh"].seconds),
         "interior_nodes_prostate": None,

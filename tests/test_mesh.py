@@ -49,6 +49,9 @@ def test_sliver_is_flagged():
     m = quality.metrics(sliver, np.array([[0, 1, 2, 3]]))
     assert m["min_dihedral"][0] < 2.0 and m["max_dihedral"][0] > 175.0
     assert m["aspect_ratio"][0] > 50
+    both = np.vstack([sliver, REGULAR + 5.0])
+    q = quality.metrics(both, np.array([[0, 1, 2, 3], [4, 6, 5, 7]]))
+    assert quality.outside_targets(q).tolist() == [True, False]  # the regular tet meets every target
 
 
 def test_histogram_tables_use_the_thesis_bins():

@@ -90,6 +90,18 @@ def metrics(points: np.ndarray, tets: np.ndarray) -> dict[str, np.ndarray]:
     }
 
 
+def outside_targets(q: dict[str, np.ndarray]) -> np.ndarray:
+    """Which tets of :func:`metrics`' result ``q`` miss a mesh-quality target (dihedral angles within
+    tol.target_min_dihedral..target_max_dihedral degrees, aspect ratio at most tol.target_max_aspect)."""
+    from brachyprep.runtime.tolerances import tol
+
+    return (
+        (q["min_dihedral"] < tol.target_min_dihedral)
+        | (q["max_dihedral"] > tol.target_max_dihedral)
+        | (q["aspect_ratio"] > tol.target_max_aspect)
+    )
+
+
 def histogram_table(values: np.ndarray, bins: tuple) -> list[dict]:
     """Counts per bin [lo, hi) in the thesis's Table 3.1 layout."""
     counts, _ = np.histogram(values, bins=np.asarray(bins, float))

@@ -636,14 +636,7 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
     def outside_targets() -> bool:
         if kept is None:
             return True
-        q = quality.metrics(kept[0][0], kept[0][1])
-        return bool(
-            np.any(
-                (q["min_dihedral"] < tol.target_min_dihedral)
-                | (q["max_dihedral"] > tol.target_max_dihedral)
-                | (q["aspect_ratio"] > tol.target_max_aspect)
-            )
-        )
+        return bool(quality.outside_targets(quality.metrics(kept[0][0], kept[0][1])).any())
 
     def consider(name: str, cand) -> None:
         nonlocal kept
