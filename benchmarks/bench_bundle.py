@@ -35,14 +35,16 @@ def main(argv=None) -> int:
     scene = load_scene(sample_dir() / "scene.toml")
     print(machine_info())
     rows = []
-    for comp in ("none", "gzip"):
-        path = tmp / f"{comp}.vtkhdf"
+    # the stored tag weights (format 1.x's layout; bundle.tag_weights = "stored") are the baseline
+    for comp, weights in (("gzip", "stored"), ("none", "derived"), ("gzip", "derived")):
+        path = tmp / f"{comp}-{weights}.vtkhdf"
+        data = {**scene.data, "bundle": {**scene.data.get("bundle", {}), "tag_weights": weights}}
 
         def write():
             return write_bundle(
                 path,
                 **artifact_inputs(a),
-                scene=scene.data,
+                scene=data,
                 scene_sha256=scene.digest,
                 provenance={},
                 compression=comp,
@@ -55,16 +57,38 @@ def main(argv=None) -> int:
             b.points, b.tets, b.read("/fem/kinv/nodes")
         t_open = time.perf_counter() - t0
         rows.append(
-            [comp, path.stat().st_size / 2**20, sizes.get("tags", 0.0), sizes.get("fem", 0.0), t, tv, t_open, res.ok]
+            [
+                comp,
+                weights,
+                path.stat().st_size / 2**20,
+                sizes.get("tags", 0.0),
+                sizes.get("fem", 0.0),
+                sizes.get("images", 0.0),
+                t,
+                tv,
+                t_open,
+                res.ok,
+            ]
         )
     print(
         table(
-            ["compression", "file MB", "tags MB", "fem MB", "write s (median)", "validate s", "open + mesh s", "valid"],
+            [
+                "compression",
+                "tag weights",
+                "file MB",
+                "tags MB",
+                "fem MB",
+                "images MB",
+                "write s (median)",
+                "validate s",
+                "open + mesh s",
+                "valid",
+            ],
             rows,
         )
     )
     # what trusting the (gzip) bundle costs: each check on a fresh open (runtime/bundlecheck.py)
-    path = tmp / "gzip.vtkhdf"
+    path = tmp / "gzip-derived.vtkhdf"
     from brachyprep.pipeline.engine.fsutil import sha256_file
 
     def check(name: str):
@@ -77,11 +101,19 @@ def main(argv=None) -> int:
 
     t_open, _ = median_time(check(""), args.repeats)
     t_k, _ = median_time(check("/fem/kinv/block"), args.repeats)
-    t_w, _ = median_time(check("/tags/weights"), args.repeats)
+    t_w, _ = median_time(check("/tags/element"), args.repeats)
+
+    def derive():
+        with open_bundle(path) as b:
+            for s in range(len(b.read("/images/slice_z"))):
+                b.tag_weights(s)
+
+    t_d, _ = median_time(derive, args.repeats)
     t_sha, _ = median_time(lambda: sha256_file(path), args.repeats)
     with open_bundle(path) as b:
         k_mb = b.dataset("/fem/kinv/block").nbytes / 2**20
-        w_mb = b.dataset("/tags/weights").nbytes / 2**20
+        w_mb = b.dataset("/tags/element").nbytes / 2**20
+        n_slices = len(b.read("/images/slice_z"))
     print()
     print(
         table(
@@ -89,8 +121,13 @@ def main(argv=None) -> int:
             [
                 ["open_bundle: structure, attribute checksum, bounds", t_open, "every open"],
                 ["+ K^-1 whole (SHA-256, finite, bounds)", t_k - t_open, f"{k_mb:.1f} MB, before the first step"],
-                ["+ tag weights whole", t_w - t_open, f"{w_mb:.1f} MB, before the first TRUS frame"],
-                ["validate (everything)", rows[-1][5], "brachyprep validate"],
+                ["+ tag elements whole", t_w - t_open, f"{w_mb:.1f} MB, before the first TRUS frame"],
+                [
+                    "+ tag weights derived, every slice",
+                    t_d - t_open,
+                    f"{n_slices} slices; the runtime derives a slice's when its first frame needs it",
+                ],
+                ["validate (everything)", rows[-1][7], "brachyprep validate"],
                 ["SHA-256 of the file (cached bundle intact)", t_sha, f"{path.stat().st_size / 2**20:.0f} MB"],
             ],
         )

@@ -209,7 +209,9 @@ def _load_fields(bundle_path: Path):
         pts, tets = b.points, b.tets
         pro = b.region_names.index("prostate")
         if "/tags/element" in b:
-            fields, sub_el = _voxel_field(us, tets, b.read("/tags/element"), b.dataset("/tags/weights"))
+            el = b.read("/tags/element")
+            wt = np.stack([b.tag_weights(s) for s in range(len(el))])
+            fields, sub_el = _voxel_field(us, tets, el, wt)
         else:  # no image series (an RTSTRUCT-only patient): the same fields on a fixed grid over the prostate
             fields, sub_el = _grid_field(us, pts, tets, pts[np.unique(tets[b.region == pro])])
         return fields, np.where(sub_el >= 0, b.region[np.maximum(sub_el, 0)] == pro, False)

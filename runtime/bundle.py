@@ -12,9 +12,9 @@ chunked datasets also carry HDF5's fletcher32 filter, so HDF5 verifies each
 chunk it reads, lazy reads included.  :class:`Bundle` verifies the SHA-256 of
 every dataset it reads whole.
 
-Versioning: ``format_version`` is semver.  A reader refuses a different major
-version, accepts any minor (a new minor only adds) and ignores what it does not
-know.
+Versioning: ``format_version`` is semver.  A reader refuses a major version it
+does not read (:data:`READABLE_MAJORS`: this one reads 1.x and 2.x), accepts any
+minor (a new minor only adds) and ignores what it does not know.
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ from brachyprep.runtime.geometry import signed_volumes
 __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
+    "READABLE_MAJORS",
     "BUNDLE_FILE_NAME",
     "bundle_path",
     "layout",
@@ -73,6 +74,10 @@ def layout() -> dict:
 
 FORMAT = "brachyprep-bundle"
 FORMAT_VERSION = layout()["format_version"]
+#: the major format versions this reader reads: 2.0 dropped the required /tags/weights (derived at load,
+#: :meth:`Bundle.tag_weights`) and stores /tags/element in the smallest integer type; a 1.x bundle is
+#: a 2.0 one with its weights stored, and is read as such
+READABLE_MAJORS = (1, 2)
 BUNDLE_FILE_NAME = layout()["file_name"]
 
 
@@ -319,10 +324,10 @@ def validate(path: str | Path, *, checksums: bool = True, invariants: bool = Tru
         major = _major(ver)
         if major is None:
             v.append(f"root attribute format_version = {ver!r} is not a semver string")
-        elif major != _major(FORMAT_VERSION):
+        elif major not in READABLE_MAJORS:
             v.append(
-                f"format_version {ver} has major version {major}; this reader understands {_major(FORMAT_VERSION)}.x "
-                "only"
+                f"format_version {ver} has major version {major}; this reader understands "
+                f"{' and '.join(f'{m}.x' for m in READABLE_MAJORS)} only"
             )
             return res  # a different major may mean anything: do not interpret further
         for name, spec in layout()["root_attributes"].items():
@@ -503,9 +508,10 @@ def _refuse(path: Path, f) -> None:
             f"{path} is not a brachyprep bundle (format = {fmt!r})",
             hint="pass a bundle.vtkhdf written by brachyprep build",
         )
-    if _major(ver) != _major(FORMAT_VERSION):
+    if _major(ver) not in READABLE_MAJORS:
         raise BundleFormatError(
-            f"{path}: bundle format {ver} is not readable by this brachyprep (reads {_major(FORMAT_VERSION)}.x)",
+            f"{path}: bundle format {ver} is not readable by this brachyprep (reads "
+            f"{' and '.join(f'{m}.x' for m in READABLE_MAJORS)})",
             hint="rebuild the bundle or use a matching brachyprep version",
         )
 
@@ -550,6 +556,7 @@ class Bundle:
         self._cache: dict[str, np.ndarray] = {}
         self._checked: set[str] = set()
         self._edge_recovery: EdgeRecovery | None = None
+        self._grads: np.ndarray | None = None  # the mesh tets' shape-function gradients (tag weights)
 
     def _fail(self, problems: list[str]) -> BundleFormatError:
         more = f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""
@@ -719,6 +726,30 @@ class Bundle:
                 f"{self.path}: /fem/kinv/block is corrupt ({exc})", hint="rebuild the bundle"
             ) from None
         return np.asarray(block[inv][:, cdofs], dtype=np.float64)
+
+    def tag_weights(self, s: int) -> np.ndarray:
+        """(tr, tc, 4) float64 barycentric weights of slice s's tagged pixels in their tets (0 outside).
+
+        Read from ``/tags/weights`` where the bundle stores them (format 1.x, or ``bundle.tag_weights =
+        "stored"``), else derived from the tags, the mesh and the slice geometry: they are affine per tet
+        and slice, and :func:`~brachyprep.runtime.geometry.slice_weights` is what the tag stage measured
+        them with, so the two are bit for bit the same (``tests/test_tag.py``).  About 10 ms a slice on the
+        sample (640 x 480).
+        """
+        if "/tags/weights" in self:
+            return np.asarray(self.dataset("/tags/weights")[s], np.float64)
+        from brachyprep.runtime.fem import shape_gradients
+        from brachyprep.runtime.geometry import slice_weights
+
+        if self._grads is None:
+            self._grads = shape_gradients(self.points, self.tets)[0]
+        stride = int(self.attrs("/tags")["stride"])
+        spacing = np.asarray(self.read("/images/pixel_spacing"), float) * stride
+        element = np.asarray(self.dataset("/tags/element")[s])
+        z = float(self.read("/images/slice_z")[s])
+        return slice_weights(
+            self.points, self.tets, self._grads, element, z, self.read("/images/slice_offset")[s], tuple(spacing)
+        )
 
     def K(self):
         import scipy.sparse as sp

@@ -22,6 +22,9 @@ __all__ = [
     "barycentric",
     "face_neighbours",
     "vertical_chord",
+    "plane_affine",
+    "slice_weights",
+    "smallest_int_type",
     "EDGES",
     "FACES",
 ]
@@ -141,3 +144,62 @@ def vertical_chord(points: np.ndarray, tets: np.ndarray, xy) -> tuple[float, flo
         return None
     z = tri[hit, 0, 2] + u[hit] * (tri[hit, 1, 2] - tri[hit, 0, 2]) + v[hit] * (tri[hit, 2, 2] - tri[hit, 0, 2])
     return float(z.min()), float(z.max())
+
+
+def plane_affine(
+    grads: np.ndarray, corner0: np.ndarray, ox: float, oy: float, z: float, dy: float, dx: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """On plane z, the barycentric weights of pixel (row i, column j) in each tet are affine in (i, j):
+    w = a + b i + c j.  Returns (a, b, c), each (t, 4).
+
+    grads : (t, 4, 3) 1/mm, the tets' shape-function gradients (``fem.shape_gradients``);
+    corner0 : (t, 3) mm, each tet's first corner; (ox, oy) mm: scene x-y of pixel (0, 0);
+    dy, dx : mm, the row and column steps.
+    The tag stage (which picks each pixel's tet) and the runtime (which derives the weights of the
+    stored tags at load, :func:`slice_weights`) both evaluate it, so the two agree bit for bit.
+    """
+    a = np.einsum("tkd,td->tk", grads, np.stack([ox - corner0[:, 0], oy - corner0[:, 1], z - corner0[:, 2]], axis=1))
+    a[:, 0] += 1.0
+    return a, grads[:, :, 1] * dy, grads[:, :, 0] * dx
+
+
+def slice_weights(
+    points: np.ndarray,
+    tets: np.ndarray,
+    grads: np.ndarray,
+    element: np.ndarray,
+    z: float,
+    origin: np.ndarray,
+    spacing: tuple[float, float],
+) -> np.ndarray:
+    """(R, C, 4) float64 barycentric weights of each pixel of one tagged slice in its tagged tet (0 where the
+    tag is -1), as the tag stage computed them when it chose the tet (bit for bit: :func:`plane_affine`).
+
+    points : (n, 3) mm, scene frame; tets : (k, 4); grads : (k, 4, 3) their shape-function gradients;
+    element : (R, C) the slice's tags; z : the plane, mm; origin : (2,) scene x-y of pixel (0, 0), mm;
+    spacing : (row step, column step) of the tagged pixels, mm.
+    Affine per element, so a bundle need not store them (94 MB of the sample's 115 MB before format 2.0).
+    """
+    el = np.asarray(element, np.int64)
+    R, C = el.shape
+    out = np.zeros((R * C, 4))
+    flat = el.reshape(-1)
+    pix = np.flatnonzero(flat >= 0)
+    if len(pix) == 0:
+        return out.reshape(R, C, 4)
+    uniq, inv = np.unique(flat[pix], return_inverse=True)
+    a, b, c = plane_affine(
+        grads[uniq], points[tets[uniq, 0]], float(origin[0]), float(origin[1]), float(z), spacing[0], spacing[1]
+    )
+    ii, jj = pix // C, pix % C
+    out[pix] = a[inv] + b[inv] * ii[:, None] + c[inv] * jj[:, None]
+    return out.reshape(R, C, 4)
+
+
+def smallest_int_type(low: int, high: int) -> np.dtype:
+    """The smallest signed integer dtype holding every value in [low, high] (int8, int16, int32 or int64)."""
+    for dt in (np.int8, np.int16, np.int32, np.int64):
+        info = np.iinfo(dt)
+        if info.min <= low and high <= info.max:
+            return np.dtype(dt)
+    raise ValueError(f"no integer type holds [{low}, {high}]")

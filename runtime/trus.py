@@ -96,7 +96,8 @@ class TrusSynthesizer:
         self.spacing = np.asarray(bundle.read("/images/pixel_spacing"), float)  # (row, column) mm
         self.stride = int(bundle.attrs("/tags")["stride"])
         self.tag_element = bundle.dataset("/tags/element")  # read per slice on demand
-        bundle.dataset("/tags/weights")  # read per slice on demand; checked whole now, before any frame
+        if "/tags/weights" in bundle:  # stored (format 1.x): read per slice; checked whole now, before any frame
+            bundle.dataset("/tags/weights")
         ta = bundle.attrs("/template")
         self.probe_xy = np.asarray(ta["probe_xy"], float) if "probe_xy" in ta else None
         self.neighbours = face_neighbours(self.tets)
@@ -346,10 +347,10 @@ class TrusSynthesizer:
         pixel's smallest weight in it (from the tag weights, stride 1; else the inner sub-tet and None)."""
         key = ("subtet", s)
         if key not in self._tags:
-            if self.stride != 1 or "/tags/weights" not in self.bundle:
+            if self.stride != 1:
                 self._tags[key] = (np.full(self.shape, _INNER_SUBTET), None)
             else:
-                lam = np.asarray(self.bundle.dataset("/tags/weights")[s], np.float64)
+                lam = self.bundle.tag_weights(s)
                 mu = np.einsum("iab,rcb->rcia", _SUBTET_INV, lam)  # weights in each sub-tet
                 low = mu.min(axis=-1)
                 best = low.argmax(axis=-1)
@@ -359,15 +360,13 @@ class TrusSynthesizer:
     def _margins(self, s: int) -> np.ndarray | None:
         """(R, C) float32 smallest nominal weight of each pixel of slice s in its tagged element (or, in a
         10-node model, sub-tet) (cached; None unless the tags cover every pixel, stride 1)."""
-        if self.stride != 1 or "/tags/weights" not in self.bundle:
+        if self.stride != 1:
             return None
         if self._sub > 1:
             return self._subtet_of(s)[1]
         key = ("margin", s)
         if key not in self._tags:
-            self._tags[key] = (
-                np.asarray(self.bundle.dataset("/tags/weights")[s], np.float64).min(axis=-1).astype(np.float32)
-            )
+            self._tags[key] = self.bundle.tag_weights(s).min(axis=-1).astype(np.float32)
         return self._tags[key]
 
     def _map_pixels(

@@ -39,7 +39,7 @@ def test_round_trip_matches_the_stage_artifacts(built):
     a = built.artifacts
     m, k, t, cs = a["renumber"], a["kinv"], a["tag"], a["extract"]
     with open_bundle(built.outdir / BUNDLE_FILE_NAME) as b:
-        assert b.attrs()["format"] == "brachyprep-bundle" and b.format_version == "1.4.0"
+        assert b.attrs()["format"] == "brachyprep-bundle" and b.format_version == "2.0.0"
         assert np.array_equal(b.points, m.points) and np.array_equal(b.tets, m.tets)
         assert np.array_equal(b.region, m.region) and b.region_names == list(m.region_names)
         assert np.array_equal(np.nonzero(b.read("/VTKHDF/PointData/fixed"))[0], np.sort(m.fixed))
@@ -53,7 +53,8 @@ def test_round_trip_matches_the_stage_artifacts(built):
             and ka["dtype"] == "float64"
             and ka["residual"] == pytest.approx(k.checks["residual"])
         )
-        assert np.array_equal(b.read("/tags/element"), t.element) and np.array_equal(b.read("/tags/weights"), t.weights)
+        assert np.array_equal(b.read("/tags/element"), t.element) and b.read("/tags/element").dtype == np.int16
+        assert "/tags/weights" not in b  # derived at load (bundle.tag_weights = "derived")
         assert np.array_equal(b.read("/images/pixels"), cs.images.pixels)
         assert np.array_equal(b.read("/frames/patient_from_scene"), cs.patient_from_scene)
         # materials per region from the scene (prostate: E 0.06 MPa, nu 0.49)
@@ -97,7 +98,7 @@ def test_the_writer_writes_only_what_the_layout_describes_and_everything_validat
         f.visititems(
             lambda name, o: isinstance(o, h5py.Dataset) and (len(o.attrs.get("sha256", "")) == 64 or pytest.fail(name))
         )
-        assert f["/fem/kinv/block"].fletcher32 and f["/tags/weights"].compression == "gzip"
+        assert f["/fem/kinv/block"].fletcher32 and f["/tags/element"].compression == "gzip"
 
 
 def test_the_writer_refuses_a_dataset_the_layout_does_not_describe(tmp_path):
@@ -164,7 +165,7 @@ def _flip_byte(path: Path, ds_path: str, at: int = 100) -> None:
         ("flip-chunked", "/fem/kinv/block: cannot be read"),
         ("drop", "/fem/K/data: required dataset is missing"),
         ("drop-in-optional-group", "/images/slice_z: missing although /images is present"),
-        ("major", "major version 2"),
+        ("major", "major version 3"),
         ("nan", "/fem/kinv/block: 1 NaN/inf values"),
         ("left-handed", "not right-handed"),
         ("index", "/fem/fixed_nodes: index out of range"),
@@ -185,7 +186,7 @@ def test_the_validator_catches_each_corruption(copy, case, expect):
             del f["/images/slice_z"]
     elif case == "major":
         with h5py.File(copy, "r+") as f:
-            f.attrs["format_version"] = "2.0.0"
+            f.attrs["format_version"] = "3.0.0"
     elif case == "nan":
         _rewrite(copy, "/fem/kinv/block", lambda a: np.where(np.arange(a.size).reshape(a.shape) == 7, np.nan, a))
     elif case == "left-handed":
@@ -204,7 +205,7 @@ def test_the_validator_catches_each_corruption(copy, case, expect):
 
 def test_validate_cli_exit_codes_and_listing(copy, capsys):
     assert main(["validate", str(copy)]) == 0
-    assert "valid brachyprep bundle 1.4.0" in capsys.readouterr().out
+    assert "valid brachyprep bundle 2.0.0" in capsys.readouterr().out
     _flip_byte(copy, "/VTKHDF/Points")
     with h5py.File(copy, "r+") as f:
         del f["/regions/names"]
@@ -226,18 +227,18 @@ def test_the_runtime_refuses_a_new_major_and_a_corrupt_dataset(copy):
     with open_bundle(copy) as b, pytest.raises(BundleFormatError, match="fails its checksum"):
         b.points
     with h5py.File(copy, "r+") as f:
-        f.attrs["format_version"] = "2.1.0"
+        f.attrs["format_version"] = "3.1.0"
     with pytest.raises(BundleFormatError, match="not readable by this brachyprep"):
         open_bundle(copy)
     with h5py.File(copy, "r+") as f:
-        f.attrs["format_version"] = "1.7.0"  # a newer minor only adds: still readable
+        f.attrs["format_version"] = "2.7.0"  # a newer minor only adds: still readable
         f.create_dataset("/future/extra", data=np.arange(3))
     with pytest.raises(BundleFormatError, match="attribute checksum mismatch"):
         open_bundle(copy)  # changed after writing: the attributes' checksum no longer matches
     with h5py.File(copy, "r+") as f:
         f.attrs[ATTRIBUTES_DIGEST] = attributes_digest(f)  # what a newer writer would have written
     with open_bundle(copy) as b:
-        assert b.format_version == "1.7.0"
+        assert b.format_version == "2.7.0"
     assert validate(copy).unknown == ["/future", "/future/extra"]
 
 

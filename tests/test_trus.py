@@ -189,3 +189,66 @@ def test_a_deformed_tet_squashed_flat_does_not_stop_the_synthesis(synth):
     s = synth.slice_index(z)
     assert img.shape == synth.volume[s].shape
     assert np.mean(img == synth.volume[s]) > 0.95  # one node moved: the rest of the frame is the slice
+
+
+def _stored_weights_bundle(sample_build, path):
+    """The sample's bundle written with bundle.tag_weights = "stored" (as format 1.x bundles have them)."""
+    from brachyprep.pipeline.engine.build import resolve_scene
+    from brachyprep.pipeline.stages.bundle import artifact_inputs, write_bundle
+    from brachyprep.samples.generate import sample_dir
+
+    scene = resolve_scene(sample_dir(), None, {"bundle": {"tag_weights": "stored"}})
+    write_bundle(
+        path, **artifact_inputs(sample_build.artifacts), scene=scene.data, scene_sha256=scene.digest, provenance={}
+    )
+    return path
+
+
+def test_derived_tag_weights_give_the_images_the_stored_ones_give(bundle, sample_build, tmp_path):
+    """The default bundle stores no tag weights (94 MB of the sample's 115 before format 2.0): the runtime
+    derives them, bit for bit, so every image is the same as from a bundle that stores them."""
+    from brachyprep.runtime.bundle import open_bundle
+
+    path = _stored_weights_bundle(sample_build, tmp_path / "stored.vtkhdf")
+    assert "/tags/weights" not in bundle
+    assert path.stat().st_size > 4 * sample_build.outdir.joinpath("bundle.vtkhdf").stat().st_size
+    with open_bundle(path) as stored:
+        assert "/tags/weights" in stored
+        for s in (0, 5, 11):
+            assert np.array_equal(stored.tag_weights(s), bundle.tag_weights(s))
+        sim = Simulator(bundle)
+        res = list(sim.insert("D4", 35.0, 5.0))
+        u, nominal = sim.displacements(), sim.nominal_points()
+        a, b = TrusSynthesizer(bundle, threads=1), TrusSynthesizer(stored, threads=1)
+        try:
+            for z in (a.plane_behind(float(res[-1].tip[2])), float(res[-1].tip[2]) - 1.3, 20.0):
+                for order in ("nearest", "linear", "cubic"):
+                    ia = a.image(z, u, order=order, needle=res[-1].knots, nominal=nominal)
+                    ib = b.image(z, u, order=order, needle=res[-1].knots, nominal=nominal)
+                    assert np.array_equal(ia, ib), (z, order)
+        finally:
+            a.close()
+            b.close()
+
+
+def test_a_format_1_bundle_with_int32_tags_and_stored_weights_still_reads(sample_build, tmp_path):
+    import h5py
+
+    from brachyprep.runtime.bundle import open_bundle, sha256_of, validate
+    from brachyprep.runtime.bundlecheck import ATTRIBUTES_DIGEST, attributes_digest
+
+    path = _stored_weights_bundle(sample_build, tmp_path / "v1.vtkhdf")
+    with h5py.File(path, "r+") as f:
+        el = f["/tags/element"][()].astype(np.int32)
+        del f["/tags/element"]
+        ds = f.create_dataset("/tags/element", data=el, chunks=(1, 120, 640), compression="gzip")
+        ds.attrs["sha256"] = sha256_of(el)
+        f.attrs["format_version"] = "1.4.0"
+        f.attrs[ATTRIBUTES_DIGEST] = attributes_digest(f)
+    assert validate(path).ok, validate(path).violations
+    with open_bundle(path) as b:
+        assert b.format_version == "1.4.0" and b.read("/tags/element").dtype == np.int32
+        synth = TrusSynthesizer(b, threads=1)
+        img = synth.image(20.0, np.zeros((len(b.fe_points), 3)))
+        synth.close()
+        assert np.array_equal(img, b.read("/images/pixels")[synth.slice_index(20.0)])

@@ -42,7 +42,7 @@ from brachyprep.pipeline.geometry.contours import ContourSet
 from brachyprep.pipeline.stages.kinv import KinvResult
 from brachyprep.pipeline.stages.renumber import TetMesh
 from brachyprep.pipeline.stages.report import QualityReport
-from brachyprep.pipeline.stages.tag import VoxelTags
+from brachyprep.pipeline.stages.tag import VoxelTags, tag_weights
 from brachyprep.pipeline.stages.template import TemplatePlacement
 from brachyprep.pipeline.stages.tile import SurfaceSet
 from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, FORMAT, FORMAT_VERSION, Dims, dtype_ok, match_entry, sha256_of
@@ -300,8 +300,9 @@ def write_bundle(
                 w.put("/images/pixel_spacing", np.asarray(g.pixel_spacing, np.float64))
                 if tags.element.size:
                     w.group("/tags", stride=int(tags.stride), method=str(tags.checks.get("method", "")))
-                    w.put("/tags/element", np.asarray(tags.element, np.int32))
-                    w.put("/tags/weights", np.asarray(tags.weights, np.float64))
+                    w.put("/tags/element", tags.element)  # the smallest integer type that holds the tets
+                    if scene.get("bundle", {}).get("tag_weights") == "stored":  # else the runtime derives them
+                        w.put("/tags/weights", tag_weights(m, contours, tags))
             # template and needle
             grid = placement.grid
             holes = grid.holes()
@@ -378,7 +379,7 @@ def _remove_stale(outdir: Path) -> None:
 def estimated_bytes(mesh: TetMesh, kinv: KinvResult, tags: VoxelTags, contours: ContourSet) -> int:
     """An upper bound on the bundle's size (bytes): its arrays uncompressed (gzip makes the file smaller)."""
     arrays = [mesh.points, mesh.tets, kinv.block, kinv.K.data, kinv.K.indices, kinv.K.indptr, tags.element]
-    arrays += [tags.weights]
+    arrays += [np.empty((tags.element.size, 4))]  # the tag weights, if stored
     if kinv.tets10 is not None:
         arrays.append(kinv.tets10)
     if contours.images is not None:

@@ -34,10 +34,20 @@ from brachyprep.pipeline.engine.scene import Scene
 from brachyprep.pipeline.geometry.contours import ContourSet
 from brachyprep.pipeline.stages.renumber import TetMesh
 from brachyprep.runtime.fem import shape_gradients
-from brachyprep.runtime.geometry import barycentric  # re-exported
+from brachyprep.runtime.geometry import barycentric, plane_affine, slice_weights, smallest_int_type
 from brachyprep.runtime.tolerances import tol
 
-__all__ = ["TagConfig", "VoxelTags", "tag", "configure", "pixel_positions", "barycentric", "locate", "locate_planes"]
+__all__ = [
+    "TagConfig",
+    "VoxelTags",
+    "tag",
+    "tag_weights",
+    "configure",
+    "pixel_positions",
+    "barycentric",
+    "locate",
+    "locate_planes",
+]
 
 log = logging.getLogger(__name__)
 
@@ -54,13 +64,14 @@ def configure(scene: Scene) -> TagConfig:
 
 @dataclass(frozen=True)
 class VoxelTags:
-    """element : (k, r, c) int32, tet index or -1; weights : (k, r, c, 4) float64 barycentric coordinates.
+    """element : (k, r, c) tet index or -1 outside, in the smallest signed integer type that holds the tet
+    count (int16 for up to 32,767 tets); the barycentric weights are not kept: they are affine per tet and
+    slice, and :func:`tag_weights` (the runtime: ``Bundle.tag_weights``) derives them bit for bit.
 
     Pixel (row i, column j) of slice s is at scene (offset_x + j*stride*dc, offset_y + i*stride*dr, z_s).
     """
 
     element: np.ndarray
-    weights: np.ndarray
     stride: int
     seconds: float
     checks: dict
@@ -73,22 +84,41 @@ class VoxelTags:
             "inside": inside,
             "outside": int(self.element.size - inside),
             "stride": self.stride,
+            "dtype": str(self.element.dtype),
             "seconds": self.seconds,
             **self.checks,
         }
 
 
-def pixel_positions(contours: ContourSet, stride: int) -> np.ndarray:
-    """(k, r, c, 3) scene positions (mm) of the tagged pixels of every slice."""
+def _tag_step(contours: ContourSet, stride: int) -> tuple[float, float]:
+    g = contours.images.geometry
+    return (g.pixel_spacing[0] * stride, g.pixel_spacing[1] * stride)
+
+
+def tag_weights(m: TetMesh, contours: ContourSet, tags: VoxelTags, slices=None) -> np.ndarray:
+    """(s, r, c, 4) float64 barycentric weights of the tagged pixels in their tets (0 outside), for the
+    slices ``slices`` (default all): what the tag stage measured them with, bit for bit."""
+    g = contours.images.geometry
+    grads, _ = shape_gradients(m.points, m.tets)
+    idx = range(len(g.slice_z)) if slices is None else slices
+    step = _tag_step(contours, tags.stride)
+    return np.stack(
+        [slice_weights(m.points, m.tets, grads, tags.element[s], g.slice_z[s], g.slice_offset[s], step) for s in idx]
+    )
+
+
+def pixel_positions(contours: ContourSet, stride: int, slices=None) -> np.ndarray:
+    """(k, r, c, 3) scene positions (mm) of the tagged pixels of every slice (or of ``slices``)."""
     g = contours.images.geometry
     rows = np.arange(0, g.rows, stride) * g.pixel_spacing[0]
     cols = np.arange(0, g.columns, stride) * g.pixel_spacing[1]
     Y, X = np.meshgrid(rows, cols, indexing="ij")
-    out = np.empty((len(g.slice_z), len(rows), len(cols), 3))
-    for s, z in enumerate(g.slice_z):
-        out[s, ..., 0] = X + g.slice_offset[s, 0]
-        out[s, ..., 1] = Y + g.slice_offset[s, 1]
-        out[s, ..., 2] = z
+    idx = list(range(len(g.slice_z)) if slices is None else slices)
+    out = np.empty((len(idx), len(rows), len(cols), 3))
+    for k, s in enumerate(idx):
+        out[k, ..., 0] = X + g.slice_offset[s, 0]
+        out[k, ..., 1] = Y + g.slice_offset[s, 1]
+        out[k, ..., 2] = g.slice_z[s]
     return out
 
 
@@ -137,12 +167,7 @@ def locate_planes(
         keep = count > 0
         cross, j0, i0, nc, count = cross[keep], j0[keep], i0[keep], nc[keep], count[keep]
         # On this plane each tet's weights are affine in the pixel indices: w = a + b i + c j.
-        g = grads[cross]  # (t, 4, 3)
-        a = np.einsum(
-            "tkd,td->tk", g, np.stack([ox - p[cross, 0, 0], oy - p[cross, 0, 1], zs - p[cross, 0, 2]], axis=1)
-        )
-        a[:, 0] += 1.0
-        bi, cj = g[:, :, 1] * dy, g[:, :, 0] * dx
+        a, bi, cj = plane_affine(grads[cross], p[cross, 0], ox, oy, zs, dy, dx)
         cum = np.cumsum(count)
         start = 0
         while start < len(cross):  # chunks of tets with about `chunk` candidate pixels together
@@ -200,45 +225,55 @@ def _locate_vtk(m: TetMesh, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
     return elem, w, inside
 
 
-@register_stage("tag", inputs=("renumber", "extract"), configure=configure, version="2")
+@register_stage("tag", inputs=("renumber", "extract"), configure=configure, version="3")
 def tag(m: TetMesh, contours: ContourSet, cfg: TagConfig) -> VoxelTags:
-    """Containing element and barycentric weights of every tagged pixel of the reference slices."""
+    """Containing element of every tagged pixel of the reference slices; the weights are derived at load.
+
+    Slice by slice: a slice's weights are checked, then dropped, so memory is one slice's, not the series'."""
     t0 = time.perf_counter()
+    dtype = smallest_int_type(-1, len(m.tets) - 1)
     if contours.images is None:
         return VoxelTags(
-            element=np.zeros((0, 0, 0), np.int32),
-            weights=np.zeros((0, 0, 0, 4)),
+            element=np.zeros((0, 0, 0), dtype),
             stride=cfg.stride,
             seconds=0.0,
             checks={},
             warnings=("no image series: there are no voxels to tag",),
         )
-    pos = pixel_positions(contours, cfg.stride)
-    flat = pos.reshape(-1, 3)
-    if cfg.method == "raster":
-        g = contours.images.geometry
-        step = (g.pixel_spacing[0] * cfg.stride, g.pixel_spacing[1] * cfg.stride)
-        elem, w = locate_planes(
-            m.points, m.tets, np.asarray(g.slice_z, float), np.asarray(g.slice_offset, float), step, pos.shape[1:3]
-        )
-        elem, w = elem.reshape(-1), w.reshape(-1, 4)
-        inside = elem >= 0
-    else:
-        elem, w, inside = _locate_vtk(m, flat)
-    # Reconstruct the positions from the element's nodes and weights (the runtime relies on it).
-    recon = np.einsum("mi,mij->mj", w[inside], m.points[m.tets[elem[inside]]])
-    err = float(np.abs(recon - flat[inside]).max()) if inside.any() else 0.0
-    wmin = float(w[inside].min()) if inside.any() else 0.0
-    wmax = float(w[inside].max()) if inside.any() else 1.0
+    g = contours.images.geometry
+    step = _tag_step(contours, cfg.stride)
+    shape = (len(range(0, g.rows, cfg.stride)), len(range(0, g.columns, cfg.stride)))
+    element = np.full((len(g.slice_z),) + shape, -1, dtype)
+    grads, _ = shape_gradients(m.points, m.tets)
+    err, wmin, wmax = 0.0, np.inf, -np.inf
+    for s, z in enumerate(np.asarray(g.slice_z, float)):
+        origin = np.asarray(g.slice_offset[s], float)
+        if cfg.method == "raster":
+            el, _ = locate_planes(m.points, m.tets, np.array([z]), origin[None], step, shape)
+            el = el[0]
+        else:
+            el, _, _ = _locate_vtk(m, pixel_positions(contours, cfg.stride, slices=[s]).reshape(-1, 3))
+            el = el.reshape(shape)
+        element[s] = el
+        inside = el >= 0
+        if not inside.any():
+            continue
+        # The weights the runtime will derive, and the positions they reconstruct from the tet's nodes.
+        w = slice_weights(m.points, m.tets, grads, el, z, origin, step)[inside]
+        pos = pixel_positions(contours, cfg.stride, slices=[s])[0][inside]
+        recon = np.einsum("mi,mij->mj", w, m.points[m.tets[el[inside]]])
+        err = max(err, float(np.abs(recon - pos).max()))
+        wmin, wmax = min(wmin, float(w.min())), max(wmax, float(w.max()))
+    if not np.isfinite(wmin):
+        wmin, wmax = 0.0, 1.0
     warnings = []
     if err > tol.tag_reconstruction or wmin < -tol.tag_weight or wmax > 1 + tol.tag_weight:
         warnings.append(f"voxel tags: reconstruction error {err:.2e} mm, weights in [{wmin:.2e}, {wmax:.6f}]")
     seconds = time.perf_counter() - t0
-    log.info("tag (%s): %d of %d voxels inside the mesh, %.2f s", cfg.method, int(inside.sum()), len(flat), seconds)
-    shape = pos.shape[:3]
+    n_in = int(np.count_nonzero(element >= 0))
+    log.info("tag (%s): %d of %d voxels inside the mesh, %.2f s", cfg.method, n_in, element.size, seconds)
     return VoxelTags(
-        element=elem.reshape(shape).astype(np.int32),
-        weights=w.reshape(*shape, 4),
+        element=element,
         stride=cfg.stride,
         seconds=seconds,
         checks={"method": cfg.method, "reconstruction_error_mm": err, "weight_min": wmin, "weight_max": wmax},
