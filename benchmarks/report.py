@@ -256,6 +256,13 @@ def _interpolate(us, corners, weights, where):
     return out
 
 
+def _stride_saves_bundle(data: dict) -> bool:
+    """Whether a coarser tag stride made the bundle much smaller in this run (it did while bundles stored
+    the tags' float64 weights, before format 2.0)."""
+    tags = data.get("tags") or []
+    return len(tags) < 2 or tags[-1]["bundle_mb"] < 0.8 * tags[0]["bundle_mb"]  # no rows: the older wording
+
+
 def _has_images(bundle_path: Path) -> bool:
     from brachyprep.runtime.bundle import open_bundle
 
@@ -1128,7 +1135,12 @@ def write_report(out: Path, data: dict) -> None:
         "## Tag stride (the default scene)" + ("" if data.get("images", True) else ": skipped, no image series"),
         "",
         "The walk corrects the coarser start elements, so the TRUS map differs from stride 1 by rounding at most; "
-        "stride trades tag time and bundle size against the margin shortcut, which needs stride 1.",
+        + (
+            "stride trades tag time and bundle size against the margin shortcut, which needs stride 1."
+            if _stride_saves_bundle(data)
+            else "stride trades tag time against the margin shortcut, which needs stride 1 (the bundle stores the "
+            "tags' elements only, so it saves a few MB there at most)."
+        ),
         "",
         table(
             ["stride", "tag s", "bundle MB", "TRUS ms per frame", "grey difference from stride 1 (max)"],

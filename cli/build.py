@@ -1,4 +1,5 @@
-"""``brachyprep build [PATIENT_DIR] [-o OUT] [--scene FILE] [--force] [--until STAGE] [--jobs N]``."""
+"""``brachyprep build [PATIENT_DIR] [-o OUT] [--scene FILE] [--force] [--until STAGE] [--jobs N]
+[--blas-threads N]``."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from pathlib import Path
 
 from brachyprep.pipeline.engine.build import DEFAULT_OUT_ROOT, build, stage_module_names
 from brachyprep.pipeline.engine.runner import RunnerHooks, StageRecord
+from brachyprep.runtime.errors import ConfigError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -31,7 +33,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=names,
         help=f"run only STAGE and the stages it needs; STAGE is one of {', '.join(names)}",
     )
-    p.add_argument("--jobs", type=int, default=1, metavar="N", help="independent stages run at once (default 1)")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        metavar="N",
+        help="independent stages run at once (default: the cores other processes leave free)",
+    )
+    p.add_argument(
+        "--blas-threads",
+        type=int,
+        default=None,
+        metavar="N",
+        help="BLAS/OpenMP threads per stage (default: the free cores divided among the jobs)",
+    )
     p.add_argument("--cache-dir", type=Path, help="stage cache folder (default: OUT/.cache)")
     p.add_argument(
         "--record-patient-dir",
@@ -66,6 +81,12 @@ def run(args: argparse.Namespace) -> int:
         from brachyprep.samples.generate import sample_dir
 
         patient_dir = sample_dir()
+    for opt in ("jobs", "blas_threads"):
+        value = getattr(args, opt)
+        if value is not None and value < 1:
+            raise ConfigError(
+                f"--{opt.replace('_', '-')} must be >= 1 (got {value})", hint="leave it out for the default"
+            )
     hooks, progress = _hooks(args)
     with progress if progress is not None else contextlib.nullcontext():  # type: ignore[attr-defined]
         result = build(
@@ -76,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
             force=args.force,
             until=args.until,
             jobs=args.jobs,
+            blas_threads=args.blas_threads,
             hooks=hooks,
             record_patient_dir=args.record_patient_dir,
         )

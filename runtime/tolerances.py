@@ -154,6 +154,9 @@ class Tolerances:
     sweep_pivot: float = 1e-8
     #: Relative residual ||K X - E|| / ||E|| above which K^-1 is reported as inaccurate (float64).
     kinv_residual: float = 1e-10
+    #: K^-1's residual ||K X - E|| is measured on at most this many of its columns, evenly spread (all of
+    #: the sample's 753); the rest come from the same factor and panel products.
+    kinv_residual_columns: int = 768
     #: Columns at a time of K^-1's dense inverse (full mode) and of its residual check (a memory slab).
     kinv_solve_chunk: int = 512
     #: Dense factorisations above this many rows run the BLAS on one thread (2-thread OpenBLAS
@@ -167,6 +170,9 @@ class Tolerances:
     tag_chunk: int = 2_000_000
     #: Pixels this fraction of a pixel outside a tet's cross-section bounding box are still tested.
     tag_bbox_pad: float = 1e-6
+    #: Pixels (and slices) kept beyond the mesh box on each side when the images are cropped to it
+    #: (``tag.crop = "box"``): interpolation at the box's faces reads the neighbouring pixel and slice.
+    crop_margin: int = 1
     #: Bundle datasets of at least this many bytes are chunked (fletcher32, optional gzip).
     bundle_chunk_min_bytes: int = 65536
     #: Target size of one bundle chunk (bytes); also h5py's default chunk cache size.

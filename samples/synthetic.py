@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from brachyprep.samples.dicomwriter import RTSTRUCT_STORAGE, US_IMAGE_STORAGE, file_dataset, uid
+from brachyprep.samples.dicomwriter import CT_IMAGE_STORAGE, RTSTRUCT_STORAGE, US_IMAGE_STORAGE, file_dataset, uid
 
-__all__ = ["circle", "make_patient", "anatomy_patient", "VARIATIONS", "VARIATION_SCENE"]
+__all__ = ["circle", "make_patient", "anatomy_patient", "ct_patient", "VARIATIONS", "VARIATION_SCENE"]
 
 
 def circle(cx: float, cy: float, r: float, n: int = 24, phase: float = 0.0) -> np.ndarray:
@@ -39,6 +39,8 @@ def make_patient(
     contour_type: str = "CLOSED_PLANAR",
     extra_rs=None,
     modality: str = "US",
+    texture_seed: int | None = None,
+    pixels=None,
 ) -> Path:
     """Write a small image series + RTSTRUCT.
 
@@ -46,6 +48,10 @@ def make_patient(
         loop (m, 2) in-plane mm relative to ``origin`` along the row/column directions,
         or (m, 3) already in patient mm.
     slice_z : slice offsets along the normal (mm); None writes no image series.
+    texture_seed : pixels of seeded uniform noise (every grey level, so any change in how an image is
+        resampled shows), instead of a constant 100.
+    pixels : a function (slice index) -> (rows, columns) int16 array: a 16-bit signed series (CT
+        numbers, rescale intercept -1024 stored) instead of 8-bit.
     """
     from pydicom.dataset import Dataset
     from pydicom.sequence import Sequence
@@ -68,7 +74,7 @@ def make_patient(
         for k, z in enumerate(slice_z):
             sop = _uid("img", root, k)
             sops.append((z, sop))
-            ds = fds(US_IMAGE_STORAGE, sop)
+            ds = fds(CT_IMAGE_STORAGE if modality == "CT" else US_IMAGE_STORAGE, sop)
             ds.Modality = modality
             ds.SeriesInstanceUID, ds.FrameOfReferenceUID = series, frame
             ds.ImagePositionPatient = [f"{v:.4f}" for v in o + z * ez]
@@ -77,7 +83,14 @@ def make_patient(
             ds.Rows, ds.Columns = size
             ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
             ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 8, 8, 7, 0
-            ds.PixelData = np.full(size, 100, dtype=np.uint8).tobytes()
+            if pixels is not None:
+                ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 1
+                ds.RescaleSlope, ds.RescaleIntercept = "1", "-1024"
+                ds.PixelData = np.ascontiguousarray(pixels(k), dtype="<i2").tobytes()
+            elif texture_seed is None:
+                ds.PixelData = np.full(size, 100, dtype=np.uint8).tobytes()
+            else:
+                ds.PixelData = np.random.default_rng([texture_seed, k]).integers(0, 256, size, np.uint8).tobytes()
             ds.save_as(root / f"IMG_{k:03d}.dcm", enforce_file_format=True)
     rs = fds(RTSTRUCT_STORAGE, _uid("rs", root))
     rs.Modality = "RTSTRUCT"
@@ -271,6 +284,70 @@ def anatomy_patient(root: Path, variation: str = "plain", seed: int = 0) -> Path
         spacing=0.5,
         size=(200, 240),
         patient_name=f"SYNTHETIC^{variation.upper()}",
+    )
+    (root / "scene.toml").write_text(VARIATION_SCENE)
+    return root
+
+
+# ----------------------------------------------------------------------------- a CT-sized patient
+
+
+def ct_patient(
+    root: Path,
+    seed: int = 0,
+    *,
+    slices: int = 160,
+    slice_spacing: float = 1.5,
+    size: int = 512,
+    pixel: float = 0.9,
+    gap: float = 4.0,
+) -> Path:
+    """Write a planning-CT-sized patient (CT series + RTSTRUCT + scene.toml): ``slices`` axial slices
+    ``slice_spacing`` mm apart of ``size`` x ``size`` pixels of ``pixel`` mm (default 160 x 512 x 512 at
+    1.5 mm and 0.9 mm: 240 mm of a 460 mm field of view, 84 MB of 16-bit pixels), with a prostate drawn on
+    every slice it crosses (about 45 mm long), the bladder above it (``gap`` mm between them) and the
+    rectum behind both, as a planning CT's structure set is; the series reaches far past them, as a CT's
+    does.  Pixels: soft tissue in an elliptic body with seeded noise, air outside (CT numbers stored with
+    intercept -1024).  For the scale benchmark (``benchmarks/bench_scale.py``); made independently of the
+    committed sample.
+    """
+    rng = np.random.default_rng(seed)
+    root = Path(root)
+    fov = size * pixel
+    cx, cy = fov / 2 + rng.uniform(-5, 5), fov / 2 + rng.uniform(10, 20)  # the gland a little posterior
+    z_mid = slices * slice_spacing * rng.uniform(0.4, 0.5)
+    half_len, half_w, half_h = rng.uniform(20, 25), rng.uniform(20, 24), rng.uniform(15, 18)
+    zs = np.arange(slices) * slice_spacing
+    prostate: dict[float, list[np.ndarray]] = {}
+    bladder: dict[float, list[np.ndarray]] = {}
+    rectum: dict[float, list[np.ndarray]] = {}
+    apex, base = z_mid - half_len, z_mid + half_len
+    for z in zs:
+        if apex <= z <= base:
+            prostate[float(z)] = [_gland(z, apex, base, half_w, half_h, 40, rng, 0.3) + [cx, cy]]
+        tb = (z - (base + gap + 25.0)) / 25.0  # a 50 mm bladder above the base
+        if abs(tb) < 0.97:
+            fb = np.sqrt(1 - tb * tb)
+            bladder[float(z)] = [circle(cx, cy - 10.0, 30.0 * fb + 2.0, n=40)]
+        if z_mid - 2 * half_len <= z <= base + 40.0:  # the rectum behind, longer than both
+            rectum[float(z)] = [circle(cx, cy + half_h + gap + 12.0, 12.0, n=32)]
+    yy, xx = np.mgrid[0:size, 0:size] * pixel
+    body = ((xx - fov / 2) / (0.45 * fov)) ** 2 + ((yy - fov / 2) / (0.33 * fov)) ** 2 <= 1.0
+
+    def pixels(k: int) -> np.ndarray:
+        noise = np.random.default_rng([seed, k]).normal(0.0, 12.0, (size, size))
+        return np.where(body, 1024 + 40 + noise, 24).astype(np.int16)  # ~40 HU tissue, -1000 HU air
+
+    make_patient(
+        root,
+        {"Prostate": prostate, "Bladder": bladder, "Rectum": rectum},
+        slice_z=list(zs),
+        origin=(-fov / 2, -fov / 2, -100.0),
+        spacing=pixel,
+        size=(size, size),
+        patient_name="SYNTHETIC^CT",
+        modality="CT",
+        pixels=pixels,
     )
     (root / "scene.toml").write_text(VARIATION_SCENE)
     return root

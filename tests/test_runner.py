@@ -209,6 +209,44 @@ def test_jobs_run_independent_branches_concurrently(tmp_path):
     assert r.artifacts["bundle"] == (14.06, 13)
 
 
+def test_the_build_sizes_the_blas_pools_and_records_it(tmp_path):
+    """Every stage runs with the BLAS threads the plan gives (free cores / jobs, or as asked), and
+    build.json says what was chosen."""
+    from threadpoolctl import threadpool_info
+
+    from brachyprep.pipeline.engine.threads import available_cores, plan
+
+    seen: dict[str, set] = {}
+    stages = _toy_dag([])
+    for name in ("kinv", "tag"):
+        inner = stages[name].func
+
+        def wrapped(*a, _inner=inner, _name=name):
+            seen[_name] = {p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"}
+            return _inner(*a)
+
+        stages[name] = dag.Stage(**{**stages[name].__dict__, "func": wrapped})
+    before = {p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"}
+    r = run_build(ListSource([1]), scene_from_mapping({}), tmp_path, stages=stages, jobs=2, blas_threads=1)
+    assert seen == {"kinv": {1}, "tag": {1}}
+    assert {p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"} == before  # restored
+    rec = json.loads(r.build_json.read_text())
+    assert rec["threads"]["jobs"] == 2 and rec["threads"]["blas_threads"] == 1 and rec["peak_rss_mb"] > 0
+    # the defaults: the free cores, divided among the stages at once
+    p = plan()
+    assert 1 <= p.jobs <= available_cores() and p.blas == max(1, (available_cores() - p.busy) // p.jobs)
+    assert plan(jobs=available_cores() + 4).blas == 1 and plan(jobs=1, blas=3).blas == 3
+
+
+def test_bad_jobs_and_blas_threads_are_one_line_and_exit_2(tmp_path, capsys):
+    from brachyprep.cli.main import main
+
+    for opt in ("--jobs", "--blas-threads"):
+        assert main(["build", str(sample_dir()), "-o", str(tmp_path / "o"), opt, "0"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"{opt} must be >= 1 (got 0)" in err[0], err
+
+
 def test_stage_errors_are_recorded_and_bugs_become_internal_errors(tmp_path):
     def bad_input(src, cfg):
         raise ContourError("ROI 'x' is empty")

@@ -83,3 +83,55 @@ def test_the_derived_weights_are_the_rasteriser_s_bit_for_bit(sample):
         assert np.array_equal(el[0], t.element[s])
         derived = slice_weights(m.points, m.tets, grads, t.element[s], g.slice_z[s], g.slice_offset[s], step)
         assert np.array_equal(derived, w[0]), s  # bit for bit, not allclose
+
+
+def test_tags_and_images_are_cropped_to_the_mesh_box(tmp_path):
+    """A series that reaches past the model (as a CT's does past the pelvis): the tags and the bundle's
+    images hold only the slices, rows and columns the mesh box covers (plus one beyond), and TRUS images
+    of the crop are those of the whole series over the same pixels."""
+    from brachyprep.pipeline.engine.build import build
+    from brachyprep.runtime.bundle import open_bundle, validate
+    from brachyprep.runtime.trus import TrusSynthesizer
+    from brachyprep.samples.synthetic import circle, make_patient
+
+    zs = list(np.arange(-30.0, 62.5, 2.5))  # 37 slices; the prostate is drawn on 0 .. 30 mm
+    prostate = {z: [circle(40.0, 38.0, 14.0 - 0.004 * (z - 15.0) ** 2, n=28)] for z in np.arange(0.0, 32.5, 2.5)}
+    patient = make_patient(tmp_path / "p", {"Prostate": prostate}, slice_z=zs, size=(160, 180), texture_seed=3)
+    scene = {"box": {"inplane": "structures", "inplane_margin": 6.0}}
+    cache = tmp_path / "cache"
+    crop = build(patient, outdir=tmp_path / "crop", cache_dir=cache, scene_overrides=scene)
+    whole = build(
+        patient, outdir=tmp_path / "whole", cache_dir=cache, scene_overrides={**scene, "tag": {"crop": "none"}}
+    )
+    assert set(whole.ran) == {"tag", "bundle"}  # the mesh and K^-1 are the crop build's
+    w = crop.artifacts["tag"].window
+    assert w.source_shape == (37, 160, 180) and not w.whole
+    # the box: the contoured planes +- box.axial_margin along z, the prostate +- 6 mm in-plane (0.5 mm pixels)
+    lo, hi = crop.artifacts["renumber"].points.min(axis=0), crop.artifacts["renumber"].points.max(axis=0)
+    kept_z = crop.artifacts["extract"].images.geometry.slice_z[w.slices[0] : w.slices[1]]  # scene z
+    assert kept_z[1] >= lo[2] and kept_z[0] < lo[2] and kept_z[-2] <= hi[2] and kept_z[-1] > hi[2]
+    assert 0 < w.rows[0] and w.rows[1] < 160 and 0 < w.columns[0] and w.columns[1] < 180
+    assert (w.rows[1] - w.rows[0]) * 0.5 == pytest.approx(hi[1] - lo[1] + 1.5, abs=1.0)
+    with open_bundle(crop.outdir / "bundle.vtkhdf") as b, open_bundle(whole.outdir / "bundle.vtkhdf") as full:
+        shape = b.read("/images/pixels").shape
+        assert shape == (w.slices[1] - w.slices[0], w.rows[1] - w.rows[0], w.columns[1] - w.columns[0])
+        assert list(b.attrs("/images")["window_start"]) == list(w.start)
+        assert full.read("/images/pixels").shape == (37, 160, 180)
+        assert np.array_equal(
+            b.read("/images/pixels"),
+            full.read("/images/pixels")[w.slices[0] : w.slices[1]][
+                :, w.rows[0] : w.rows[1], w.columns[0] : w.columns[1]
+            ],
+        )
+        assert np.prod(shape) < 0.4 * 37 * 160 * 180
+        p = b.fe_points
+        u = np.c_[0.4 * np.sin(p[:, 1] / 7.0), 0.3 * np.cos(p[:, 0] / 9.0), 0.2 * np.sin(p[:, 2] / 5.0)]
+        a, c = TrusSynthesizer(b, threads=1), TrusSynthesizer(full, threads=1)
+        for z in lo[2] + np.array([0.1, 0.43, 0.8]) * (hi[2] - lo[2]):  # planes in the box
+            ia, ic = a.image(z, u), c.image(z, u)[w.rows[0] : w.rows[1], w.columns[0] : w.columns[1]]
+            diff = np.abs(ia.astype(int) - ic)
+            # the crop's pixel positions are offset + j dc from a moved offset: equal to rounding, not bit for bit
+            assert diff.max() <= 1 and np.mean(diff == 0) > 0.999, (z, diff.max(), np.mean(diff == 0))
+        a.close()
+        c.close()
+    assert validate(crop.outdir / "bundle.vtkhdf").ok

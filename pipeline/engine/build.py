@@ -78,16 +78,19 @@ def build(
     cache_dir: Path | None = None,
     force: bool = False,
     until: str | None = None,
-    jobs: int = 1,
+    jobs: int | None = 1,
     hooks: RunnerHooks | None = None,
     scene_overrides: dict | None = None,
     record_patient_dir: bool = False,
+    blas_threads: int | None = None,
 ) -> BuildResult:
     """Build the simulation bundle for one patient directory (see README).
 
     ``build.json`` records the patient folder as ``patient_dir_hash`` (keyed like the bundle's
     study_hash) and writes ``<PATIENT_DIR>`` wherever its path would appear, unless
     ``record_patient_dir`` (then ``patient_dir`` holds the path as given).
+    ``jobs`` : stages at once (None: the free cores; the CLI's default); ``blas_threads`` : BLAS threads
+    per stage (None: the free cores divided among the jobs; :mod:`brachyprep.pipeline.engine.threads`).
     """
     source = PatientDir(Path(patient_dir))
     scene = resolve_scene(source.root, scene_file, scene_overrides)
@@ -101,6 +104,7 @@ def build(
         force=force,
         until=until,
         jobs=jobs,
+        blas_threads=blas_threads,
         hooks=hooks,
         stages=stages,
         extra_record=_patient_record(source.root, record_patient_dir),

@@ -46,6 +46,7 @@ from brachyprep.pipeline.engine.fsutil import (
 )
 from brachyprep.pipeline.engine.privacy import redact
 from brachyprep.pipeline.engine.scene import Scene, canonical_json
+from brachyprep.pipeline.engine.threads import ThreadPlan, plan
 from brachyprep.runtime.errors import BrachyprepError, ConfigError, InternalError
 from brachyprep.runtime.version import package_version
 
@@ -180,11 +181,12 @@ def run_build(
     cache_dir: Path | None = None,
     force: bool = False,
     until: str | None = None,
-    jobs: int = 1,
+    jobs: int | None = 1,
     hooks: RunnerHooks | None = None,
     stages: dict[str, dag.Stage] | None = None,
     extra_record: dict[str, Any] | None = None,
     redact_paths: dict[str, str] | None = None,
+    blas_threads: int | None = None,
 ) -> BuildResult:
     """Run the registered stages (or those needed for ``until``) and write ``build.json``.
 
@@ -196,15 +198,19 @@ def run_build(
         default the cache (``.cache/``).
     force : ignore cache hits (entries are still rewritten).
     until : run only this stage and its ancestors.
-    jobs : stages allowed to run at once (independent branches such as kinv/tag).
+    jobs : stages allowed to run at once (independent branches such as kinv/tag); None: the free cores.
+    blas_threads : BLAS/OpenMP threads per stage; None: the free cores divided among the jobs
+        (:mod:`~brachyprep.pipeline.engine.threads`, which says why).
     redact_paths : strings replaced in ``build.json`` (the patient folder's path -> a token); UIDs in
         it are always hashed (:func:`~brachyprep.pipeline.engine.privacy.redact`).
     """
     outdir = ensure_writable(Path(outdir), "build output")
     with FolderLock(outdir):  # one build per output folder at a time; a second one is refused
-        return _run_build(
-            source, scene, outdir, cache_dir, force, until, jobs, hooks, stages, extra_record, redact_paths
-        )
+        threads = plan(jobs, blas_threads)
+        with threads.limits():
+            return _run_build(
+                source, scene, outdir, cache_dir, force, until, threads, hooks, stages, extra_record, redact_paths
+            )
 
 
 def _run_build(
@@ -214,7 +220,7 @@ def _run_build(
     cache_dir: Path | None,
     force: bool,
     until: str | None,
-    jobs: int,
+    threads: ThreadPlan,
     hooks: RunnerHooks | None,
     stages: dict[str, dag.Stage] | None,
     extra_record: dict[str, Any] | None,
@@ -222,6 +228,9 @@ def _run_build(
 ) -> BuildResult:
     stages = dag.STAGES if stages is None else stages
     hooks = hooks or RunnerHooks()
+    jobs = threads.jobs
+    if jobs > 1:
+        _reset_peak_rss()  # the build's peak is measured from here
     store = ArtifactStore(
         ensure_writable(
             Path(cache_dir) if cache_dir is not None else outdir / CACHE_DIR_NAME, "stage cache", create=False
@@ -331,6 +340,11 @@ def _run_build(
         "versions": package_versions(),
         "machine": {"platform": platform.platform(), "processor": platform.machine()},
         "options": {"force": force, "until": until, "jobs": jobs},
+        "threads": threads.record(),
+        # the build's peak; with one job also each stage's (stages running together share one process)
+        "peak_rss_mb": max((r.peak_rss_mb or 0.0 for r in records.values()), default=None)
+        if jobs <= 1
+        else _peak_rss_mb(),
         "seconds": round(time.perf_counter() - t_build, 4),
         "stages": {n: dataclasses.asdict(r) for n, r in records.items()},
         "cache_hits": [n for n, r in records.items() if r.status == "cached"],

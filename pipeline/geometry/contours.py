@@ -16,6 +16,7 @@ __all__ = [
     "Plane",
     "Structure",
     "ImageGeometry",
+    "ImageWindow",
     "ReferenceImages",
     "ContourSet",
     "signed_area",
@@ -214,12 +215,62 @@ class ImageGeometry:
 
 
 @dataclass(frozen=True)
+class ImageWindow:
+    """The part of an image series a model needs, as half-open index ranges of the series: slices
+    ``slices[0] .. slices[1] - 1``, rows and columns likewise; ``source_shape`` is the series' (k, rows, columns)."""
+
+    slices: tuple[int, int]
+    rows: tuple[int, int]
+    columns: tuple[int, int]
+    source_shape: tuple[int, int, int]
+
+    @property
+    def whole(self) -> bool:
+        return (
+            self.slices[1] - self.slices[0],
+            self.rows[1] - self.rows[0],
+            self.columns[1] - self.columns[0],
+        ) == tuple(self.source_shape)
+
+    @property
+    def start(self) -> tuple[int, int, int]:
+        return (self.slices[0], self.rows[0], self.columns[0])
+
+
+@dataclass(frozen=True)
 class ReferenceImages:
     """The reference image slices: pixels (k, rows, columns), in ``geometry.slice_z`` order."""
 
     geometry: ImageGeometry
     pixels: np.ndarray
     rescale: tuple[float, float] = (1.0, 0.0)  # (slope, intercept) to modality units
+
+    def cropped(self, w: ImageWindow) -> ReferenceImages:
+        """The images of window ``w`` only: pixel (i, j) of the crop is the series' (rows[0] + i,
+        columns[0] + j), and each slice's offset moves to the crop's first pixel (mm, scene frame)."""
+        if w.whole:
+            return self
+        g = self.geometry
+        s = slice(*w.slices)
+        offset = np.asarray(g.slice_offset[s], float) + [
+            w.columns[0] * g.pixel_spacing[1],
+            w.rows[0] * g.pixel_spacing[0],
+        ]
+        geom = ImageGeometry(
+            modality=g.modality,
+            series_uid=g.series_uid,
+            frame_of_reference_uid=g.frame_of_reference_uid,
+            rows=w.rows[1] - w.rows[0],
+            columns=w.columns[1] - w.columns[0],
+            pixel_spacing=g.pixel_spacing,
+            slice_z=np.asarray(g.slice_z[s], float),
+            slice_offset=offset,
+            sop_instance_uids=tuple(g.sop_instance_uids[s]),
+            patient_from_scene=g.patient_from_scene,
+        )
+        return ReferenceImages(
+            geom, np.ascontiguousarray(self.pixels[s, slice(*w.rows), slice(*w.columns)]), self.rescale
+        )
 
 
 @dataclass(frozen=True)

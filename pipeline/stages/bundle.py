@@ -42,7 +42,7 @@ from brachyprep.pipeline.geometry.contours import ContourSet
 from brachyprep.pipeline.stages.kinv import KinvResult
 from brachyprep.pipeline.stages.renumber import TetMesh
 from brachyprep.pipeline.stages.report import QualityReport
-from brachyprep.pipeline.stages.tag import VoxelTags, tag_weights
+from brachyprep.pipeline.stages.tag import VoxelTags, tag_weights, tagged_images
 from brachyprep.pipeline.stages.template import TemplatePlacement
 from brachyprep.pipeline.stages.tile import SurfaceSet
 from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, FORMAT, FORMAT_VERSION, Dims, dtype_ok, match_entry, sha256_of
@@ -292,9 +292,16 @@ def write_bundle(
             w.put("/frames/patient_from_scene", np.asarray(contours.patient_from_scene, np.float64))
             # images and tags
             if contours.images is not None:
-                g = contours.images.geometry
-                w.group("/images", modality=g.modality, rescale=np.asarray(contours.images.rescale, np.float64))
-                w.put("/images/pixels", np.asarray(contours.images.pixels))
+                images = tagged_images(contours, tags)  # the slices and pixels the mesh box covers (tag.crop)
+                g = images.geometry
+                win = {}
+                if tags.window is not None:
+                    win = dict(
+                        window_start=np.array(tags.window.start, np.int64),
+                        series_shape=np.array(tags.window.source_shape, np.int64),
+                    )
+                w.group("/images", modality=g.modality, rescale=np.asarray(images.rescale, np.float64), **win)
+                w.put("/images/pixels", np.asarray(images.pixels))
                 w.put("/images/slice_z", np.asarray(g.slice_z, np.float64))
                 w.put("/images/slice_offset", np.asarray(g.slice_offset, np.float64))
                 w.put("/images/pixel_spacing", np.asarray(g.pixel_spacing, np.float64))
@@ -417,7 +424,7 @@ def provenance_record(ctx) -> dict:
     "bundle",
     inputs=("extract", "tile", "renumber", "kinv", "tag", "report", "template"),
     configure=configure,
-    version="3",
+    version="4",
     sink=True,
     intact=intact,
 )

@@ -242,17 +242,28 @@ def dense_inverse(K: sp.csr_matrix, max_threaded_rows: int = tol.dense_threaded_
     return X
 
 
+def residual_columns(m: int, most: int = tol.kinv_residual_columns) -> np.ndarray:
+    """The columns the residual is measured on: all ``m`` up to ``most``, else ``most`` evenly spread
+    from the first to the last (every column comes from the same factor and the same panel products, so a
+    spread sample finds a bad factor; K X over all 2,499 columns of a CT-sized patient took 21 s)."""
+    if m <= most:
+        return np.arange(m)
+    return np.unique(np.linspace(0, m - 1, most).round().astype(np.int64))
+
+
 def _residual(K: sp.csr_matrix, X: np.ndarray, dofs: np.ndarray, chunk: int = tol.kinv_solve_chunk) -> float:
-    """||K X - E|| / ||E|| over the stored columns (E the unit columns at dofs), chunked."""
+    """||K X - E|| / ||E|| (E the unit columns at dofs), chunked, over :func:`residual_columns`."""
     sq = 0.0
-    for a in range(0, len(dofs), chunk):
-        R = K @ X[:, a : a + chunk]
-        R[dofs[a : a + chunk], np.arange(R.shape[1])] -= 1.0
+    cols = residual_columns(len(dofs))
+    for a in range(0, len(cols), chunk):
+        c = cols[a : a + chunk]
+        R = K @ np.ascontiguousarray(X[:, c])
+        R[dofs[c], np.arange(len(c))] -= 1.0
         sq += float(np.sum(R * R))
-    return float(np.sqrt(sq) / np.sqrt(len(dofs)))
+    return float(np.sqrt(sq) / np.sqrt(len(cols)))
 
 
-@register_stage("kinv", inputs=("renumber", "template"), configure=configure, version="6")
+@register_stage("kinv", inputs=("renumber", "template"), configure=configure, version="7")
 def kinv(m: TetMesh, placement: TemplatePlacement, cfg: KinvConfig) -> KinvResult:
     """Constrained stiffness K and the needed columns of K^-1, with residual and conditioning checks."""
     t0 = time.perf_counter()
@@ -321,6 +332,7 @@ def kinv(m: TetMesh, placement: TemplatePlacement, cfg: KinvConfig) -> KinvResul
     checks = {
         "method": method,
         "residual": residual,
+        "residual_columns": int(len(residual_columns(X.shape[1]))),
         "symmetry_error": sym,
         "positive_definite": pd,
         "condition_estimate": cond,

@@ -81,7 +81,7 @@ class MeshConfig:
     box_size: float = 14.0
     box_far_size: float = 40.0
     box_grading: tuple[float, float] = (5.0, 30.0)  # mm from the structures: box_size .. box_far_size
-    box_inplane: str = "image"
+    box_inplane: str = "auto"
     box_inplane_margin: float = 15.0
     box_axial_margin: float = 10.0
     box_clearance: float = 7.5  # mm, least distance from any structure to a box face
@@ -181,11 +181,14 @@ def box_bounds(surfaces: SurfaceSet, cfg: MeshConfig, warnings: list[str], grown
     lo = np.array([0.0, 0.0, zs.min() - cfg.box_axial_margin])
     hi = np.array([0.0, 0.0, zs.max() + cfg.box_axial_margin])
     images = surfaces.contours.images
-    if cfg.box_inplane == "image" and images is not None:
+    inplane = cfg.box_inplane
+    if inplane == "auto":  # a TRUS image frames the gland; a CT's or MR's field of view is the whole body
+        inplane = "image" if images is not None and images.geometry.modality == "US" else "structures"
+    if inplane == "image" and images is not None:
         b = images.geometry.bounds()
         lo[:2], hi[:2] = b[0, :2], b[1, :2]
     else:
-        if cfg.box_inplane == "image":
+        if inplane == "image":
             warnings.append("no image series: the box is the structures' bounding box plus box.inplane_margin in-plane")
         lo[:2] = allv[:, :2].min(axis=0) - cfg.box_inplane_margin
         hi[:2] = allv[:, :2].max(axis=0) + cfg.box_inplane_margin

@@ -23,6 +23,7 @@ Two point locators, both vectorised (no Python loop over elements or pixels):
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -31,7 +32,7 @@ import numpy as np
 
 from brachyprep.pipeline.engine.dag import register_stage
 from brachyprep.pipeline.engine.scene import Scene
-from brachyprep.pipeline.geometry.contours import ContourSet
+from brachyprep.pipeline.geometry.contours import ContourSet, ImageWindow, ReferenceImages
 from brachyprep.pipeline.stages.renumber import TetMesh
 from brachyprep.runtime.fem import shape_gradients
 from brachyprep.runtime.geometry import barycentric, plane_affine, slice_weights, smallest_int_type
@@ -42,6 +43,8 @@ __all__ = [
     "VoxelTags",
     "tag",
     "tag_weights",
+    "tagged_images",
+    "image_window",
     "configure",
     "pixel_positions",
     "barycentric",
@@ -56,10 +59,42 @@ log = logging.getLogger(__name__)
 class TagConfig:
     stride: int = 1
     method: str = "raster"
+    crop: str = "box"
 
 
 def configure(scene: Scene) -> TagConfig:
-    return TagConfig(stride=int(scene.get("tag.stride")), method=str(scene.get("tag.method")))
+    return TagConfig(
+        stride=int(scene.get("tag.stride")), method=str(scene.get("tag.method")), crop=str(scene.get("tag.crop"))
+    )
+
+
+def image_window(points: np.ndarray, images: ReferenceImages, margin: int = tol.crop_margin) -> ImageWindow:
+    """The slices, rows and columns of ``images`` that the mesh's bounding box covers, plus ``margin``
+    of each beyond it (interpolation at the box's faces reads them).  points : (n, 3) mm, scene frame.
+    A series the box misses altogether is kept whole (there is nothing to crop it to)."""
+    g = images.geometry
+    shape = (len(g.slice_z), g.rows, g.columns)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    z = np.asarray(g.slice_z, float)
+    hit = np.flatnonzero((z >= lo[2]) & (z <= hi[2]))
+    if len(hit) == 0:
+        return ImageWindow((0, shape[0]), (0, shape[1]), (0, shape[2]), shape)
+    s0, s1 = max(0, int(hit[0]) - margin), min(shape[0], int(hit[-1]) + 1 + margin)
+    off = np.asarray(g.slice_offset[s0:s1], float)
+    dr, dc = g.pixel_spacing
+
+    def span(a: int, step: float, n: int) -> tuple[int, int]:
+        first = int(np.floor(((lo[a] - off[:, a]) / step).min())) - margin
+        last = int(np.ceil(((hi[a] - off[:, a]) / step).max())) + margin
+        return max(0, first), max(max(0, first), min(n, last + 1))
+
+    return ImageWindow((s0, s1), span(1, dr, g.rows), span(0, dc, g.columns), shape)
+
+
+def tagged_images(contours: ContourSet, tags: VoxelTags) -> ReferenceImages:
+    """The images the tags cover (the series cropped to the tags' window): what the bundle stores."""
+    assert contours.images is not None
+    return contours.images if tags.window is None else contours.images.cropped(tags.window)
 
 
 @dataclass(frozen=True)
@@ -76,10 +111,15 @@ class VoxelTags:
     seconds: float
     checks: dict
     warnings: tuple[str, ...] = ()
+    window: ImageWindow | None = None  # the part of the series tagged (and stored); None: all of it
 
     def summary(self) -> dict:
         inside = int(np.sum(self.element >= 0))
+        win = {}
+        if self.window is not None:
+            win = {"window_start": list(self.window.start), "series_shape": list(self.window.source_shape)}
         return {
+            **win,
             "voxels": int(self.element.size),
             "inside": inside,
             "outside": int(self.element.size - inside),
@@ -90,18 +130,18 @@ class VoxelTags:
         }
 
 
-def _tag_step(contours: ContourSet, stride: int) -> tuple[float, float]:
-    g = contours.images.geometry
+def _tag_step(images: ReferenceImages, stride: int) -> tuple[float, float]:
+    g = images.geometry
     return (g.pixel_spacing[0] * stride, g.pixel_spacing[1] * stride)
 
 
 def tag_weights(m: TetMesh, contours: ContourSet, tags: VoxelTags, slices=None) -> np.ndarray:
     """(s, r, c, 4) float64 barycentric weights of the tagged pixels in their tets (0 outside), for the
     slices ``slices`` (default all): what the tag stage measured them with, bit for bit."""
-    g = contours.images.geometry
+    g = tagged_images(contours, tags).geometry
     grads, _ = shape_gradients(m.points, m.tets)
     idx = range(len(g.slice_z)) if slices is None else slices
-    step = _tag_step(contours, tags.stride)
+    step = _tag_step(tagged_images(contours, tags), tags.stride)
     return np.stack(
         [slice_weights(m.points, m.tets, grads, tags.element[s], g.slice_z[s], g.slice_offset[s], step) for s in idx]
     )
@@ -225,7 +265,7 @@ def _locate_vtk(m: TetMesh, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
     return elem, w, inside
 
 
-@register_stage("tag", inputs=("renumber", "extract"), configure=configure, version="3")
+@register_stage("tag", inputs=("renumber", "extract"), configure=configure, version="4")
 def tag(m: TetMesh, contours: ContourSet, cfg: TagConfig) -> VoxelTags:
     """Containing element of every tagged pixel of the reference slices; the weights are derived at load.
 
@@ -240,8 +280,17 @@ def tag(m: TetMesh, contours: ContourSet, cfg: TagConfig) -> VoxelTags:
             checks={},
             warnings=("no image series: there are no voxels to tag",),
         )
+    window = image_window(m.points, contours.images) if cfg.crop == "box" else None
+    if window is not None and not window.whole:
+        contours = dataclasses.replace(contours, images=contours.images.cropped(window))
+        log.info(
+            "tag: the mesh box covers slices %d-%d, rows %d-%d, columns %d-%d of the %s series (tag.crop = 'box')",
+            *(window.slices[0], window.slices[1] - 1, window.rows[0], window.rows[1] - 1),
+            *(window.columns[0], window.columns[1] - 1, "x".join(map(str, window.source_shape))),
+        )
+    assert contours.images is not None
     g = contours.images.geometry
-    step = _tag_step(contours, cfg.stride)
+    step = _tag_step(contours.images, cfg.stride)
     shape = (len(range(0, g.rows, cfg.stride)), len(range(0, g.columns, cfg.stride)))
     element = np.full((len(g.slice_z),) + shape, -1, dtype)
     grads, _ = shape_gradients(m.points, m.tets)
@@ -278,4 +327,5 @@ def tag(m: TetMesh, contours: ContourSet, cfg: TagConfig) -> VoxelTags:
         seconds=seconds,
         checks={"method": cfg.method, "reconstruction_error_mm": err, "weight_min": wmin, "weight_max": wmax},
         warnings=tuple(warnings),
+        window=window,
     )

@@ -1,0 +1,70 @@
+"""How many stages and BLAS threads a build runs at once.
+
+numpy's and scipy's OpenBLAS (and OpenMP, where a library brings it) each keep a pool of spinning
+threads.  On an idle 2-core machine two BLAS threads gain little on our matrices; with one other busy
+process on those cores they collapse (the sample's 4-node K^-1 took 7.4 s instead of 0.33 s, 22x, in
+the measurement that opened issue 18).  So a build sizes the pools itself: the cores this process may
+use, less the ones other processes keep busy (the 1-minute load average, rounded), divided among the
+stages that run at once (``--jobs``, default: those free cores).  threadpoolctl sets the pools, which
+are per process, once around the whole schedule; ``build.json`` records what was chosen.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+__all__ = ["available_cores", "busy_cores", "ThreadPlan", "plan"]
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity; ``os.cpu_count()`` where that is unknown)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def busy_cores() -> int:
+    """Cores other processes keep busy: the 1-minute load average, rounded (0 where unknown)."""
+    try:
+        return max(0, int(os.getloadavg()[0] + 0.5))
+    except (AttributeError, OSError):
+        return 0
+
+
+@dataclass(frozen=True)
+class ThreadPlan:
+    """jobs : stages at once; blas : BLAS/OpenMP threads each; and what they were sized from."""
+
+    jobs: int
+    blas: int
+    cores: int
+    busy: int
+    source: str
+
+    def record(self) -> dict:
+        return {
+            "jobs": self.jobs,
+            "blas_threads": self.blas,
+            "cores": self.cores,
+            "busy_cores": self.busy,
+            "by": self.source,
+        }
+
+    def limits(self):
+        """A context in which the BLAS and OpenMP pools hold ``blas`` threads (threadpoolctl)."""
+        from threadpoolctl import threadpool_limits
+
+        return threadpool_limits(limits=self.blas)
+
+
+def plan(jobs: int | None = None, blas: int | None = None) -> ThreadPlan:
+    """Stages at once and BLAS threads per stage.  ``jobs`` None: the free cores (at least 1);
+    ``blas`` None: the free cores divided among the jobs (at least 1)."""
+    cores, busy = available_cores(), busy_cores()
+    free = max(1, cores - busy)
+    j = max(1, int(jobs)) if jobs is not None else free
+    b = max(1, int(blas)) if blas is not None else max(1, free // j)
+    source = "given" if jobs is not None and blas is not None else "free cores"
+    return ThreadPlan(j, b, cores, busy, source)
