@@ -17,7 +17,9 @@ Sections (each prints a Markdown table; ``--json`` also writes the numbers):
 3. **TRUS frames per second** on the sample (640 x 480) and on the CT patient (its cropped window):
    at a fixed plane, with the plane following the needle tip during an insertion (the CLI's
    ``--trus-every 1``), and swept along z 0.5 mm a frame (a probe on its stepper: every frame a new
-   plane); medians.
+   plane); medians.  The image time is the synthesiser's; the displacements every node's from the
+   simulator's (a 10-node model recovers the edge nodes' from the corners' by one sparse solve),
+   which the CLI's per-frame time also holds.
 """
 
 from __future__ import annotations
@@ -127,12 +129,15 @@ def _trus_rows(name: str, bundle_path: Path, repeats: int) -> list[dict]:
         box = sim.box
         depth = float(min(40.0, 0.8 * (box[1, 2] - box[0, 2])))
         # following the tip: a frame every step of an insertion at 0.25 mm a step (a new slice every few)
-        times = []
+        times, recover = [], []
         for r in sim.insert(hole, depth, 0.25):
             z = synth.plane_behind(float(r.tip[2]))
             t0 = time.perf_counter()
-            synth.image(z, sim.displacements(), needle=r.knots, nominal=sim.nominal_points())
-            times.append(time.perf_counter() - t0)
+            u = sim.displacements()  # every node's (tet10: the edge nodes' from the corners', one solve)
+            t1 = time.perf_counter()
+            synth.image(z, u, needle=r.knots, nominal=sim.nominal_points())
+            times.append(time.perf_counter() - t1)
+            recover.append(t1 - t0)
         u, nominal, knots = sim.displacements(), sim.nominal_points(), r.knots
         zf = synth.plane_behind(float(r.tip[2]) - 5.0)
         fixed = [median_time(lambda: synth.image(zf, u, needle=knots, nominal=nominal), 1)[0] for _ in range(20)]
@@ -143,7 +148,11 @@ def _trus_rows(name: str, bundle_path: Path, repeats: int) -> list[dict]:
             synth.image(float(z), u, needle=knots, nominal=nominal)
             sweep.append(time.perf_counter() - t0)
         synth.close()
-    for mode, ts in (("fixed plane", fixed), ("following the tip", times), ("probe sweep, 0.5 mm a frame", sweep)):
+    for mode, ts, extra in (
+        ("fixed plane", fixed, None),
+        ("following the tip", times, recover),
+        ("probe sweep, 0.5 mm a frame", sweep, None),
+    ):
         med = float(np.median(ts))
         rows.append(
             {
@@ -154,6 +163,8 @@ def _trus_rows(name: str, bundle_path: Path, repeats: int) -> list[dict]:
                 "ms_median": 1e3 * med,
                 "ms_p95": 1e3 * float(np.percentile(ts, 95)),
                 "fps": 1.0 / med,
+                "displacements_ms_median": None if extra is None else 1e3 * float(np.median(extra)),
+                "displacements_ms_p95": None if extra is None else 1e3 * float(np.percentile(extra, 95)),
             }
         )
     return rows
@@ -235,8 +246,25 @@ def main(argv=None) -> int:
         results["trus"] = tr
         print(
             table(
-                ["case", "pixels", "plane", "frames", "ms median", "ms p95", "frames/s"],
-                [[r["case"], r["pixels"], r["mode"], r["frames"], r["ms_median"], r["ms_p95"], r["fps"]] for r in tr],
+                [
+                    "case",
+                    "pixels",
+                    "plane",
+                    "frames",
+                    "image ms median",
+                    "image ms p95",
+                    "frames/s",
+                    "+ displacements ms median / p95",
+                ],
+                [
+                    [r["case"], r["pixels"], r["mode"], r["frames"], r["ms_median"], r["ms_p95"], r["fps"]]
+                    + [
+                        "-"
+                        if r["displacements_ms_median"] is None
+                        else f"{r['displacements_ms_median']:.3g} / {r['displacements_ms_p95']:.3g}"
+                    ]
+                    for r in tr
+                ],
             )
         )
     if args.json:

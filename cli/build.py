@@ -45,7 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="BLAS/OpenMP threads per stage (default: the free cores divided among the jobs)",
+        help="BLAS/OpenMP threads per stage (default 1: measured faster for these stages, even on an idle machine)",
     )
     p.add_argument("--cache-dir", type=Path, help="stage cache folder (default: OUT/.cache)")
     p.add_argument(

@@ -375,10 +375,16 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
             )
         warnings = []
         if str(hole).strip() not in self.holes_over_target:
-            warnings.append(
-                f"hole '{hole}' is not over the target: its path may miss it (holes over the target: "
-                f"{' '.join(self.holes_over_target)})"
-            )
+            if int(self.bundle.attrs("/template").get("planned_holes", 0)):
+                warnings.append(
+                    f"hole '{hole}' is not one of the planned holes this bundle was built for (template.holes): "
+                    f"its contacts find no stored K^-1 columns (planned: {' '.join(self.holes_over_target)})"
+                )
+            else:
+                warnings.append(
+                    f"hole '{hole}' is not over the target: its path may miss it (holes over the target: "
+                    f"{' '.join(self.holes_over_target)})"
+                )
         return warnings
 
     def pose(self, hole: str, depth: float) -> tuple[np.ndarray, np.ndarray]:

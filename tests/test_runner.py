@@ -232,10 +232,10 @@ def test_the_build_sizes_the_blas_pools_and_records_it(tmp_path):
     assert {p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"} == before  # restored
     rec = json.loads(r.build_json.read_text())
     assert rec["threads"]["jobs"] == 2 and rec["threads"]["blas_threads"] == 1 and rec["peak_rss_mb"] > 0
-    # the defaults: the free cores, divided among the stages at once
+    # the defaults: as many stages at once as free cores, one BLAS thread each (measured faster)
     p = plan()
-    assert 1 <= p.jobs <= available_cores() and p.blas == max(1, (available_cores() - p.busy) // p.jobs)
-    assert plan(jobs=available_cores() + 4).blas == 1 and plan(jobs=1, blas=3).blas == 3
+    assert p.jobs == max(1, available_cores() - p.busy) and p.blas == 1 and p.source == "default"
+    assert plan(jobs=1, blas=3).blas == 3 and plan(jobs=1, blas=3).source == "given"
 
 
 def test_bad_jobs_and_blas_threads_are_one_line_and_exit_2(tmp_path, capsys):

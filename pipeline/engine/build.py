@@ -90,7 +90,7 @@ def build(
     study_hash) and writes ``<PATIENT_DIR>`` wherever its path would appear, unless
     ``record_patient_dir`` (then ``patient_dir`` holds the path as given).
     ``jobs`` : stages at once (None: the free cores; the CLI's default); ``blas_threads`` : BLAS threads
-    per stage (None: the free cores divided among the jobs; :mod:`brachyprep.pipeline.engine.threads`).
+    per stage (None: one; :mod:`brachyprep.pipeline.engine.threads`).
     """
     source = PatientDir(Path(patient_dir))
     scene = resolve_scene(source.root, scene_file, scene_overrides)

@@ -199,8 +199,8 @@ def run_build(
     force : ignore cache hits (entries are still rewritten).
     until : run only this stage and its ancestors.
     jobs : stages allowed to run at once (independent branches such as kinv/tag); None: the free cores.
-    blas_threads : BLAS/OpenMP threads per stage; None: the free cores divided among the jobs
-        (:mod:`~brachyprep.pipeline.engine.threads`, which says why).
+    blas_threads : BLAS/OpenMP threads per stage; None: one (:mod:`~brachyprep.pipeline.engine.threads`,
+        which says why).
     redact_paths : strings replaced in ``build.json`` (the patient folder's path -> a token); UIDs in
         it are always hashed (:func:`~brachyprep.pipeline.engine.privacy.redact`).
     """

@@ -3,10 +3,12 @@
 numpy's and scipy's OpenBLAS (and OpenMP, where a library brings it) each keep a pool of spinning
 threads.  On an idle 2-core machine two BLAS threads gain little on our matrices; with one other busy
 process on those cores they collapse (the sample's 4-node K^-1 took 7.4 s instead of 0.33 s, 22x, in
-the measurement that opened issue 18).  So a build sizes the pools itself: the cores this process may
-use, less the ones other processes keep busy (the 1-minute load average, rounded), divided among the
-stages that run at once (``--jobs``, default: those free cores).  threadpoolctl sets the pools, which
-are per process, once around the whole schedule; ``build.json`` records what was chosen.
+the measurement that opened issue 18).  So a build sizes the pools itself: one BLAS thread per stage
+unless ``--blas-threads`` says otherwise (measured faster even on the idle machine:
+:data:`DEFAULT_BLAS_THREADS`), and the cores go to stages that run at once (``--jobs``, default: the
+cores this process may use less those other processes keep busy, from the 1-minute load average).
+threadpoolctl sets the pools, which are per process, once around the whole schedule; ``build.json``
+records what was chosen.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
-__all__ = ["available_cores", "busy_cores", "ThreadPlan", "plan"]
+__all__ = ["available_cores", "busy_cores", "ThreadPlan", "plan", "DEFAULT_BLAS_THREADS"]
 
 
 def available_cores() -> int:
@@ -59,12 +61,19 @@ class ThreadPlan:
         return threadpool_limits(limits=self.blas)
 
 
+#: BLAS threads per stage unless asked: one.  Measured (benchmarks/results_scale.md): the sample's kinv
+#: stage took 2.66 s with one BLAS thread and 3.79 s with two on the idle 2-core machine, 2.76 s and
+#: 4.03 s beside one busy process; its panel products are many small matrix products, which a second
+#: thread slows.  The cores go to stages running at once instead (``jobs``).
+DEFAULT_BLAS_THREADS = 1
+
+
 def plan(jobs: int | None = None, blas: int | None = None) -> ThreadPlan:
     """Stages at once and BLAS threads per stage.  ``jobs`` None: the free cores (at least 1);
-    ``blas`` None: the free cores divided among the jobs (at least 1)."""
+    ``blas`` None: :data:`DEFAULT_BLAS_THREADS`."""
     cores, busy = available_cores(), busy_cores()
     free = max(1, cores - busy)
     j = max(1, int(jobs)) if jobs is not None else free
-    b = max(1, int(blas)) if blas is not None else max(1, free // j)
-    source = "given" if jobs is not None and blas is not None else "free cores"
+    b = max(1, int(blas)) if blas is not None else DEFAULT_BLAS_THREADS
+    source = "given" if blas is not None else "default"
     return ThreadPlan(j, b, cores, busy, source)

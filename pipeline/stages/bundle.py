@@ -319,6 +319,7 @@ def write_bundle(
                 center_column=grid.center_column,
                 row1_xy=np.asarray(grid.row1_xy, np.float64),
                 probe_xy=np.asarray(placement.probe_xy, np.float64),
+                planned_holes=int(placement.planned),
             )
             w.put("/template/columns", list(grid.columns))
             w.put("/template/rows", list(grid.rows))

@@ -180,8 +180,9 @@ def _components_without_fixed(m: TetMesh) -> list[str]:
 
 
 def candidate_nodes(m: TetMesh, cfg: KinvConfig, placement: TemplatePlacement | None = None) -> np.ndarray:
-    """Nodes within ``reach`` (mm, in-plane) of a template path that crosses the first structure,
-    from the box's entry face to ``reach`` beyond that structure's base."""
+    """Nodes within ``reach`` (mm, in-plane; planned holes: ``reach`` + the hole spacing) of a template
+    path that crosses the first structure (or of a planned hole's path), from the box's entry face to
+    ``reach`` beyond that structure's base."""
     target = m.region_names[1]
     tri = dict(m.interfaces)[target]
     tp = m.points[np.unique(tri)]
@@ -192,8 +193,13 @@ def candidate_nodes(m: TetMesh, cfg: KinvConfig, placement: TemplatePlacement | 
         raise FemError(f"kinv.mode = needle: no template hole lies over structure '{target}'")
     from scipy.spatial import cKDTree
 
+    # Planned holes (template.holes) stand alone: around every hole of the full template a footprint's
+    # tail beyond `reach` falls on its neighbours' corridors, so planned ones get a hole spacing more
+    # (on the sample, C3, D4, E3 planned with the reach alone: up to 17 % of D4's footprint fell on nodes
+    # without columns; D4, E3 with the spacing added: 0.46 %, the full template's corridors 0.14 %).
+    reach = cfg.reach + (placement.grid.spacing if placement.planned else 0.0)
     d, _ = cKDTree(holes).query(m.points[:, :2])
-    sel = (d <= cfg.reach) & (m.points[:, 2] <= tp[:, 2].max() + cfg.reach)
+    sel = (d <= reach) & (m.points[:, 2] <= tp[:, 2].max() + cfg.reach)
     sel[m.fixed] = False
     return np.nonzero(sel)[0]
 

@@ -39,14 +39,17 @@ class TemplatePlacement:
     """The template grid in the scene frame.
 
     grid : hole names and positions (scene x, y, mm).  probe_xy : (2,) scene x, y of the probe axis, mm.
-    target : the structure the needle paths are chosen for.  target_holes : names of the holes whose
-    path crosses the target's outline, in grid order.
+    target : the structure the needle paths are chosen for.  target_holes : names of the holes the model
+    is built for, in grid order: the scene's planned ``template.holes``, else every hole whose path crosses
+    the target's outline.
     """
 
     grid: TemplateGrid
     probe_xy: tuple[float, float]
     target: str
     target_holes: tuple[str, ...]
+    planned: bool = False  # target_holes are the scene's template.holes, not every hole over the target
+    warnings: tuple[str, ...] = ()
 
     def target_xy(self) -> dict[str, np.ndarray]:
         """Hole name -> (2,) scene x, y (mm) of the holes over the target."""
@@ -58,10 +61,11 @@ class TemplatePlacement:
             "probe_xy_mm": [round(v, 3) for v in self.probe_xy],
             "target": self.target,
             "holes_over_target": len(self.target_holes),
+            "planned_holes": self.planned,
         }
 
 
-@register_stage("template", inputs=("extract",), configure=configure, version="1")
+@register_stage("template", inputs=("extract",), configure=configure, version="2")
 def template(contours: ContourSet, cfg: TemplateConfig) -> TemplatePlacement:
     """The template grid placed in the scene frame, and the holes whose path crosses the target structure."""
     present = [s.name for s in contours.structures if s.planes]
@@ -74,6 +78,27 @@ def template(contours: ContourSet, cfg: TemplateConfig) -> TemplatePlacement:
     grid = place_template(cfg.template, contours)
     axis = probe_axis(cfg.template, contours)
     over = holes_over(grid, contours, target)
+    planned = [str(h).strip() for h in cfg.template.get("holes") or []]
+    warnings = []
+    if planned:
+        names = grid.holes()
+        unknown = [h for h in planned if h not in names]
+        if unknown:
+            raise ConfigError(
+                f"template.holes: {', '.join(repr(h) for h in unknown)} not on the template grid",
+                hint=f"holes over the target '{target}': {' '.join(over)}",
+            )
+        outside = [h for h in planned if h not in over]
+        if outside:
+            warnings.append(
+                f"template.holes: {', '.join(outside)} do not cross the target '{target}' (their paths may miss it)"
+            )
+        over = {n: names[n] for n in names if n in planned}  # grid order
     return TemplatePlacement(
-        grid=grid, probe_xy=(float(axis[0]), float(axis[1])), target=target, target_holes=tuple(over)
+        grid=grid,
+        probe_xy=(float(axis[0]), float(axis[1])),
+        target=target,
+        target_holes=tuple(over),
+        planned=bool(planned),
+        warnings=tuple(warnings),
     )
