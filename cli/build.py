@@ -38,7 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="independent stages run at once (default: the cores other processes leave free)",
+        help="independent stages run at once (default: the cores)",
     )
     p.add_argument(
         "--blas-threads",

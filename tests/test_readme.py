@@ -62,6 +62,24 @@ def test_readme_is_a_quick_start_whose_links_resolve():
         assert (REPO / target).exists(), target
 
 
+def test_the_readme_scale_table_is_the_committed_bench_run():
+    """Every figure of the README's scale table is in benchmarks/results_scale.md, on its build's rows."""
+    bench = (REPO / "benchmarks" / "results_scale.md").read_text()
+    rows: dict[str, list[str]] = {}
+    for line in bench.splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if len(cells) > 4 and (cells[0].startswith("sample") or cells[0].startswith("CT patient")):
+            rows.setdefault(cells[0], []).extend(v for c in cells[1:] for v in c.split(" / "))
+    table = README[README.index("## Scale") :].split("\n\n")[2]
+    lines = table.splitlines()[2:]
+    assert len(lines) == 4
+    for line in lines:
+        cells = [c.strip().strip("*") for c in line.strip("|").split("|")]
+        assert cells[0] in rows, cells[0]
+        for value in cells[1:]:
+            assert value in rows[cells[0]], (cells[0], value)
+
+
 def test_the_readme_accuracy_table_is_the_committed_bench_run():
     """Every figure of the README's accuracy table is in benchmarks/results_accuracy.md's sample table."""
     bench = (REPO / "benchmarks" / "results_accuracy.md").read_text()

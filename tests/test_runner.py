@@ -234,7 +234,7 @@ def test_the_build_sizes_the_blas_pools_and_records_it(tmp_path):
     assert rec["threads"]["jobs"] == 2 and rec["threads"]["blas_threads"] == 1 and rec["peak_rss_mb"] > 0
     # the defaults: as many stages at once as free cores, one BLAS thread each (measured faster)
     p = plan()
-    assert p.jobs == max(1, available_cores() - p.busy) and p.blas == 1 and p.source == "default"
+    assert p.jobs == available_cores() and p.blas == 1 and p.source == "default"
     assert plan(jobs=1, blas=3).blas == 3 and plan(jobs=1, blas=3).source == "given"
 
 

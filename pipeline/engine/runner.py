@@ -198,7 +198,7 @@ def run_build(
         default the cache (``.cache/``).
     force : ignore cache hits (entries are still rewritten).
     until : run only this stage and its ancestors.
-    jobs : stages allowed to run at once (independent branches such as kinv/tag); None: the free cores.
+    jobs : stages allowed to run at once (independent branches such as kinv/tag); None: the cores.
     blas_threads : BLAS/OpenMP threads per stage; None: one (:mod:`~brachyprep.pipeline.engine.threads`,
         which says why).
     redact_paths : strings replaced in ``build.json`` (the patient folder's path -> a token); UIDs in

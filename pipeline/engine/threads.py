@@ -6,7 +6,8 @@ process on those cores they collapse (the sample's 4-node K^-1 took 7.4 s instea
 the measurement that opened issue 18).  So a build sizes the pools itself: one BLAS thread per stage
 unless ``--blas-threads`` says otherwise (measured faster even on the idle machine:
 :data:`DEFAULT_BLAS_THREADS`), and the cores go to stages that run at once (``--jobs``, default: the
-cores this process may use less those other processes keep busy, from the 1-minute load average).
+cores this process may use; the 1-minute load average is recorded, not used: it also counts the
+builds that just finished).
 threadpoolctl sets the pools, which are per process, once around the whole schedule; ``build.json``
 records what was chosen.
 """
@@ -62,18 +63,19 @@ class ThreadPlan:
 
 
 #: BLAS threads per stage unless asked: one.  Measured (benchmarks/results_scale.md): the sample's kinv
-#: stage took 2.66 s with one BLAS thread and 3.79 s with two on the idle 2-core machine, 2.76 s and
-#: 4.03 s beside one busy process; its panel products are many small matrix products, which a second
+#: stage took 3.8 s with one BLAS thread and 4.81 s with two on the idle 2-core machine, 4.1 s and
+#: 5.98 s beside one busy process; its panel products are many small matrix products, which a second
 #: thread slows.  The cores go to stages running at once instead (``jobs``).
 DEFAULT_BLAS_THREADS = 1
 
 
 def plan(jobs: int | None = None, blas: int | None = None) -> ThreadPlan:
-    """Stages at once and BLAS threads per stage.  ``jobs`` None: the free cores (at least 1);
-    ``blas`` None: :data:`DEFAULT_BLAS_THREADS`."""
+    """Stages at once and BLAS threads per stage.  ``jobs`` None: the cores this process may use (not
+    fewer for a busy machine: the load average also counts the builds that just finished, and one BLAS
+    thread per stage does not spin); ``blas`` None: :data:`DEFAULT_BLAS_THREADS`.  The busy cores are
+    recorded only."""
     cores, busy = available_cores(), busy_cores()
-    free = max(1, cores - busy)
-    j = max(1, int(jobs)) if jobs is not None else free
+    j = max(1, int(jobs)) if jobs is not None else cores
     b = max(1, int(blas)) if blas is not None else DEFAULT_BLAS_THREADS
     source = "given" if blas is not None else "default"
     return ThreadPlan(j, b, cores, busy, source)
