@@ -1,9 +1,12 @@
 """Stage ``tag``: voxel-element tagging of the reference image slices (thesis 4.4, Alg. 4.1).
 
-For every ``tag.stride``-th pixel (in both directions) of every acquired slice,
-the containing tetrahedron (-1 outside the mesh) and its barycentric
-coordinates in that right-handed element, so the runtime can move voxels with
-the mesh (x* = x + sum_i N_i u_i) and start point location from a good guess.
+For every ``tag.stride``-th pixel (in both directions) of every acquired slice
+the mesh box covers (``tag.crop``), the containing tetrahedron (-1 outside the
+mesh), so the runtime can move voxels with the mesh (x* = x + sum_i N_i u_i) and
+start point location from a good guess.  The pixel's barycentric coordinates in
+that right-handed element are affine per tet and slice: the runtime derives them
+(``Bundle.tag_weights``) with the function the rasteriser compares them with
+(:func:`~brachyprep.runtime.geometry.slice_weights`), so they are not stored.
 
 Two point locators, both vectorised (no Python loop over elements or pixels):
 
