@@ -141,10 +141,11 @@ def _tag_step(images: ReferenceImages, stride: int) -> tuple[float, float]:
 def tag_weights(m: TetMesh, contours: ContourSet, tags: VoxelTags, slices=None) -> np.ndarray:
     """(s, r, c, 4) float64 barycentric weights of the tagged pixels in their tets (0 outside), for the
     slices ``slices`` (default all): what the tag stage measured them with, bit for bit."""
-    g = tagged_images(contours, tags).geometry
+    images = tagged_images(contours, tags)
+    g = images.geometry
     grads, _ = shape_gradients(m.points, m.tets)
     idx = range(len(g.slice_z)) if slices is None else slices
-    step = _tag_step(tagged_images(contours, tags), tags.stride)
+    step = _tag_step(images, tags.stride)
     return np.stack(
         [slice_weights(m.points, m.tets, grads, tags.element[s], g.slice_z[s], g.slice_offset[s], step) for s in idx]
     )
@@ -173,15 +174,19 @@ def locate_planes(
     spacing: tuple[float, float],
     shape: tuple[int, int],
     chunk: int = tol.tag_chunk,
+    grads: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Containing tet and weights of every pixel of planar grids, by rasterising the tets per plane.
 
     points : (n, 3) float64, mm, scene frame; tets : (k, 4) right-handed.
     z : (s,) plane heights, mm; origin : (s, 2) scene x-y of pixel (0, 0), mm;
     spacing : (row step dy, column step dx), mm; shape : (rows, columns).
+    grads : the tets' shape-function gradients if the caller has them (one call per slice need not
+    recompute them).
     Returns element (s, rows, columns) int64 (-1 outside) and weights (s, rows, columns, 4).
     """
-    grads, _ = shape_gradients(points, tets)
+    if grads is None:
+        grads, _ = shape_gradients(points, tets)
     p = points[tets]
     zlo, zhi = p[:, :, 2].min(axis=1), p[:, :, 2].max(axis=1)
     edges = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
@@ -300,19 +305,20 @@ def tag(m: TetMesh, contours: ContourSet, cfg: TagConfig) -> VoxelTags:
     err, wmin, wmax = 0.0, np.inf, -np.inf
     for s, z in enumerate(np.asarray(g.slice_z, float)):
         origin = np.asarray(g.slice_offset[s], float)
+        pos = pixel_positions(contours, cfg.stride, slices=[s])[0]
         if cfg.method == "raster":
-            el, _ = locate_planes(m.points, m.tets, np.array([z]), origin[None], step, shape)
-            el = el[0]
+            # its weights are the ones the runtime derives, bit for bit (tests/test_tag.py)
+            el_w = locate_planes(m.points, m.tets, np.array([z]), origin[None], step, shape, grads=grads)
+            el, w = el_w[0][0], el_w[1][0]
         else:
-            el, _, _ = _locate_vtk(m, pixel_positions(contours, cfg.stride, slices=[s]).reshape(-1, 3))
-            el = el.reshape(shape)
+            el = _locate_vtk(m, pos.reshape(-1, 3))[0].reshape(shape)
+            w = slice_weights(m.points, m.tets, grads, el, z, origin, step)  # the runtime's, for VTK's picks
         element[s] = el
         inside = el >= 0
         if not inside.any():
             continue
         # The weights the runtime will derive, and the positions they reconstruct from the tet's nodes.
-        w = slice_weights(m.points, m.tets, grads, el, z, origin, step)[inside]
-        pos = pixel_positions(contours, cfg.stride, slices=[s])[0][inside]
+        w, pos = w[inside], pos[inside]
         recon = np.einsum("mi,mij->mj", w, m.points[m.tets[el[inside]]])
         err = max(err, float(np.abs(recon - pos).max()))
         wmin, wmax = min(wmin, float(w.min())), max(wmax, float(w.max()))
