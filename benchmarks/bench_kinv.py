@@ -90,7 +90,7 @@ SAMPLE_CHILD = textwrap.dedent("""
     E = np.zeros((n, len(dofs))); E[dofs, np.arange(len(dofs))] = 1.0
     t0 = time.perf_counter()
     if method == "panel":
-        X, f = inverse_columns(K, dofs); t1 = t0; nnz = f.lu.L.nnz
+        X, f = inverse_columns(K, dofs); t1 = t0; nnz = f.nnz_L
     elif method == "superlu":
         lu = spla.splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
         t1 = time.perf_counter(); X = lu.solve(E); nnz = lu.L.nnz

@@ -154,11 +154,17 @@ class Tolerances:
     sweep_pivot: float = 1e-8
     #: Relative residual ||K X - E|| / ||E|| above which K^-1 is reported as inaccurate (float64).
     kinv_residual: float = 1e-10
-    #: K^-1's residual ||K X - E|| is measured on at most this many of its columns, evenly spread (all of
-    #: the sample's 753); the rest come from the same factor and panel products.
+    #: K^-1's residual ||K X - E|| in full (dense) mode is measured on at most this many of its columns,
+    #: evenly spread; the rest come from the same factor.
     kinv_residual_columns: int = 768
+    #: K^-1's residual in needle mode is estimated from this many random combinations of all its columns
+    #: (each adds a product with K; measuring 768 columns was a fifth of the sample's stage).
+    kinv_residual_probes: int = 8
     #: Columns at a time of K^-1's dense inverse (full mode) and of its residual check (a memory slab).
     kinv_solve_chunk: int = 512
+    #: K^-1's columns are solved this many bytes of (all dofs x columns) float64 at a time, and only their
+    #: wanted rows kept (a 10-node CT patient: 256 MiB slabs of 368 columns instead of 1.7 GB at once).
+    kinv_work_bytes: int = 256 * 2**20
     #: Dense factorisations above this many rows run the BLAS on one thread (2-thread OpenBLAS
     #: Cholesky has been seen to crash above ~15,800 rows on our 2-core machines).
     dense_threaded_rows: int = 15000

@@ -8,7 +8,7 @@ import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from brachyprep.pipeline.adapters.sparsesolve import inverse_columns, node_order
+from brachyprep.pipeline.adapters.sparsesolve import inverse_block, inverse_columns, node_order
 from brachyprep.runtime import fem
 from brachyprep.runtime.errors import FemError
 from tests.test_kinv import block_mesh
@@ -43,6 +43,30 @@ def test_inverse_columns_match_scipy_spsolve(element):
     assert np.abs(K @ factor.solve(b) - b).max() < 1e-10 * np.abs(b).max()
     # the trailing block is the wanted dofs
     assert np.array_equal(np.sort(factor.perm[-len(dofs) :]), np.sort(dofs))
+
+
+def test_rows_in_slabs_equal_the_whole_and_the_probes_estimate_the_residual():
+    K, n_corner = _stiffness("tet10", nu=0.49)
+    n = K.shape[0]
+    rng = np.random.default_rng(1)
+    dofs = fem.node_dofs(np.sort(rng.choice(np.arange(n_corner), size=40, replace=False)))
+    X, _ = inverse_columns(K, dofs)
+    rows = np.arange(3 * n_corner)  # the corner rows, as the kinv stage keeps
+    # 7 columns a slab: 18 slabs, each its own forward and back substitution
+    slabbed = inverse_block(K, dofs, rows, work_bytes=8 * n * 7, probes=8)
+    assert slabbed.X.shape == (len(rows), len(dofs))
+    assert np.abs(slabbed.X - X[rows]).max() <= 1e-14 * np.abs(X).max()
+    E = np.zeros((n, len(dofs)))
+    E[dofs, np.arange(len(dofs))] = 1.0
+    exact = np.linalg.norm(K @ X - E) / np.sqrt(len(dofs))  # root mean square over the columns
+    assert 0.3 * exact < slabbed.residual < 3.0 * exact
+    # one wrong column among 120 shows in the estimate (not in a sample that skipped it)
+    X_bad = X.copy()
+    X_bad[:, 17] *= 1.0 + 1e-6
+    Z = np.random.default_rng(0).standard_normal((len(dofs), 8))
+    bad = np.linalg.norm(K @ (X_bad @ Z) - E @ Z) / np.sqrt(8 * len(dofs))
+    assert bad > 1e3 * exact
+    assert np.isnan(inverse_block(K, dofs, rows, probes=0).residual)
 
 
 def test_node_order_is_a_permutation_and_cuts_fill_against_the_natural_order():

@@ -24,9 +24,16 @@ How (P K P^T = L D L^T, L unit lower triangular):
    m right-hand sides (a narrow panel's unit lower triangle is inverted once, a wide one's is solved
    with BLAS trsm; the caller checks the residual ||K X - E||).
 
+4. **A slab at a time, wanted rows only.**  The right-hand sides go through steps 1 and 3
+   ``tol.kinv_work_bytes`` of (n, k) at a time, and only the wanted rows are kept (the kinv stage's
+   corner rows: an eighth of a 10-node system's), with the residual estimated on the way from random
+   combinations of all the columns.  SuperLU's L and U are freed once the panels hold L.
+
 The result is exact to rounding, like SuperLU's own solve; what changes is the fill (the constrained
-order adds about an eighth to L on the sample, nnz(L) in the bench) and the time.  Memory: the dense
-panels hold L once more (about 1.3x its nonzeros), beside the (n, m) result.
+order adds about an eighth to L on the sample, nnz(L) in the bench) and the time.  Memory: SuperLU's
+factor while it is converted (scipy builds L and U as CSC together), then the panels (L once more,
+about 1.3x its nonzeros), one slab and the kept rows.  On a CT-sized 10-node system (87,177 dofs, 2,499
+columns, nnz(L) 74 M) the stage's peak went from 7.6 to 3.5 GB this way.
 """
 
 from __future__ import annotations
@@ -41,8 +48,9 @@ import scipy.sparse.linalg as spla
 from scipy.linalg.blas import dtrsm as _dtrsm
 
 from brachyprep.runtime.errors import FemError
+from brachyprep.runtime.tolerances import tol
 
-__all__ = ["SymmetricFactor", "inverse_columns", "node_order"]
+__all__ = ["InverseBlock", "SymmetricFactor", "inverse_block", "inverse_columns", "node_order"]
 
 log = logging.getLogger(__name__)
 
@@ -76,22 +84,46 @@ def node_order(K: sp.spmatrix, dofs_per_node: int = 3) -> np.ndarray:
 
 @dataclass
 class SymmetricFactor:
-    """P K P^T = L D L^T of an SPD K, from SuperLU; ``solve`` applies K^-1 (for condition estimates)."""
+    """P K P^T = L D L^T of an SPD K; ``solve`` applies K^-1 (for condition estimates).
 
-    lu: spla.SuperLU
+    Holds L as its dense panels (:func:`_panels`), so SuperLU's own copies of L and U (the larger part of
+    the stage's memory on a CT-sized patient) are freed once the panels are made.  ``lu`` is kept only
+    when SuperLU pivoted off the diagonal (not expected for an SPD K), and then ``solve`` is its solve.
+    """
+
     perm: np.ndarray  #: (n,) row i of P K P^T is row perm[i] of K
+    panels: list | None  #: L's supernodes (see :func:`_panels`); None with ``lu``
+    d: np.ndarray | None  #: (n,) D's diagonal; None with ``lu``
+    nnz_L: int  #: nonzeros of L (SuperLU's count: L's and the unit diagonal)
+    lu: spla.SuperLU | None = None
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """K^-1 b for b of shape (n,) or (n, k)."""
         x = np.empty_like(b, dtype=float)
-        x[self.perm] = self.lu.solve(np.ascontiguousarray(b[self.perm], dtype=float))
+        y = np.ascontiguousarray(b[self.perm], dtype=float)
+        if self.lu is not None:
+            x[self.perm] = self.lu.solve(y)
+            return x
+        assert self.panels is not None and self.d is not None
+        Y = y.reshape(len(y), -1)
+        _forward(self.panels, Y, 0)
+        Y /= self.d[:, None]
+        _backward(self.panels, Y)
+        x[self.perm] = Y.reshape(y.shape)
         return x
 
 
 def _panels(L: sp.csc_matrix, split: int = 0) -> list[tuple[int, int, np.ndarray, np.ndarray | None, np.ndarray]]:
     """L's supernodes as dense panels (first column, end column, rows below, the diagonal block for
     :func:`_diagonal_solve`, below-diagonal part^T), none straddling column ``split``.
-    L : (n, n) CSC, unit lower triangular, sorted indices."""
+    L : (n, n) CSC, unit lower triangular, sorted indices.
+
+    Column j + 1 continues j's supernode when its structure is j's without row j.  Then column j of a
+    supernode starting at f holds the tail of column f's rows from row j - f of the panel on.  Every panel
+    is stored transposed, (w, rows), in one buffer, each column of L copied as one contiguous run, so the
+    below-diagonal part^T is a view: no per-panel search, copy or index array (large temporaries
+    are what cost time here: on the 2-core VMs, first touching a fresh GB takes seconds).
+    """
     n = L.shape[0]
     ip, ix = L.indptr, L.indices
     cnt = np.diff(ip)
@@ -99,29 +131,37 @@ def _panels(L: sp.csc_matrix, split: int = 0) -> list[tuple[int, int, np.ndarray
     j = np.arange(n - 1)
     has_below = cnt[j] > 1
     below_first = np.where(has_below, ix[np.minimum(ip[j] + 1, len(ix) - 1)], -1)
-    # column j+1 continues j's supernode: its structure is j's minus row j (same count less one,
-    # j's first row below the diagonal is j+1, same last row; the structures are nested, so equal)
+    # column j+1 continues j's supernode: its structure is j's minus row j (j's first row below the
+    # diagonal is j+1, its parent in the elimination tree, whose structure holds j's below-diagonal rows;
+    # the same count less one makes them equal)
     cont = has_below & (cnt[j + 1] == cnt[j] - 1) & (below_first == j + 1) & (last[j] == last[j + 1])
     if 0 < split < n:
         cont[split - 1] = False
-    starts = np.append(np.flatnonzero(np.concatenate([[True], ~cont])), n)
+    starts = np.flatnonzero(np.concatenate([[True], ~cont]))
+    ends = np.append(starts[1:], n)
+    height = cnt[starts]  # a panel's rows: its first column's
+    base = np.concatenate([[0], np.cumsum((ends - starts) * height)])
+    buf = np.zeros(int(base[-1]))
+    Ld = L.data
+    ipl = ip.tolist()
     panels = []
-    for f, e in zip(starts[:-1], starts[1:], strict=True):
-        rows = ix[ip[f] : ip[f + 1]]
-        w = e - f
-        D = np.zeros((len(rows), w))
-        D[np.searchsorted(rows, ix[ip[f] : ip[e]]), np.repeat(np.arange(w), cnt[f:e])] = L.data[ip[f] : ip[e]]
+    for p, (f, e) in enumerate(zip(starts.tolist(), ends.tolist(), strict=True)):
+        w, h = e - f, int(height[p])
+        DT = buf[base[p] : base[p + 1]].reshape(w, h)  # the panel transposed: column f + i of L is row i
+        for i in range(w):
+            DT[i, i:] = Ld[ipl[f + i] : ipl[f + i + 1]]
+        rows = ix[ip[f] + w : ip[f + 1]]
         if w > _INVERT_UP_TO:
             # a wide panel (a separator) keeps its triangle for triangular solves: an explicit inverse of a
             # large block loses digits on stiff inclusions (tests/test_kinv.py's 1e4 inclusion, all columns:
             # residual 1.1e-10 inverted, 6.2e-11 solved)
-            diag = np.asfortranarray(D[:w])
+            diag: np.ndarray | None = np.asfortranarray(DT[:, :w].T)
         elif w > 1:
-            inv = sla.solve_triangular(D[:w], np.eye(w), lower=True, unit_diagonal=True, check_finite=False)
+            inv = sla.solve_triangular(DT[:, :w].T, np.eye(w), lower=True, unit_diagonal=True, check_finite=False)
             diag = np.ascontiguousarray(inv.T)
         else:
             diag = None
-        panels.append((int(f), int(e), rows[w:], diag, np.ascontiguousarray(D[w:].T)))
+        panels.append((f, e, rows, diag, DT[:, w:]))
     return panels
 
 
@@ -139,14 +179,55 @@ def _diagonal_solve(Y: np.ndarray, f: int, e: int, diag: np.ndarray | None, tran
         Y[f:e] = (diag if transpose else diag.T) @ Y[f:e]
 
 
-def inverse_columns(
-    K: sp.spmatrix, dofs: np.ndarray, order: np.ndarray | None = None, dofs_per_node: int = 3
-) -> tuple[np.ndarray, SymmetricFactor]:
-    """(n, m) columns ``dofs`` of K^-1, and the factor.
+def _forward(panels: list, Y: np.ndarray, start: int) -> None:
+    """Y := L^-1 Y in place, for right-hand sides that are zero above row ``start``."""
+    for f, e, rows, diag, below_t in panels:
+        if e <= start:
+            continue
+        _diagonal_solve(Y, f, e, diag, transpose=False)
+        if len(rows):
+            Y[rows] -= below_t.T @ Y[f:e]
+
+
+def _backward(panels: list, Y: np.ndarray) -> None:
+    """Y := L^-T Y in place."""
+    for f, e, rows, diag, below_t in reversed(panels):
+        if len(rows):
+            Y[f:e] -= below_t @ Y[rows]
+        _diagonal_solve(Y, f, e, diag, transpose=True)
+
+
+@dataclass
+class InverseBlock:
+    """Rows ``rows`` of the columns ``dofs`` of K^-1 (:func:`inverse_block`)."""
+
+    X: np.ndarray  #: (r, m) K^-1[rows][:, dofs]
+    factor: SymmetricFactor
+    #: sqrt(mean over the m columns of ||K x_i - e_i||^2) (all rows), estimated from ``probes`` random
+    #: combinations of all the columns: ||K X Z - E Z||_F^2 / probes has that sum as its expectation
+    #: (Z's entries independent, mean 0, variance 1), so a bad column anywhere shows
+    residual: float
+    probes: int
+
+
+def inverse_block(
+    K: sp.spmatrix,
+    dofs: np.ndarray,
+    rows: np.ndarray | None = None,
+    *,
+    order: np.ndarray | None = None,
+    dofs_per_node: int = 3,
+    probes: int = tol.kinv_residual_probes,
+    work_bytes: int = tol.kinv_work_bytes,
+) -> InverseBlock:
+    """K^-1 at rows ``rows`` (all if None) and columns ``dofs``, its residual, and the factor.
 
     K : (n, n) sparse, symmetric positive definite (Dirichlet rows and columns as identity), dofs
     numbered ``dofs_per_node * node + d``.  dofs : (m,) distinct int.  order : optional (n_nodes,)
-    fill-reducing node order (default :func:`node_order`).  Raises FemError if K is not positive
+    fill-reducing node order (default :func:`node_order`).  probes : random combinations of the columns
+    the residual is estimated from (0: not estimated, NaN).  The right-hand sides are solved
+    ``work_bytes`` of (n, k) float64 at a time, so only the wanted rows of all m columns are ever held
+    (a 10-node CT patient: the corner rows, an eighth of them).  Raises FemError if K is not positive
     definite (a zero or negative pivot).
     """
     K = sp.csc_matrix(K)
@@ -155,6 +236,8 @@ def inverse_columns(
     m = len(dofs)
     if len(np.unique(dofs)) != m:
         raise ValueError("inverse_columns: the wanted dofs must be distinct")
+    rows = np.arange(n) if rows is None else np.asarray(rows, dtype=np.int64)
+    Z = np.random.default_rng(0).standard_normal((m, probes))  # seeded: a build is reproducible
     if order is None:
         order = node_order(K, dofs_per_node)
     dof_order = (dofs_per_node * order[:, None] + np.arange(dofs_per_node)).ravel()
@@ -165,44 +248,68 @@ def inverse_columns(
     a = n - m
     position = np.empty(n, dtype=np.int64)
     position[perm] = np.arange(n)
-    column = position[dofs] - a  # dofs[i]'s row in the trailing block
     Kp = K[perm][:, perm].tocsc()
     try:
         lu = spla.splu(Kp, permc_spec="NATURAL", **_SYMMETRIC)
     except RuntimeError as e:  # SuperLU: "Factor is exactly singular"
         raise FemError(f"K is singular: {e}", hint="check fixed nodes and materials") from e
-    factor = SymmetricFactor(lu, perm)
     if not (np.array_equal(lu.perm_r, np.arange(n)) and np.array_equal(lu.perm_c, np.arange(n))):
         # SuperLU left the diagonal (not expected for an SPD K): its own solve is still exact
         log.debug("inverse_columns: SuperLU pivoted off the diagonal; solving column by column")
+        factor = SymmetricFactor(perm, None, None, int(lu.L.nnz), lu=lu)
         E = np.zeros((n, m))
         E[dofs, np.arange(m)] = 1.0
-        return factor.solve(E), factor
+        X = factor.solve(E)
+        R = K @ (X @ Z) - E @ Z
+        return InverseBlock(X[rows], factor, _rms(R, m, probes), probes)
+    L = lu.L
     d = lu.U.diagonal()
+    nnz_L = int(L.nnz)
+    del lu  # SuperLU's L and U: the panels hold L from here
     if not np.all(d > 0):
         raise FemError(
             f"K is not positive definite (pivot {d.min():.3g} at dof {perm[np.argmin(d)]})",
             hint="check fixed nodes and materials",
         )
-    L = lu.L.tocsc()
+    L = sp.csc_matrix(L)
     L.sort_indices()
     panels = _panels(L, split=a)
     del L
-    Y = np.zeros((n, m))
-    Y[a + column, np.arange(m)] = 1.0  # P e, column i for dofs[i]
-    # forward, L y = P e: the right-hand sides are zero above row a, so only the trailing panels act
-    for f, e, rows, diag, below_t in panels:
-        if f < a:
-            continue
-        _diagonal_solve(Y, f, e, diag, transpose=False)
-        if len(rows):
-            Y[rows] -= below_t.T @ Y[f:e]
-    Y /= d[:, None]
-    # backward, L^T x = D^-1 y, over every panel
-    for f, e, rows, diag, below_t in reversed(panels):
-        if len(rows):
-            Y[f:e] -= below_t @ Y[rows]
-        _diagonal_solve(Y, f, e, diag, transpose=True)
-    X = np.empty((n, m))
-    X[perm] = Y
-    return X, factor
+    factor = SymmetricFactor(perm, panels, d, nnz_L)
+    out = np.empty((len(rows), m))
+    at = position[rows]
+    V = np.zeros((n, probes))  # X Z, in the factor's order
+    # columns in the order of their rows in the trailing block: a slab's forward substitution starts at
+    # its first one
+    by_position = np.argsort(position[dofs], kind="stable")
+    slabs = max(1, -(-8 * n * m // work_bytes))
+    step = max(1, -(-m // slabs))  # balanced slabs
+    Y = np.empty((n, step))  # one slab, reused (a fresh one per slab is touched afresh)
+    for s in range(0, m, step):
+        cols = by_position[s : s + step]
+        if len(cols) != Y.shape[1]:
+            Y = np.empty((n, len(cols)))
+        Y.fill(0.0)
+        Y[position[dofs[cols]], np.arange(len(cols))] = 1.0  # P e
+        _forward(panels, Y, int(position[dofs[cols]].min()))
+        Y /= d[:, None]
+        _backward(panels, Y)
+        out[:, cols] = Y[at]
+        V += Y @ Z[cols]
+    del Y
+    R = Kp @ V  # ||Kp V - P E Z|| = ||P (K X - E) Z||
+    R[position[dofs]] -= Z
+    return InverseBlock(out, factor, _rms(R, m, probes), probes)
+
+
+def _rms(R: np.ndarray, m: int, probes: int) -> float:
+    """sqrt(||R||_F^2 / probes / m): the root mean square column residual from ``probes`` combinations."""
+    return float(np.linalg.norm(R) / np.sqrt(probes * m)) if probes else float("nan")
+
+
+def inverse_columns(
+    K: sp.spmatrix, dofs: np.ndarray, order: np.ndarray | None = None, dofs_per_node: int = 3
+) -> tuple[np.ndarray, SymmetricFactor]:
+    """(n, m) columns ``dofs`` of K^-1 (all rows), and the factor (:func:`inverse_block`)."""
+    r = inverse_block(K, dofs, order=order, dofs_per_node=dofs_per_node, probes=0)
+    return r.X, r.factor

@@ -17,8 +17,10 @@
   candidate contact nodes: nodes within ``kinv.reach`` of the template needle
   paths that cross the prostate (symmetry gives the rows).  They come from one
   sparse factorisation (SuperLU, scipy) with those dofs ordered last and one supernodal back
-  substitution over all the unit columns at once (:mod:`brachyprep.pipeline.adapters.sparsesolve`;
-  against SuperLU's column-at-a-time solve in ``benchmarks/results_kinv.md``).
+  substitution over the unit columns, ``tol.kinv_work_bytes`` of them at a time, keeping only the
+  corner rows (:mod:`brachyprep.pipeline.adapters.sparsesolve`; against SuperLU's column-at-a-time
+  solve in ``benchmarks/results_kinv.md``).  The residual is measured on whole columns as they are
+  solved.
 * ``"full"`` stores all 3n columns: dense Cholesky + inverse from the factor
   (LAPACK potrf + potri, scipy), about 2x faster than ``numpy.linalg.inv`` here
   (benchmarks/results_kinv.md) and in place.  2-thread OpenBLAS Cholesky has been seen to crash above ~15,800
@@ -41,7 +43,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from brachyprep.pipeline.adapters.sparsesolve import SymmetricFactor, inverse_columns
+from brachyprep.pipeline.adapters.sparsesolve import SymmetricFactor, inverse_block, inverse_columns
 from brachyprep.pipeline.engine.dag import register_stage
 from brachyprep.pipeline.engine.scene import Scene
 from brachyprep.pipeline.stages.renumber import TetMesh
@@ -208,8 +210,9 @@ def solve_columns(K: sp.csr_matrix, nodes: np.ndarray) -> tuple[np.ndarray, Symm
     """(3n, 3c) columns of K^-1 for the given nodes, and the factor (its ``solve`` applies K^-1).
 
     One sparse factorisation with the nodes' dofs ordered last, then one supernodal back
-    substitution over all 3c unit right-hand sides at once
-    (:func:`brachyprep.pipeline.adapters.sparsesolve.inverse_columns`, which says why).
+    substitution over the unit right-hand sides, a memory slab at a time
+    (:func:`brachyprep.pipeline.adapters.sparsesolve.inverse_block`, which says why; the stage keeps
+    only the corner rows and measures the residual there).
     """
     return inverse_columns(K, fem.node_dofs(nodes))
 
@@ -269,7 +272,7 @@ def _residual(K: sp.csr_matrix, X: np.ndarray, dofs: np.ndarray, chunk: int = to
     return float(np.sqrt(sq) / np.sqrt(len(cols)))
 
 
-@register_stage("kinv", inputs=("renumber", "template"), configure=configure, version="7")
+@register_stage("kinv", inputs=("renumber", "template"), configure=configure, version="8")
 def kinv(m: TetMesh, placement: TemplatePlacement, cfg: KinvConfig) -> KinvResult:
     """Constrained stiffness K and the needed columns of K^-1, with residual and conditioning checks."""
     t0 = time.perf_counter()
@@ -314,10 +317,17 @@ def kinv(m: TetMesh, placement: TemplatePlacement, cfg: KinvConfig) -> KinvResul
         cond = float(spla.norm(K, 1) * np.abs(X).sum(axis=0).max())
         # potrf succeeding proves K (hence K^-1) positive definite; potri + mirroring makes X symmetric
         sym, pd, method = 0.0, True, "dense Cholesky + potri"
+        residual = _residual(K, X, fem.node_dofs(nodes))
+        residual_on = f"{len(residual_columns(X.shape[1]))} columns"
     else:
         # tet10: only corner columns are ever needed (the needle touches corners); "full" means all of them
         nodes = np.arange(len(m.points)) if cfg.mode == "full" else candidate_nodes(m, cfg, placement)
-        X, lu = solve_columns(K, nodes)
+        # only the corner rows are kept (the needle touches corners); the residual is measured inside,
+        # on whole columns, a slab at a time
+        dofs = fem.node_dofs(nodes)
+        solved = inverse_block(K, dofs, np.arange(3 * len(m.points)))
+        X, lu, residual = solved.X, solved.factor, solved.residual
+        residual_on = f"{solved.probes} random combinations of all {X.shape[1]} columns"
         inv_op = spla.LinearOperator(K.shape, matvec=lu.solve, rmatvec=lu.solve, dtype=float)
         cond = float(spla.onenormest(K) * spla.onenormest(inv_op))
         method = "sparse LU (SuperLU), wanted dofs last, panel back substitution" + (
@@ -330,7 +340,6 @@ def kinv(m: TetMesh, placement: TemplatePlacement, cfg: KinvConfig) -> KinvResul
             pd = True
         except np.linalg.LinAlgError:
             pd = False
-    residual = _residual(K, X, fem.node_dofs(nodes))
     if not np.all(np.isfinite(X)):
         raise FemError("K^-1 has non-finite entries: the system is singular", hint="check fixed nodes and materials")
     if residual > tol.kinv_residual:
@@ -338,12 +347,12 @@ def kinv(m: TetMesh, placement: TemplatePlacement, cfg: KinvConfig) -> KinvResul
     checks = {
         "method": method,
         "residual": residual,
-        "residual_columns": int(len(residual_columns(X.shape[1]))),
+        "residual_over": residual_on,
         "symmetry_error": sym,
         "positive_definite": pd,
         "condition_estimate": cond,
     }
-    block = X[: 3 * len(m.points)] if tets10 is not None else X  # corner rows (see the module docstring)
+    block = X  # corner rows (see the module docstring)
     if cfg.dtype == "float32":
         exact = block
         block = block.astype(np.float32)
