@@ -373,3 +373,16 @@ def test_report_regenerates_from_the_bundle(copy, capsys):
     data = json.loads((copy.parent / "quality.json").read_text())
     assert data["overall"]["tets"] == validate(copy).summary["k"]
     assert (copy.parent / "quality.html").stat().st_size > 10_000
+
+
+def test_the_free_space_estimate_bounds_the_bundle_and_counts_weights_only_when_stored(built):
+    """bundle.estimated_bytes: above the written file; the tag weights (4 float64 a voxel) only if stored."""
+    from brachyprep.pipeline.stages import bundle as bundle_mod
+
+    a = built.artifacts
+    args = (a["renumber"], a["kinv"], a["tag"], a["extract"])
+    derived = bundle_mod.estimated_bytes(*args)
+    stored = bundle_mod.estimated_bytes(*args, stored_weights=True)
+    assert derived >= (built.outdir / BUNDLE_FILE_NAME).stat().st_size
+    assert stored - derived == 32 * a["tag"].element.size
+    assert derived < 0.5 * stored  # the sample's weights are most of an estimate that counts them

@@ -384,15 +384,18 @@ def _remove_stale(outdir: Path) -> None:
     remove_stale_temporaries(outdir, f".{BUNDLE_FILE_NAME}.*.tmp")
 
 
-def estimated_bytes(mesh: TetMesh, kinv: KinvResult, tags: VoxelTags, contours: ContourSet) -> int:
-    """An upper bound on the bundle's size (bytes): its arrays uncompressed (gzip makes the file smaller)."""
+def estimated_bytes(
+    mesh: TetMesh, kinv: KinvResult, tags: VoxelTags, contours: ContourSet, stored_weights: bool = False
+) -> int:
+    """An upper bound on the bundle's size (bytes): its arrays uncompressed (gzip makes the file smaller),
+    with the tags' four weights a voxel only when ``stored_weights`` (``bundle.tag_weights = "stored"``)."""
     arrays = [mesh.points, mesh.tets, kinv.block, kinv.K.data, kinv.K.indices, kinv.K.indptr, tags.element]
-    arrays += [np.empty((tags.element.size, 4))]  # the tag weights, if stored
     if kinv.tets10 is not None:
         arrays.append(kinv.tets10)
     if contours.images is not None:
         arrays.append(contours.images.pixels)
     total = sum(np.asarray(a).size * 8 for a in arrays)  # written as 8-byte values at most
+    total += 4 * 8 * tags.element.size if stored_weights else 0
     return int(total + 4 * len(mesh.tets) * 8 + (1 << 20))  # + node-element map, + strings and headers
 
 
@@ -445,7 +448,8 @@ def bundle(
     t0 = time.perf_counter()
     out = Path(ctx.outdir) / BUNDLE_FILE_NAME
     _remove_stale(ctx.outdir)
-    check_free_space(ctx.outdir, estimated_bytes(m, kinv, tags, contours), "bundle")
+    stored = cfg.scene.get("bundle", {}).get("tag_weights") == "stored"
+    check_free_space(ctx.outdir, estimated_bytes(m, kinv, tags, contours, stored_weights=stored), "bundle")
     try:
         count, sizes = write_bundle(
             out,
