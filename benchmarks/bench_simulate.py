@@ -17,6 +17,16 @@ no-force-jump residual), and, on a tet4 build of the sample (exact remeshing upd
 addition by relocation vs exact remeshing (thesis 2.6: K updated with the moved elements and
 refactorised): the cost of a step that adds a contact, and how far the base force of the two node
 schemes differs along the insertion (the relocation approximation's error).
+
+Device loop (issue 24): as a haptic device drives it, 1 kHz at 20 mm/s (0.02 mm a step), D4 in to
+60 mm and back out (6,000 steps, first contact and every addition and release included), each step
+timed: p50 / p95 / p99 / max and a histogram, for the needle prepared (``Simulator.prepare``: the K^-1
+rows around the path read and its footprints precomputed before the loop) and, as the baseline in the
+same run, not prepared (the rows read at first contact, every footprint integrated in the loop).  The
+machine's noise beside it: a fixed numpy kernel (a 48 x 48 solve, about the working system's size)
+timed after every step, whose own p99 and max say how much of a step's tail is the machine's.  One
+BLAS thread, as :mod:`brachyprep.runtime.device` runs; the garbage collector left on (the device loop
+turns it off).
 """
 
 from __future__ import annotations
@@ -67,10 +77,58 @@ def _held(sim, steps: int, rebuild: bool) -> tuple[list[float], int]:
     return times, switches
 
 
+#: Histogram bins of the device loop's step times, ms.
+BINS_MS = (0.0, 0.25, 0.5, 1.0, 2.0, 5.0, float("inf"))
+
+
+def _device_loop(sim, hole: str, step_mm: float, depth: float, prepared: bool) -> dict:
+    """Steps in to ``depth`` and out again at ``step_mm`` a step, timing each and the noise kernel after it."""
+    rng = np.random.default_rng(0)
+    A = rng.standard_normal((48, 48)) + 48 * np.eye(48)
+    bvec = rng.standard_normal(48)
+    from threadpoolctl import threadpool_limits
+
+    limits = threadpool_limits(limits=1)  # as the device loop runs (runtime/device.py says why)
+    prep = sim.prepare(hole) if prepared else 0.0
+    n = int(round(depth / step_mm))
+    depths = np.concatenate([np.arange(1, n + 1), np.arange(n - 1, -1, -1)]) * step_mm
+    steps, kernel = np.empty(len(depths)), np.empty(len(depths))
+    for i, d in enumerate(depths):
+        base, R = sim.pose(hole, float(d))
+        t0 = time.perf_counter()
+        sim.step(base, R)
+        t1 = time.perf_counter()
+        np.linalg.solve(A, bvec)
+        t2 = time.perf_counter()
+        steps[i], kernel[i] = t1 - t0, t2 - t1
+    limits.restore_original_limits()
+    return {"prepare_s": prep, "steps_ms": steps * 1e3, "kernel_ms": kernel * 1e3}
+
+
+def _loop_row(label: str, needle: str, r: dict) -> list:
+    t, k = r["steps_ms"], r["kernel_ms"]
+    hist = np.histogram(t, bins=BINS_MS)[0]
+    return [
+        label,
+        needle,
+        f"{r['prepare_s']:.2f}",
+        len(t),
+        float(np.median(t)),
+        float(np.percentile(t, 95)),
+        float(np.percentile(t, 99)),
+        float(t.max()),
+        int((t > 1.0).sum()),
+        int((t > 2.0).sum()),
+        " / ".join(str(int(h)) for h in hist),
+        f"{np.median(k) * 1e3:.0f} / {np.percentile(k, 99) * 1e3:.0f} / {k.max() * 1e3:.0f}",
+    ]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--quick", action="store_true", help="only the default bundle")
+    ap.add_argument("--loop-only", action="store_true", help="only the device loop (on the default bundle)")
     args = ap.parse_args(argv)
     from brachyprep.runtime.bundle import open_bundle
     from brachyprep.runtime.simulate import Simulator
@@ -78,6 +136,41 @@ def main(argv=None) -> int:
     print(machine_info())
     rows = []
     with tempfile.TemporaryDirectory() as td:
+        loop_rows = []
+        for label, pr, bx in MESHES[:1] if args.quick or args.loop_only else MESHES[::2]:
+            path = _bundle(Path(td), label, pr, bx)
+            with open_bundle(path) as b:
+                for needle in ("rigid", "flexible"):
+                    for prepared in (False, True):
+                        r = _device_loop(Simulator(b, needle=needle), "D4", 0.02, 60.0, prepared)
+                        name = f"{len(b.points)} nodes, " + ("prepared" if prepared else "not prepared (before)")
+                        loop_rows.append(_loop_row(name, needle, r))
+        print(
+            "Device loop: D4 in to 60 mm and out at 0.02 mm a step (1 kHz at 20 mm/s), every step timed; "
+            "histogram bins (ms): " + ", ".join(f"{a:g}-{b:g}" for a, b in zip(BINS_MS[:-1], BINS_MS[1:], strict=True))
+        )
+        print(
+            table(
+                [
+                    "bundle",
+                    "needle",
+                    "prepare s",
+                    "steps",
+                    "step ms p50",
+                    "p95",
+                    "p99",
+                    "max",
+                    "> 1 ms",
+                    "> 2 ms",
+                    "histogram",
+                    "noise kernel us p50 / p99 / max",
+                ],
+                loop_rows,
+            )
+        )
+        print()
+        if args.loop_only:
+            return 0
         for label, pr, bx in MESHES[:1] if args.quick else MESHES:
             path = _bundle(Path(td), label, pr, bx)
             with open_bundle(path) as b:

@@ -171,15 +171,26 @@ class _ContactSet:
         self.tip_element = e
         reg = int(self.region[e])
         punct = reg != self.tip_region
-        if not punct and self._last_added is not None and np.linalg.norm(x - self._last_added) < self.spacing:
-            return
-        fp = self._footprint(x)
-        if fp is None:
-            self.tip_region = reg
-            events.append(f"no stored K^-1 column around the tip in element {e}; not coupled")
-            return
+        if not punct and self._last_added is not None:
+            run = float(np.linalg.norm(x - self._last_added))
+            if run < self.spacing:
+                if run >= self.spacing - tol.footprint_lead:
+                    self._ahead_due = x  # made at the end of the step, if its budget allows (_look_ahead)
+                return
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None and float(np.linalg.norm(ahead.rest - x)) <= tol.footprint_recentre * self.sigma:
+            trial, fp = ahead, ahead.footprint  # made in an earlier step (_look_ahead), centred within tolerance
+            self.footprints_ahead += 1
+        else:
+            got = self._footprint(x)
+            if got is None:
+                self.tip_region = reg
+                events.append(f"no stored K^-1 column around the tip in element {e}; not coupled")
+                return
+            fp = got
+            trial = Contact(node=-1, rest=x, s=0.0, footprint=fp)
+        assert fp is not None
         # no force jump: the point's rest is where the current field has carried its footprint from
-        trial = Contact(node=-1, rest=x, s=0.0, footprint=fp)
         u_now = self._point_displacement(trial)
         rest, centre = tip - u_now, x
         if np.linalg.norm(rest - x) > tol.footprint_recentre * self.sigma:
@@ -207,7 +218,60 @@ class _ContactSet:
         self._last_added = x
         self.tip_region = reg
         events.append(f"added point {self.region_names[reg]}" + (" (puncture)" if punct else ""))
-        self.ws, self._C_w, self._Xw, self._load_map = None, None, None, None
+        self._grow_compliance()
+        self.ws, self._Xw, self._load_map = None, None, None
+
+    def _look_ahead(self: Simulator, x: np.ndarray) -> None:
+        """At the end of a step that added nothing, make the next point's footprint and K^-1 row where it will join
+        (``spacing`` from the last point, in the direction the tip travels), so the step that adds it does
+        not (amortising the ~0.3-0.5 ms over an earlier step; used when the tip arrives within
+        ``tol.footprint_recentre`` sigma of it, as at haptic rates, else made again there)."""
+        assert self._last_added is not None
+        run = x - self._last_added
+        at = self._last_added + self.spacing * run / float(np.linalg.norm(run))
+        if (
+            self._ahead is not None
+            and float(np.linalg.norm(self._ahead.rest - at)) <= tol.footprint_recentre * self.sigma
+        ):
+            return
+        t0 = time.perf_counter()
+        if self._deadline is not None and t0 + self._ahead_seconds > self._deadline:
+            return  # would not fit in this step's budget: a later step makes it
+        fp = self._footprint(at)
+        if fp is None:
+            self._ahead = None
+            return
+        ahead = Contact(node=-1, rest=at, s=0.0, footprint=fp)
+        self._point_row(ahead)
+        self._ahead = ahead
+        self._ahead_seconds = time.perf_counter() - t0
+
+    def _grow_compliance(self: Simulator) -> None:
+        """The condensed compliance with the footprint point just added (the last contact): its row and
+        column blocks only, O(w), instead of all w^2 blocks again; the same sums as ``compliance_w``."""
+        if self._C_w is None or len(self._C_w) != 3 * (len(self.contacts) - 1):
+            self._C_w = None  # rebuilt whole when next needed
+            return
+        new = self.contacts[-1]
+        fn = new.footprint
+        assert fn is not None and fn.cols is not None
+        R_new = self._point_row(new).reshape(3, -1, 3)  # (3, c, 3): the new point's K^-1 row per stored node
+        blocks, mirror = [], []
+        for q in self.contacts:
+            fq = q.footprint
+            assert fq is not None and fq.cols is not None
+            blocks.append(np.einsum("b,ibj->ij", fq.weights, R_new[:, fq.cols, :]))  # C_new,q
+            if q is not new:  # C_q,new from q's own row, for the same symmetrisation as compliance_w
+                mirror.append(np.einsum("b,ibj->ij", fn.weights, self._point_row(q).reshape(3, -1, 3)[:, fn.cols, :]))
+        w = len(self.contacts)
+        C = np.zeros((3 * w, 3 * w))
+        C[:-3, :-3] = self._C_w
+        if mirror:
+            side = 0.5 * (np.hstack(blocks[:-1]) + np.vstack(mirror).T)
+            C[-3:, :-3] = side
+            C[:-3, -3:] = side.T
+        C[-3:, -3:] = 0.5 * (blocks[-1] + blocks[-1].T)
+        self._C_w = C
 
     def _nearest_tip_contact(self: Simulator) -> int | None:
         if not self.contacts:
@@ -307,4 +371,9 @@ class _ContactSet:
             self._f_local = self._f_local.reshape(-1, 3)[keep].ravel()
             self._last_pos = self._last_pos[keep]
             self._frames = self._frames[keep] if self._frames is not None else None
-            self.ws, self._C_w, self._Xw, self._load_map = None, None, None, None
+            if self._C_w is not None and self.remesh != "exact":  # the kept contacts' blocks, as they were
+                d = (3 * np.asarray(keep, np.int64)[:, None] + np.arange(3)).ravel()
+                self._C_w = self._C_w[np.ix_(d, d)]
+            else:
+                self._C_w = None
+            self.ws, self._Xw, self._load_map = None, None, None

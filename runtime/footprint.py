@@ -38,7 +38,7 @@ from brachyprep.runtime.fem import conical_rule
 from brachyprep.runtime.geometry import signed_volumes
 from brachyprep.runtime.tolerances import tol
 
-__all__ = ["Footprint", "FootprintIntegrator"]
+__all__ = ["Footprint", "FootprintIntegrator", "PathFootprints"]
 
 
 @dataclass
@@ -55,6 +55,7 @@ class Footprint:
     weights: np.ndarray
     lost: float = 0.0
     outside: float = 0.0
+    cols: np.ndarray | None = None  #: the nodes' columns in the stored K^-1 block (set by the simulator)
 
     def displacement(self, u_nodes: np.ndarray) -> np.ndarray:
         """(3,) the point's displacement (mm) from its nodes' displacements (m, 3)."""
@@ -90,11 +91,22 @@ class FootprintIntegrator:
         """The footprint at x (3,) mm of width sigma: W (n,) the integral of each corner's hat function
         against the unit Gaussian, and their sum: the share of the Gaussian inside the meshed tissue
         (1 deep inside, about 1/2 on a face)."""
+        W, _, m = self._integrate(x, sigma, gradient=False)
+        return W, m
+
+    def weights_and_gradient(self, x: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """:meth:`weights` and dW/dx (n, 3), mm^-1, from the same quadrature (the Gaussian's derivative
+        in its centre is g (y - x) / sigma^2): the weights near x to second order,
+        W(x + d) = W(x) + G d + O(|d|^2 / sigma^2) (:class:`PathFootprints`)."""
+        return self._integrate(x, sigma, gradient=True)
+
+    def _integrate(self, x: np.ndarray, sigma: float, gradient: bool) -> tuple[np.ndarray, np.ndarray, float]:
         cutoff = tol.footprint_cutoff * sigma
         cand = np.asarray(self.tree.query_ball_point(x, cutoff + self.max_radius), np.int64)
         W = np.zeros(self.n)
+        G = np.zeros((self.n, 3)) if gradient else np.zeros((0, 3))
         if cand.size == 0:
-            return W, 0.0
+            return W, G, 0.0
         cand = cand[np.linalg.norm(self.centres[cand] - x, axis=1) - self.radius[cand] <= cutoff]
         # points per axis: enough for the Gaussian across the tet (its diameter over sigma), within bounds
         lo, hi = tol.footprint_orders
@@ -106,4 +118,59 @@ class FootprintIntegrator:
             X = np.einsum("qa,mai->mqi", L, self.corners[e])
             g = norm * np.exp(-np.sum((X - x) ** 2, axis=2) / (2 * sigma**2)) * (wq[None] * self.volume[e, None])
             np.add.at(W, self.tets[e].ravel(), (g @ L).ravel())
+            if gradient:
+                dg = g[:, :, None] * (X - x) / sigma**2  # (m, q, 3)
+                np.add.at(G, self.tets[e].ravel(), np.einsum("mqi,qa->mai", dg, L).reshape(-1, 3))
+        return W, G, float(W.sum())
+
+
+@dataclass
+class PathFootprints:
+    """Footprints precomputed along a straight needle path, so that a contact point joins in the loop
+    without integrating (:meth:`Simulator.prepare <brachyprep.runtime.simulate.Simulator.prepare>`).
+
+    At lattice points x_k = origin + k h axis (k = 0..K-1) it keeps the weights W_k and their gradient
+    G_k (sparse: the nodes either is nonzero on); a point x near the path gets
+    W(x) = W_k + G_k (x - x_k) from its nearest lattice point, within ``reach`` mm (else None: integrate).
+    The error is second order, O(|x - x_k|^2 / sigma^2): measured in tests/test_footprint.py.
+    """
+
+    origin: np.ndarray  #: (3,) mm, the first lattice point
+    axis: np.ndarray  #: (3,) unit
+    h: float  #: lattice spacing, mm
+    reach: float  #: largest |x - x_k| served, mm
+    nodes: list  #: per lattice point, (m_k,) node ids
+    W: list  #: per lattice point, (m_k,)
+    G: list  #: per lattice point, (m_k, 3)
+    n: int  #: nodes of the mesh
+
+    @classmethod
+    def along(
+        cls, integrator: FootprintIntegrator, origin: np.ndarray, axis: np.ndarray, length: float, sigma: float
+    ) -> PathFootprints:
+        """The lattice over [0, length] mm of the path, spacing ``tol.footprint_lattice`` sigma."""
+        h = tol.footprint_lattice * sigma
+        k = int(np.ceil(length / h)) + 1
+        nodes, Ws, Gs = [], [], []
+        for i in range(k):
+            W, G, _ = integrator.weights_and_gradient(origin + i * h * axis, sigma)
+            nz = np.flatnonzero((W != 0) | np.any(G != 0, axis=1))
+            nodes.append(nz)
+            Ws.append(W[nz])
+            Gs.append(G[nz])
+        reach = tol.footprint_taylor * sigma
+        return cls(np.asarray(origin, float), np.asarray(axis, float), h, reach, nodes, Ws, Gs, integrator.n)
+
+    def weights(self, x: np.ndarray) -> tuple[np.ndarray, float] | None:
+        """W (n,) and its sum at x (3,) mm by the expansion about the nearest lattice point, or None when
+        that is farther than ``reach`` (off the path, or beyond its ends)."""
+        k = int(round(float((x - self.origin) @ self.axis) / self.h))
+        if not 0 <= k < len(self.W):
+            return None
+        d = x - (self.origin + k * self.h * self.axis)
+        if float(np.linalg.norm(d)) > self.reach:
+            return None
+        W = np.zeros(self.n)
+        # the expansion can dip below zero where the Gaussian's tail ends (a weight is never negative)
+        W[self.nodes[k]] = np.maximum(self.W[k] + self.G[k] @ d, 0.0)
         return W, float(W.sum())

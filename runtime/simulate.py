@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -70,7 +71,7 @@ from brachyprep.runtime.bundle import Bundle, open_bundle
 from brachyprep.runtime.contact import Contact, _ContactSet, _cross
 from brachyprep.runtime.coupling import _NeedleCoupling
 from brachyprep.runtime.errors import ConfigError
-from brachyprep.runtime.footprint import Footprint, FootprintIntegrator
+from brachyprep.runtime.footprint import Footprint, FootprintIntegrator, PathFootprints
 from brachyprep.runtime.geometry import vertical_chord, weights
 from brachyprep.runtime.needle import NeedleModel, needle_diameter
 from brachyprep.runtime.remesh import _ExactRemeshing
@@ -101,6 +102,7 @@ class StepResult:
     coupling_change : max change of the needle deflection in the step's last coupling iteration, mm.
     footprint_lost : largest share of a current contact point's footprint load that fell outside the
     stored K^-1 columns (and was given to the rest of its footprint); 0 for node contacts.
+    seconds : the step's own time; over_budget : it took longer than the ``budget`` it was given.
     """
 
     depth: float
@@ -118,6 +120,8 @@ class StepResult:
     coupling_change: float = 0.0
     switches: int = 0
     footprint_lost: float = 0.0
+    seconds: float = 0.0
+    over_budget: bool = False
 
     @property
     def axial_force(self) -> float:
@@ -232,6 +236,12 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         self._prepare_tube(stored)
         # the contact footprints' quadrature (node contacts have none: no tree to build at start-up)
         self._integrator = FootprintIntegrator(self.points, self.tets) if contact == "footprint" else None
+        self._paths: dict[str, PathFootprints] = {}  # hole -> its footprints, precomputed (prepare)
+        #: footprints integrated in the loop because no prepared path served them (off the path, or none)
+        self.footprints_integrated = 0
+        #: points that joined with the footprint and row made in an earlier step (contact._look_ahead)
+        self.footprints_ahead = 0
+        self._ahead_seconds = 0.0  # what the last look-ahead took (a step under budget waits when it would not fit)
         fixed = b.read("/fem/fixed_nodes")
         self._fixed = np.zeros(len(self.points), bool)  # corner nodes held (their load goes to the support)
         self._fixed[fixed[fixed < len(self.points)]] = True
@@ -266,8 +276,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
     def _footprint(self, x: np.ndarray) -> Footprint | None:
         """The footprint weights of a contact point at nominal position x (3,) mm over the stored nodes;
         None if none of its load falls on a node with stored K^-1 columns."""
-        assert self._integrator is not None  # only footprint contacts add points
-        W, m_in = self._integrator.weights(x, self.sigma)
+        W, m_in = self._raw_weights(x)
         if m_in <= 0:
             return None
         W /= m_in  # the share outside the tissue carries no load
@@ -281,7 +290,45 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         nodes = np.flatnonzero(W > 0)
         if nodes.size == 0:
             return None
-        return Footprint(nodes=nodes, weights=W[nodes], lost=lost, outside=1.0 - m_in)
+        cols = np.array([self._col[int(v)] for v in nodes], np.int64)
+        return Footprint(nodes=nodes, weights=W[nodes], lost=lost, outside=1.0 - m_in, cols=cols)
+
+    def _raw_weights(self, x: np.ndarray) -> tuple[np.ndarray, float]:
+        """A footprint's weights at x (3,) mm over all corner nodes and their sum: from a prepared path
+        (:meth:`prepare`) when x is near it, else integrated (counted in ``footprints_integrated``)."""
+        for path in self._paths.values():
+            got = path.weights(x)
+            if got is not None:
+                return got
+        assert self._integrator is not None  # only footprint contacts add points
+        self.footprints_integrated += 1
+        return self._integrator.weights(x, self.sigma)
+
+    def prepare(self, hole: str) -> float:
+        """Get ready for insertions through ``hole`` before the loop starts; returns the seconds it took.
+
+        Reads, in one go, the K^-1 rows of the stored nodes around the hole's straight path (within
+        ``tol.sim_prefetch_radius`` plus the footprint's reach), and precomputes the contact footprints
+        along it (:class:`~brachyprep.runtime.footprint.PathFootprints`: weights and their gradient every
+        ``tol.footprint_lattice`` sigma), so that neither the first contact nor a later one reads the
+        bundle or integrates in the loop (on the sample: a contact point joins in ~0.1 ms instead of
+        ~5 ms, and the first contact no longer reads ~10 MB).  :meth:`insert` calls it; a device loop
+        calls it when the hole is chosen.  A point the path does not serve (the needle steered more than
+        ``tol.footprint_taylor`` sigma off it) is integrated in the loop, and counted in
+        ``footprints_integrated``.
+        """
+        t0 = time.perf_counter()
+        base, R = self.pose(hole, 0.0)
+        entry = base + self.needle.length * R[:, 2]  # the tip on the entry face
+        self._prefetch(entry, R[:, 2])
+        key = str(hole).strip()
+        if self.contact == "footprint" and key not in self._paths:
+            assert self._integrator is not None
+            path = PathFootprints.along(self._integrator, entry, R[:, 2], self.max_depth(hole), self.sigma)
+            self._paths[key] = path
+            # and every stored node a footprint on the path can reach (a coarse tet reaches past the radius)
+            self._read_rows(np.unique(np.concatenate(path.nodes)))
+        return time.perf_counter() - t0
 
     def _ring(self, e: int) -> np.ndarray:
         """Tube positions of tet e and the tube tets sharing a node with it (cached)."""
@@ -316,6 +363,9 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         self._Xw: np.ndarray | None = None  # remesh "exact": K'^-1 columns of the contact set
         self._load_map: tuple[np.ndarray, np.ndarray] | None = None  # see _loads
         self._last_added: np.ndarray | None = None  # footprint: nominal position of the last point added
+        self._ahead: Contact | None = None  # footprint: the next point, made ahead (contact._look_ahead)
+        self._deadline: float | None = None  # this step's budget ends (perf_counter seconds), or None
+        self._ahead_due: np.ndarray | None = None  # the tip image a look-ahead is due from (this step)
         if self.remesh == "exact":
             if not np.array_equal(self.nominal, self.points):
                 self._init_exact()  # back to the bundle's mesh and its K
@@ -413,12 +463,17 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         rel = self.points[stored] - point
         d = np.linalg.norm(rel - np.outer(rel @ axis, axis), axis=1)
         radius = tol.sim_prefetch_radius + (tol.footprint_cutoff * self.sigma if self.contact == "footprint" else 0.0)
-        want = [int(v) for v in stored[d <= radius] if int(v) not in self._rows]
+        self._read_rows(stored[d <= radius])
+
+    def _read_rows(self, nodes: np.ndarray) -> None:
+        """Read the K^-1 rows of those of ``nodes`` that are stored and not read yet, in one go."""
+        if self._block is not None or self.remesh == "exact":
+            return
+        want = sorted(int(v) for v in nodes if self._stored[int(v)] and int(v) not in self._rows)
         if not want:
             return
-        rows = fem.node_dofs(sorted(want))
-        block = np.asarray(self.bundle.dataset("/fem/kinv/block")[rows, :], dtype=np.float64)
-        for k, v in enumerate(sorted(want)):
+        block = np.asarray(self.bundle.dataset("/fem/kinv/block")[fem.node_dofs(want), :], dtype=np.float64)
+        for k, v in enumerate(want):
             self._rows[v] = block[3 * k : 3 * k + 3]
 
     def _cols(self, nodes) -> np.ndarray:
@@ -526,9 +581,23 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
 
     # ------------------------------------------------------------------ the step
     def step(
-        self, base: np.ndarray, rotation: np.ndarray | None = None, *, nodes=None, depth: float = float("nan")
+        self,
+        base: np.ndarray,
+        rotation: np.ndarray | None = None,
+        *,
+        nodes=None,
+        depth: float = float("nan"),
+        budget: float | None = None,
     ) -> StepResult:
-        """One iteration for the needle base at ``base`` (3,) mm with ``rotation`` (3, 3) needle -> scene."""
+        """One iteration for the needle base at ``base`` (3,) mm with ``rotation`` (3, 3) needle -> scene.
+
+        budget : seconds the step may take (a device loop's period less its own work), or None.  Work
+        that can wait (making the next contact point's footprint and K^-1 row ahead of time) is done only
+        while the step is inside it, else left to a later step; the result says how long the step took
+        and whether it went over (what cannot wait: the solve, a contact the tip makes now).
+        """
+        t_start = time.perf_counter()
+        self._deadline = None if budget is None else t_start + float(budget)
         R = np.eye(3) if rotation is None else np.asarray(rotation, float)
         base = np.asarray(base, float)
         events: list[str] = []
@@ -582,6 +651,9 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         force = kf_scene.sum(axis=0)
         torque = _cross(knots - base, kf_scene).sum(axis=0)
         disp = self.displacements(nodes) if nodes is not None else None
+        if self._ahead_due is not None:  # work that can wait, last, within the budget (contact._look_ahead)
+            x_due, self._ahead_due = self._ahead_due, None
+            self._look_ahead(x_due)
         return StepResult(
             depth=depth,
             tip=knots[-1].copy(),
@@ -598,6 +670,8 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
             coupling_change=change,
             switches=switches,
             footprint_lost=max((c.footprint.lost for c in self.contacts if c.footprint is not None), default=0.0),
+            seconds=time.perf_counter() - t_start,
+            over_budget=budget is not None and time.perf_counter() - t_start > budget,
         )
 
     # ------------------------------------------------------------------ convenience
@@ -607,6 +681,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         if speed <= 0:
             raise ConfigError(f"speed must be > 0 mm/step (got {speed})")
         self.check_path(hole, depth)
+        self.prepare(hole)
         n = max(1, int(math.ceil((depth - start) / speed - 1e-9)))
         for d in np.linspace(start, depth, n + 1)[1:]:
             base, R = self.pose(hole, float(d))

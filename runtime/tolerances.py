@@ -212,6 +212,15 @@ class Tolerances:
     #: Contact footprint: a point's footprint is integrated again at its corrected rest position when that
     #: moved by more than this fraction of sigma from the first guess.
     footprint_recentre: float = 0.02
+    #: Contact footprint along a prepared path (Simulator.prepare): lattice spacing and the largest offset
+    #: from a lattice point served by the first-order expansion, in sigma (0.25 and 0.25: 0.75 mm at the
+    #: default 3 mm; weights within 0.5 % L1 of the integrated ones, tests/test_footprint.py).
+    footprint_lattice: float = 0.25
+    footprint_taylor: float = 0.25
+    #: Contact footprint: the next point's footprint and K^-1 row are made in a step this close (mm of
+    #: insertion) before the point joins, so the joining step does not make them (a device loop at
+    #: 1 kHz and 20 mm/s covers 0.5 mm in 25 steps).
+    footprint_lead: float = 0.5
     #: A K^-1 block up to this size (bytes) is read once and kept when many nodes' displacements are
     #: asked for (TRUS); a larger one (a full-mode bundle) has just the contact columns read each time.
     sim_block_cache_bytes: int = 512 << 20

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from brachyprep.benchmarks.bench_contact import SIGMAS, cube_compliances, kuhn_block
-from brachyprep.runtime.footprint import FootprintIntegrator
+from brachyprep.runtime.footprint import FootprintIntegrator, PathFootprints
 
 
 def test_footprint_weights_are_a_unit_load_centred_on_the_point():
@@ -38,6 +38,43 @@ def test_the_default_integration_is_within_2e_3_of_a_fine_one(bundle, monkeypatc
     monkeypatch.setattr(F, "tol", Tolerances(**{**tol.__dict__, **fine}))
     ref, _ = fi.weights(x, 3.0)
     assert np.linalg.norm(W - ref) / np.linalg.norm(ref) < 2e-3
+
+
+def test_footprints_along_a_prepared_path_match_the_integrated_ones(bundle):
+    """PathFootprints (the lattice of weights and gradients the simulator prepares along a hole's path):
+    at 200 random points within reach of D4's path on the sample, the weights within 2 % L1 of the
+    integrated ones (measured median 0.46 %, worst 1.56 %), their share inside within 0.3 % and the load's
+    centre within 0.05 mm (measured 0.046); off the path and past its ends: None (the simulator integrates)."""
+    from brachyprep.runtime.simulate import Simulator
+
+    sim = Simulator(bundle)
+    fi = FootprintIntegrator(bundle.points, bundle.tets)
+    base, R = sim.pose("D4", 0.0)
+    entry, axis = base + sim.needle.length * R[:, 2], R[:, 2]
+    length = sim.max_depth("D4")
+    path = PathFootprints.along(fi, entry, axis, length, 3.0)
+    rng = np.random.default_rng(0)
+    errors = []
+    for _ in range(200):
+        side = rng.normal(size=3)
+        side -= (side @ axis) * axis
+        side *= rng.uniform(0, 0.6) / np.linalg.norm(side)
+        x = entry + rng.uniform(0, length) * axis + side
+        got = path.weights(x)
+        assert got is not None  # 0.6 mm off the axis, at most 0.375 mm from a lattice point: within reach
+        W, m = got
+        ref, m_ref = fi.weights(x, 3.0)
+        errors.append(
+            [
+                np.abs(W / m - ref / m_ref).sum(),
+                abs(m / m_ref - 1.0),
+                np.linalg.norm((W / m - ref / m_ref) @ bundle.points),
+            ]
+        )
+    e = np.array(errors)
+    assert e[:, 0].max() < 0.02 and e[:, 1].max() < 3e-3 and e[:, 2].max() < 0.05, e.max(axis=0)
+    assert path.weights(entry + 10.0 * axis + 2.0 * np.cross(axis, [1.0, 0.0, 0.0])) is None  # 2 mm off
+    assert path.weights(entry - 1.0 * axis) is None and path.weights(entry + (length + 1.0) * axis) is None
 
 
 def test_the_footprint_compliance_converges_where_the_point_load_does_not():

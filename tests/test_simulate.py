@@ -307,3 +307,74 @@ def test_an_insertion_tilted_by_5_degrees_follows_its_axis(bundle):
     # the contact nodes ride on the tilted needle, to slip x the frames' turn within a step (1 mm steps;
     # measured 7.6e-3 mm with the 10-node tissue, which slips more than the stiffer tet4, < 1e-3)
     assert np.abs(P - r.positions).max() < 1e-2
+
+
+def test_a_prepared_insertion_adds_points_without_integrating_and_grows_the_compliance_exactly(bundle):
+    """Simulator.prepare: the K^-1 rows around the path are read and its footprints precomputed, so no
+    point is integrated or read in the loop; at haptic-rate steps (0.02 mm) each ordinary point is made a
+    step ahead (contact._look_ahead); the compliance grown block by block equals a rebuild, and so does
+    the one left after retraction releases points; the forces are those of an unprepared insertion."""
+    fine = Simulator(bundle)
+    assert fine.prepare("D4") > 0
+    read = len(fine._rows)
+    for d in np.arange(1, 1501) * 0.02:  # to 30 mm
+        base, R = fine.pose("D4", float(d))
+        r = fine.step(base, R)
+    assert fine.footprints_integrated == 0 and len(fine._rows) == read  # nothing integrated or read
+    punctures = sum(c.region != fine.contacts[k - 1].region for k, c in enumerate(fine.contacts) if k) + 1
+    assert fine.footprints_ahead == len(fine.contacts) - punctures  # all but the region crossings
+    assert np.abs(fine._C_w - fine.compliance_w()).max() <= 1e-12 * np.abs(fine._C_w).max()
+    plain = Simulator(bundle)
+    for d in np.arange(1, 1501) * 0.02:
+        base, R = plain.pose("D4", float(d))
+        p = plain.step(base, R)
+    assert plain.footprints_integrated > 0
+    assert len(plain.contacts) == len(fine.contacts)
+    assert abs(p.axial_force - r.axial_force) <= 5e-3 * abs(p.axial_force)
+    # retraction releases points; the compliance kept is the rebuilt one
+    for d in np.arange(1499, 500, -1) * 0.02:
+        base, R = fine.pose("D4", float(d))
+        r = fine.step(base, R)
+    assert len(fine.contacts) < len(plain.contacts)
+    if fine._C_w is not None:
+        assert np.abs(fine._C_w - fine.compliance_w()).max() <= 1e-12 * np.abs(fine._C_w).max()
+
+
+def test_a_step_over_its_budget_leaves_the_look_ahead_and_says_so(bundle):
+    """step(budget=...): work that can wait (the next point made ahead) is not done in a step that has no
+    time left; the result reports the step's time and that it went over; the points still join."""
+    sim = Simulator(bundle)
+    sim.prepare("D4")
+    over = 0
+    for d in np.arange(1, 751) * 0.02:  # to 15 mm
+        base, R = sim.pose("D4", float(d))
+        r = sim.step(base, R, budget=1e-9)
+        over += r.over_budget
+        assert r.seconds > 0
+    assert over == 750 and sim.footprints_ahead == 0 and len(sim.contacts) >= 3
+    base, R = sim.pose("D4", 15.02)
+    r = sim.step(base, R, budget=10.0)
+    assert not r.over_budget
+
+
+def test_the_device_loop_runs_a_fake_insertion_and_restores_the_collector(bundle):
+    """runtime.device.run_loop: a servo thread at 1 kHz with a fake device going 10 mm in and out at
+    40 mm/s (0.5 s: about 500 ticks); it counts ticks and missed deadlines (their number is the bench's,
+    not asserted here), makes contacts, releases them on the way out, and leaves the collector on."""
+    import gc
+
+    from brachyprep.runtime.device import FakeDevice, run_loop
+
+    sim = Simulator(bundle)
+    device = FakeDevice(sim, "D4", depth=10.0, speed=40.0)
+    assert device.duration == pytest.approx(0.5)
+    report = run_loop(sim, device, rate=1000.0)
+    s = report.summary()
+    assert 100 <= s["steps"] <= 600 and 0 <= s["missed"] <= s["steps"] and s["prepare_s"] > 0
+    assert s["contacts_max"] >= 2 and s["axial_force_max_N"] > 0.05
+    assert len(sim.contacts) <= 1  # out again: released (the entry point may still hold at 0 mm)
+    assert gc.isenabled()
+    with pytest.raises(ValueError, match="rate"):
+        run_loop(sim, device, rate=0.0)
+    with pytest.raises(ValueError, match="speed"):
+        FakeDevice(sim, "D4", depth=10.0, speed=0.0)
