@@ -192,8 +192,8 @@ class _ContactSet:
         assert fp is not None
         # no force jump: the point's rest is where the current field has carried its footprint from
         u_now = self._point_displacement(trial)
-        rest, centre = tip - u_now, x
-        if np.linalg.norm(rest - x) > tol.footprint_recentre * self.sigma:
+        rest, centre = tip - u_now, trial.rest  # the footprint's centre: x, or where it was made ahead
+        if np.linalg.norm(rest - centre) > tol.footprint_recentre * self.sigma:
             again = self._footprint(rest)
             if again is not None:
                 trial = Contact(node=-1, rest=rest, s=0.0, footprint=again)
