@@ -16,11 +16,12 @@ No diagonal is chosen anywhere, so the layer has the full dihedral symmetry of t
 lateral force gives no orthogonal deflection (to rounding; the test checks < 2 %, the thesis's
 simple mesh had 2:3).
 
-**Bending calibration.**  Linear tets over one ring lock in bending: such a mesh is 1.5-3x too stiff
-(measured: 0.68 of the Euler-Bernoulli deflection at 400 layers over 200 mm, still rising slowly).
+**Bending calibration.**  Linear tets over one ring lock in bending: such a mesh is 1.5-3x too stiff.
 Rather than refine the cross-section (which would multiply the knots' cost), the mesh's Young's
 modulus is scaled by the ratio of its own end-rotation under a pure end moment to the
-Euler-Bernoulli one, M L / (E I), computed once when the model is built.  The tip-force deflection,
+Euler-Bernoulli one, M L / (E I), computed once when the model is built (``bending_scale``: 0.564
+for the sample bundle's 200 mm, 40-section 18 G needle, i.e. the uncalibrated mesh would bend 0.564
+times as far as Euler-Bernoulli).  The tip-force deflection,
 which loads the needle differently (linearly varying moment plus shear), is then an independent
 check against Euler-Bernoulli (tests: within 5 %).  Axial and torsional stiffness scale too; the
 simulation does not use them (the shaft's axial compliance is ~1e-5 of the tissue's).
