@@ -48,22 +48,19 @@ class _NeedleCoupling:
         t = (np.clip(s, 0, nd.length) - i * h) / h
         G = np.zeros((w, 3, nd.sections + 1, 3))  # knot 0 (the clamped base) is dropped below
         jj = np.arange(w)
-        for d in range(3):
-            G[jj, d, i, d] += 1 - t
-            G[jj, d, i + 1, d] += t
+        d3 = np.arange(3)
+        G[jj[:, None], d3, i[:, None], d3] = (1 - t)[:, None]  # i and i + 1 differ: no entry is written twice
+        G[jj[:, None], d3, (i + 1)[:, None], d3] = t[:, None]
         G = G[:, :, 1:, :].reshape(3 * w, 3 * nd.sections)
         fk = np.zeros(3 * w, bool)
         fk[1::3] = slip_force != 0.0
         fk[1::3] |= np.array([not c.stuck for c in self.contacts])
         KW = self.ws.KW
         D = ~fk
-        S_loc = np.zeros((3 * w, 3 * w))
-        S_loc[np.ix_(D, D)] = KW[np.ix_(D, D)]
+        S_loc = KW * np.outer(D, D)  # the displacement-known block, zero elsewhere
         yF = np.zeros(3 * w)
-        yF[1::3] = slip_force
-        f0_loc = np.zeros(3 * w)
-        f0_loc[D] = KW[np.ix_(D, fk)] @ yF[fk]
-        f0_loc[fk] = yF[fk]
+        yF[1::3] = slip_force  # nonzero only on force-known (slipping) dofs
+        f0_loc = np.where(D, KW @ yF, yF)
         BR = np.einsum("ab,wac->wbc", R, frames)  # local -> needle frame, per node (R^T B_j)
         blocks = np.zeros((w, 3, w, 3))
         blocks[jj, :, jj, :] = BR
