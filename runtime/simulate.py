@@ -654,6 +654,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         if self._ahead_due is not None:  # work that can wait, last, within the budget (contact._look_ahead)
             x_due, self._ahead_due = self._ahead_due, None
             self._look_ahead(x_due)
+        elapsed = time.perf_counter() - t_start
         return StepResult(
             depth=depth,
             tip=knots[-1].copy(),
@@ -670,8 +671,8 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
             coupling_change=change,
             switches=switches,
             footprint_lost=max((c.footprint.lost for c in self.contacts if c.footprint is not None), default=0.0),
-            seconds=time.perf_counter() - t_start,
-            over_budget=budget is not None and time.perf_counter() - t_start > budget,
+            seconds=elapsed,
+            over_budget=budget is not None and elapsed > budget,
         )
 
     # ------------------------------------------------------------------ convenience

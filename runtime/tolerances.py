@@ -214,7 +214,8 @@ class Tolerances:
     footprint_recentre: float = 0.02
     #: Contact footprint along a prepared path (Simulator.prepare): lattice spacing and the largest offset
     #: from a lattice point served by the first-order expansion, in sigma (0.25 and 0.25: 0.75 mm at the
-    #: default 3 mm; weights within 0.5 % L1 of the integrated ones, tests/test_footprint.py).
+    #: default 3 mm; on the sample the weights are 0.46 % L1 from the integrated ones, median, 1.56 %
+    #: at worst, tests/test_footprint.py).
     footprint_lattice: float = 0.25
     footprint_taylor: float = 0.25
     #: Contact footprint: the next point's footprint and K^-1 row are made in a step this close (mm of

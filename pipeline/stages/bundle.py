@@ -308,7 +308,7 @@ def write_bundle(
                 if tags.element.size:
                     w.group("/tags", stride=int(tags.stride), method=str(tags.checks.get("method", "")))
                     w.put("/tags/element", tags.element)  # the smallest integer type that holds the tets
-                    if scene.get("bundle", {}).get("tag_weights") == "stored":  # else the runtime derives them
+                    if stores_tag_weights(scene):  # else the runtime derives them
                         w.put("/tags/weights", tag_weights(m, contours, tags))
             # template and needle
             grid = placement.grid
@@ -384,6 +384,12 @@ def _remove_stale(outdir: Path) -> None:
     remove_stale_temporaries(outdir, f".{BUNDLE_FILE_NAME}.*.tmp")
 
 
+def stores_tag_weights(scene: dict) -> bool:
+    """The scene asks for the tags' weights in the bundle (``bundle.tag_weights = "stored"``; by default
+    the runtime derives them)."""
+    return scene.get("bundle", {}).get("tag_weights") == "stored"
+
+
 def estimated_bytes(
     mesh: TetMesh, kinv: KinvResult, tags: VoxelTags, contours: ContourSet, stored_weights: bool = False
 ) -> int:
@@ -448,7 +454,7 @@ def bundle(
     t0 = time.perf_counter()
     out = Path(ctx.outdir) / BUNDLE_FILE_NAME
     _remove_stale(ctx.outdir)
-    stored = cfg.scene.get("bundle", {}).get("tag_weights") == "stored"
+    stored = stores_tag_weights(cfg.scene)
     check_free_space(ctx.outdir, estimated_bytes(m, kinv, tags, contours, stored_weights=stored), "bundle")
     try:
         count, sizes = write_bundle(

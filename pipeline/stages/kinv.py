@@ -19,8 +19,8 @@
   sparse factorisation (SuperLU, scipy) with those dofs ordered last and one supernodal back
   substitution over the unit columns, ``tol.kinv_work_bytes`` of them at a time, keeping only the
   corner rows (:mod:`brachyprep.pipeline.adapters.sparsesolve`; against SuperLU's column-at-a-time
-  solve in ``benchmarks/results_kinv.md``).  The residual is measured on whole columns as they are
-  solved.
+  solve in ``benchmarks/results_kinv.md``).  The residual is estimated on the way, over whole
+  columns, from ``tol.kinv_residual_probes`` random combinations of all of them.
 * ``"full"`` stores all 3n columns: dense Cholesky + inverse from the factor
   (LAPACK potrf + potri, scipy), about 2x faster than ``numpy.linalg.inv`` here
   (benchmarks/results_kinv.md) and in place.  2-thread OpenBLAS Cholesky has been seen to crash above ~15,800
@@ -211,8 +211,8 @@ def solve_columns(K: sp.csr_matrix, nodes: np.ndarray) -> tuple[np.ndarray, Symm
 
     One sparse factorisation with the nodes' dofs ordered last, then one supernodal back
     substitution over the unit right-hand sides, a memory slab at a time
-    (:func:`brachyprep.pipeline.adapters.sparsesolve.inverse_block`, which says why; the stage keeps
-    only the corner rows and measures the residual there).
+    (:func:`brachyprep.pipeline.adapters.sparsesolve.inverse_block`, which says why; the stage calls
+    that directly, to keep only the corner rows and estimate the residual).
     """
     return inverse_columns(K, fem.node_dofs(nodes))
 
@@ -322,8 +322,8 @@ def kinv(m: TetMesh, placement: TemplatePlacement, cfg: KinvConfig) -> KinvResul
     else:
         # tet10: only corner columns are ever needed (the needle touches corners); "full" means all of them
         nodes = np.arange(len(m.points)) if cfg.mode == "full" else candidate_nodes(m, cfg, placement)
-        # only the corner rows are kept (the needle touches corners); the residual is measured inside,
-        # on whole columns, a slab at a time
+        # only the corner rows are kept (the needle touches corners); the residual is estimated inside,
+        # on whole columns, from random combinations of them
         dofs = fem.node_dofs(nodes)
         solved = inverse_block(K, dofs, np.arange(3 * len(m.points)))
         X, lu, residual = solved.X, solved.factor, solved.residual
