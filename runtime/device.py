@@ -28,12 +28,14 @@ from __future__ import annotations
 
 import argparse
 import gc
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from brachyprep.runtime.errors import BrachyprepError
 from brachyprep.runtime.simulate import Simulator
 
 __all__ = ["FakeDevice", "LoopReport", "run_loop", "main"]
@@ -160,8 +162,13 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=1000.0, help="Hz")
     ap.add_argument("--needle", default="flexible", choices=("flexible", "rigid"))
     args = ap.parse_args(argv)
-    sim = Simulator(args.bundle, needle=args.needle)
-    report = run_loop(sim, FakeDevice(sim, args.hole, args.depth, args.speed), rate=args.rate)
+    try:
+        sim = Simulator(args.bundle, needle=args.needle)
+        sim.check_path(args.hole, args.depth)
+        report = run_loop(sim, FakeDevice(sim, args.hole, args.depth, args.speed), rate=args.rate)
+    except (BrachyprepError, ValueError) as exc:  # bad input: one line, exit 2 (as the brachyprep CLI)
+        print(f"brachyprep.runtime.device: error: {exc}", file=sys.stderr)  # noqa: T201
+        return 2
     for k, v in report.summary().items():
         print(f"{k}: {v}")  # noqa: T201 - the example's output
     return 0

@@ -378,3 +378,19 @@ def test_the_device_loop_runs_a_fake_insertion_and_restores_the_collector(bundle
         run_loop(sim, device, rate=0.0)
     with pytest.raises(ValueError, match="speed"):
         FakeDevice(sim, "D4", depth=10.0, speed=0.0)
+
+
+def test_the_device_example_refuses_bad_input_in_one_line(sample_bundle, capsys):
+    """python -m brachyprep.runtime.device: a missing bundle, an unknown hole, a depth past the tissue or a
+    zero speed exit 2 with one line naming it, no traceback."""
+    from brachyprep.runtime.device import main
+
+    for argv, names in (
+        (["/nonexistent/bundle.vtkhdf"], "/nonexistent/bundle.vtkhdf"),
+        ([str(sample_bundle), "--hole", "Z9"], "Z9"),
+        ([str(sample_bundle), "--depth", "500"], "500"),
+        ([str(sample_bundle), "--speed", "0"], "speed"),
+    ):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and names in err and "Traceback" not in err
