@@ -75,6 +75,25 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     )
 
 
+def _barycentric3(D: np.ndarray, x: np.ndarray) -> np.ndarray | None:
+    """(4,) barycentric weights of x (3,) in the tet with corners D (4, 3); None if it has no volume.
+    Cramer's rule on Python floats: a 3 x 3 np.linalg.solve costs ~10 us, this ~2 us in the loop."""
+    (x0, y0, z0), (ax, ay, az), (bx, by, bz), (cx, cy, cz) = D.tolist()
+    ax, ay, az, bx, by, bz, cx, cy, cz = ax - x0, ay - y0, az - z0, bx - x0, by - y0, bz - z0, cx - x0, cy - y0, cz - z0
+    rx, ry, rz = float(x[0]) - x0, float(x[1]) - y0, float(x[2]) - z0
+    bcx, bcy, bcz = by * cz - bz * cy, bz * cx - bx * cz, bx * cy - by * cx  # b x c
+    det = ax * bcx + ay * bcy + az * bcz
+    scale = (ax * ax + ay * ay + az * az) * (bx * bx + by * by + bz * bz) * (cx * cx + cy * cy + cz * cz)
+    if det * det <= tol.degenerate_tet**2 * scale:
+        return None
+    rcx, rcy, rcz = ry * cz - rz * cy, rz * cx - rx * cz, rx * cy - ry * cx  # r x c
+    brx, bry, brz = by * rz - bz * ry, bz * rx - bx * rz, bx * ry - by * rx  # b x r
+    l1 = (rx * bcx + ry * bcy + rz * bcz) / det
+    l2 = (ax * rcx + ay * rcy + az * rcz) / det
+    l3 = (ax * brx + ay * bry + az * brz) / det
+    return np.array([1.0 - l1 - l2 - l3, l1, l2, l3])
+
+
 class _ContactSet:
     """Mixin of :class:`~brachyprep.runtime.simulate.Simulator` (see the module docstring)."""
 
@@ -121,9 +140,13 @@ class _ContactSet:
         u_c = self.displacements(cand)
         base_pts = self.nominal if self.remesh == "exact" else self.points
         d = np.linalg.norm(base_pts[cand] + u_c - tip, axis=1)
+        if self.remesh == "exact":  # the nearest corner that can move without moving a surface, if any
+            d = d + np.where(self._movable[cand], 0.0, np.inf) if self._movable[cand].any() else d
         k = int(np.argmin(d))
         node = cand[k]
-        rest = tip - u_c[k]
+        # relocate: the rest position that keeps the node's current displacement (no force jump); exact:
+        # the thesis's target (2.5), the tip's nominal image by the deformed element's basis functions
+        rest = found[1] if self.remesh == "exact" and self.tip_location == "deformed" else tip - u_c[k]
         moved = float(np.linalg.norm(rest - base_pts[node]))
         remeshed = False
         if self.remesh == "exact":
@@ -131,7 +154,9 @@ class _ContactSet:
             remeshed = self._move_node(node, rest)
             self.remesh_seconds.append(time.perf_counter() - t0)
             if not remeshed:
-                events.append(f"node {node} could not be moved (fixed, or a tet would invert): relocated instead")
+                events.append(
+                    f"node {node} could not be moved (fixed, on a surface, or a tet would invert): relocated instead"
+                )
         c = Contact(
             node=node,
             rest=rest,
@@ -148,16 +173,54 @@ class _ContactSet:
         self.ws, self._C_w, self._Xw, self._load_map = None, None, None, None  # the contact set changed
 
     def _locate_tip(self: Simulator, tip: np.ndarray, events: list) -> tuple[int, np.ndarray] | None:
-        """The tet holding the tip's nominal image (the tip less the displacement of the contact nearest
-        it) and that image (3,) mm; None, and the tip state reset, once the tip is out of the tissue."""
+        """The tet holding the tip and the tip's nominal image (3,) mm; None, and the tip state reset, once
+        the tip is out of the tissue.
+
+        ``tip_location="deformed"`` (default) is the thesis's (2.5, Alg. 4.2 and 4.3): the tet whose
+        *deformed* image holds the tip, and the tip mapped to the nominal mesh by that tet's basis
+        functions.  Started from the last step's image moved by the tip's motion, each pass maps the tip
+        through the deformed corners of the tet that holds the current estimate (the inverse of the
+        piecewise-linear deformation, a Newton step) until the tet's deformed image holds it: one or two
+        passes per step, four corner displacements each.  Written by hand: the tet walk of TRUS works on a
+        whole deformed mesh, and the loop needs four nodes' displacements, not all of them.  With a 10-node
+        bundle the corners' displacements are interpolated linearly inside the tet (the edge nodes'
+        would need the global edge recovery each step).  ``"contact"``: the earlier estimate, the tip less
+        the displacement of the contact nearest it (``tip_location_shift`` reports how far the two differ).
+        """
         near = self._nearest_tip_contact()
-        x = tip - (np.zeros(3) if near is None else self._contact_displacement(near))
+        guess = tip - (np.zeros(3) if near is None else self._contact_displacement(near))
+        # a puncture contact not yet punctured holds the tip (2.5): the tip's image is that contact's rest
+        # position, on the organ's surface, where the deformed-element test would flicker between the two
+        # regions (a footprint's averaged displacement is not the field's value at its centre)
+        held = any(c.puncture for c in self.contacts)
+        if self.tip_location == "deformed" and self._tip_image is not None and self.contacts and not held:
+            x = self._tip_image + (tip - self._tip_prev)
+        else:
+            x = guess
         e, _ = self.locate(x, near=self.tip_element)
+        if self.tip_location == "deformed" and self.contacts and not held:
+            base_pts = self.nominal if self.remesh == "exact" else self.points
+            for _ in range(tol.tip_locate_passes):
+                if e < 0:
+                    break
+                corners = self.tets[e]
+                P = base_pts[corners]
+                D = P + self._corner_displacements(corners)
+                w = _barycentric3(D, tip)
+                if w is None:  # a deformed tet with no volume: keep the estimate
+                    break
+                x = w @ P
+                if w.min() >= -tol.sim_locate:
+                    break  # Alg. 4.2: the deformed tet holds the tip
+                e, _ = self.locate(x, near=e)
+            self.tip_location_shift = max(self.tip_location_shift, float(np.linalg.norm(x - guess)))
         if e < 0:
             if self.tip_element >= 0:
                 events.append("tip left the tissue")
             self.tip_element, self.tip_region = -1, -1
+            self._tip_image = None
             return None
+        self._tip_image, self._tip_prev = x, tip.copy()
         return e, x
 
     def _maybe_add_point(self: Simulator, tip: np.ndarray, events: list) -> None:

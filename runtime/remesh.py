@@ -13,7 +13,7 @@ import numpy as np
 
 from brachyprep.runtime import fem
 from brachyprep.runtime.errors import FemError
-from brachyprep.runtime.geometry import edge_lengths
+from brachyprep.runtime.geometry import edge_lengths, face_neighbours
 from brachyprep.runtime.tolerances import tol
 
 if TYPE_CHECKING:  # the mixin works on the simulator's state
@@ -33,6 +33,22 @@ class _ExactRemeshing:
         self._stored[:] = True  # every column is available from the factorisation
         self._lu = None
         self.remesh_seconds: list[float] = []
+        # a node moves only inside its region: one whose tets all belong to one region and which is not on
+        # the mesh boundary.  Moving it within its star (no tet inverted) leaves every region's volume as
+        # it was; moving a node of an interface would move the organ's surface (on the sample the capsule
+        # reached the tip ~5 mm early and the puncture came at 9.75 mm instead of ~15.3 mm).
+        tets, reg = self.tets, self.region
+        n = len(self.points)
+        lo = np.full(n, np.iinfo(np.int64).max)
+        hi = np.full(n, -1)
+        for k in range(4):
+            np.minimum.at(lo, tets[:, k], reg)
+            np.maximum.at(hi, tets[:, k], reg)
+        nb = face_neighbours(tets)  # -1 across a boundary face (the face opposite that corner)
+        on_boundary = np.zeros(n, bool)
+        for k in range(4):
+            on_boundary[tets[nb[:, k] < 0][:, [j for j in range(4) if j != k]].ravel()] = True
+        self._movable = (lo == hi) & ~on_boundary & ~self._fixed_dof[0::3][:n]
 
     def _factor(self: Simulator):
         if self._lu is None:
@@ -53,7 +69,7 @@ class _ExactRemeshing:
     def _move_node(self: Simulator, node: int, target: np.ndarray) -> bool:
         """Remesh (2.25): move ``node``'s nominal position to ``target``, K' = K - sum Ke(P) + sum Ke(P').
         False (and nothing changed) if the node is fixed or a surrounding tet would invert."""
-        if self._fixed_dof[3 * node]:
+        if self._fixed_dof[3 * node] or not self._movable[node]:
             return False
         ptr, idx = self._node_el
         els = idx[ptr[node] : ptr[node + 1]]

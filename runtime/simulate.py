@@ -153,6 +153,9 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         step then adds to the linear coupled solve the needle's nonlinear correction under the last
         step's forces (Newton on the needle mesh, warm-started: ~0.1-0.3 s per step, an offline
         option); where that does not converge the step says so and stays linear.
+    tip_location : "deformed" (default: the tet whose deformed image holds the tip, and the tip's nominal
+        image by that tet's basis functions, thesis 2.5 and Alg. 4.2-4.3) or "contact" (the tip less the
+        displacement of the contact nearest it, the earlier estimate; ``tip_location_shift`` says how far apart).
     """
 
     def __init__(
@@ -169,6 +172,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         footprint_spacing: float = FOOTPRINT_SPACING,
         needle_strain: str = "linear",
         needle_model: NeedleModel | None = None,
+        tip_location: str = "deformed",
     ):
         self.bundle = bundle if isinstance(bundle, Bundle) else open_bundle(bundle)
         if needle not in ("flexible", "rigid"):
@@ -200,6 +204,9 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
                 f"footprint_sigma and footprint_spacing must be > 0 mm (got {footprint_sigma}, {footprint_spacing})",
                 hint=f"give a positive width (brachyprep simulate --footprint MM; default {FOOTPRINT_SIGMA:g} mm)",
             )
+        if tip_location not in ("deformed", "contact"):
+            raise ConfigError(f"tip_location must be 'deformed' or 'contact' (got {tip_location!r})")
+        self.tip_location = tip_location
         self.contact = contact
         self.sigma = float(footprint_sigma)
         self.spacing = float(footprint_spacing)
@@ -376,6 +383,13 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         self._f_local = np.zeros(0)
         self.tip_element = -1
         self.tip_region = -1
+        self._tip_image: np.ndarray | None = None  # the tip's nominal image at the last step, and the tip
+        self._tip_prev = np.zeros(3)
+        self._g_step: tuple[int, np.ndarray] | None = None  # (step, the contact forces on the stored columns)
+        self._lc: tuple | None = None  # (the load map, its loaded nodes' stored-column dofs)
+        #: the largest distance (mm) between the tip's nominal image found in the deformed mesh and the
+        #: earlier estimate (tip less the nearest contact's displacement), over the steps since reset
+        self.tip_location_shift = 0.0
         self._base_prev: np.ndarray | None = None
         self._rotation_prev: np.ndarray | None = None
         self.direction = 0.0
@@ -463,13 +477,18 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         rel = self.points[stored] - point
         d = np.linalg.norm(rel - np.outer(rel @ axis, axis), axis=1)
         radius = tol.sim_prefetch_radius + (tol.footprint_cutoff * self.sigma if self.contact == "footprint" else 0.0)
-        self._read_rows(stored[d <= radius])
+        near = stored[d <= radius]
+        # and every corner of the tets around them: the tip is located in the deformed mesh by its tet's
+        # corners' displacements (contact._locate_tip), whose rows need not be stored columns
+        ptr, idx = self._node_el
+        els = np.concatenate([idx[ptr[v] : ptr[v + 1]] for v in near]) if near.size else np.zeros(0, np.int64)
+        self._read_rows(np.union1d(near, self.tets[np.unique(els)].ravel()))
 
     def _read_rows(self, nodes: np.ndarray) -> None:
-        """Read the K^-1 rows of those of ``nodes`` that are stored and not read yet, in one go."""
+        """Read the K^-1 rows (over the stored columns) of those of ``nodes`` not read yet, in one go."""
         if self._block is not None or self.remesh == "exact":
             return
-        want = sorted(int(v) for v in nodes if self._stored[int(v)] and int(v) not in self._rows)
+        want = sorted(int(v) for v in nodes if int(v) not in self._rows)
         if not want:
             return
         block = np.asarray(self.bundle.dataset("/fem/kinv/block")[fem.node_dofs(want), :], dtype=np.float64)
@@ -495,6 +514,13 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
                 self._load_map = (nodes, np.kron(M, np.eye(3)))
         return self._load_map
 
+    def _loaded_cols(self) -> np.ndarray:
+        """The stored-column dofs (3m,) of the loaded nodes of :meth:`_loads`, cached with its map."""
+        lm = self._loads()
+        if self._lc is None or self._lc[0] is not lm:
+            self._lc = (lm, self._cols(lm[0]))
+        return self._lc[1]
+
     def compliance_w(self) -> np.ndarray:
         """(3w, 3w) condensed compliance of the contact points, scene frame, mm/N (thesis 2.2): of the
         contact nodes, or W K^-1 W^T over the footprints' nodes."""
@@ -506,16 +532,29 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
             return np.vstack([self._node_rows(c.node)[:, cols] for c in self.contacts])
         # footprints: C_pq = sum_a sum_b W_pa (K^-1)_ab W_qb, from each point's weighted K^-1 row (kept)
         loaded, M = self._loads()
-        cols = self._cols(loaded)
+        cols = self._loaded_cols()
         C = np.vstack([self._point_row(c)[:, cols] for c in self.contacts]) @ M
         return 0.5 * (C + C.T)
+
+    def _corner_displacements(self, corners: np.ndarray) -> np.ndarray:
+        """(k, 3) displacements (mm) of corner nodes under the current contact forces, from their K^-1 rows
+        (read if not prefetched) and the forces scattered onto the stored columns once per step."""
+        if self.remesh == "exact":
+            return self.displacements(corners)
+        if self._g_step is None or self._g_step[0] != self.steps:
+            loaded, M = self._loads()
+            g = np.zeros(3 * len(self._col))
+            g[self._loaded_cols()] = M @ self._forces_scene().ravel()
+            self._g_step = (self.steps, g)
+        g = self._g_step[1]
+        return np.stack([self._node_rows(int(v)) @ g for v in corners])
 
     def _point_displacement(self, c: Contact) -> np.ndarray:
         """(3,) the footprint-averaged displacement (mm) at contact c's footprint under the current forces."""
         if not self.contacts:
             return np.zeros(3)
         loaded, M = self._loads()
-        return self._point_row(c)[:, self._cols(loaded)] @ (M @ self._forces_scene().ravel())
+        return self._point_row(c)[:, self._loaded_cols()] @ (M @ self._forces_scene().ravel())
 
     def _point_row(self, c: Contact) -> np.ndarray:
         """(3, 3c) a footprint point's row of K^-1 over the stored columns: sum_a W_a (K^-1)_a (cached)."""
@@ -544,7 +583,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
             return (self._exact_columns()[rows] @ f).reshape(-1, 3)
         loaded, M = self._loads()
         f = M @ f  # the forces on the loaded nodes
-        cols = self._cols(loaded)
+        cols = self._loaded_cols()
         if len(nodes) > tol.sim_row_read_nodes:
             ds = self.bundle.dataset("/fem/kinv/block")
             if self._block is None and ds.size * 8 <= tol.sim_block_cache_bytes:

@@ -192,6 +192,9 @@ class Tolerances:
     frame_update: float = 1e-6
     #: A point whose smallest barycentric weight is above -this lies in the tet (tip location).
     sim_locate: float = 1e-9
+    #: Tip location in the deformed mesh (Alg. 4.2): Newton passes through the deformed tets per step
+    #: (one or two are used: the tip moves a fraction of a tet per step).
+    tip_locate_passes: int = 8
     #: Tip motion along the shaft below this (mm per step) keeps the previous motion direction.
     sim_still: float = 1e-9
     #: Stick/slip passes per step (each pass re-solves after the nodes that broke loose switched).

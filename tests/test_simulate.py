@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from brachyprep.runtime.errors import ConfigError, FemError
+from brachyprep.runtime.geometry import signed_volumes
 from brachyprep.runtime.simulate import Simulator
 
 SPEED = 0.25  # mm per step
@@ -224,10 +225,15 @@ def test_exact_remeshing_updates_K_as_a_fresh_assembly_of_the_moved_mesh(tet4_bu
     C_block = bundle.compliance(nodes, nodes)
     assert np.abs(C_exact - C_block).max() <= 1e-9 * np.abs(C_block).max()
     sim.reset()
-    res = list(sim.insert("D4", 40.0, 0.5))
+    res = list(sim.insert("C3", 40.0, 0.5))
     moved = [c for c in sim.contacts if c.remeshed]
-    assert len(moved) >= 5 and all(c.relocation == 0.0 for c in moved)
+    assert len(moved) >= 3 and all(c.relocation == 0.0 for c in moved)
     assert np.abs(sim.nominal - sim.points).max() > 1.0  # nodes really moved (mm)
+    # only nodes inside one region move, within their star: every region's volume is as it was
+    assert all(sim._movable[c.node] for c in moved)
+    for r in np.unique(sim.region):
+        vol = [signed_volumes(p, sim.tets[sim.region == r]).sum() for p in (sim.points, sim.nominal)]
+        assert abs(vol[1] - vol[0]) <= 1e-9 * vol[0]
     E = bundle.read("/regions/youngs_modulus")[sim.region]
     nu = bundle.read("/regions/poissons_ratio")[sim.region]
     K_fresh = fem.apply_dirichlet(fem.assemble_stiffness(sim.nominal, sim.tets, E, nu), bundle.read("/fem/fixed_nodes"))
@@ -235,7 +241,7 @@ def test_exact_remeshing_updates_K_as_a_fresh_assembly_of_the_moved_mesh(tet4_bu
     assert diff <= 1e-12 * abs(K_fresh).max()
     # the relocation approximation (K unchanged) gives nearly the same forces on this path
     rel = Simulator(bundle, contact="node")
-    res_rel = list(rel.insert("D4", 40.0, 0.5))
+    res_rel = list(rel.insert("C3", 40.0, 0.5))
     assert abs(res[-1].axial_force - res_rel[-1].axial_force) < 0.1 * res[-1].axial_force
     sim.reset()
     assert np.array_equal(sim.nominal, sim.points) and abs(sim._K - bundle.K()).max() == 0
@@ -394,3 +400,64 @@ def test_the_device_example_refuses_bad_input_in_one_line(sample_bundle, capsys)
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and names in err and "Traceback" not in err
+
+
+def _capsule_puncture(sim, hole: str) -> tuple[float | None, np.ndarray]:
+    """The depth (mm) at which an insertion through ``hole`` to 40 mm in 0.25 mm steps punctures the
+    prostate, and the axial force (N) at every step."""
+    depth, F = None, []
+    for d in np.arange(1, 161) * 0.25:
+        base, R = sim.pose(hole, float(d))
+        r = sim.step(base, R, depth=float(d))
+        F.append(r.axial_force)
+        if depth is None and any(e.startswith("punctured prostate") for e in r.events):
+            depth = float(d)
+    return depth, np.array(F)
+
+
+@pytest.mark.parametrize("hole", ["C3", "D4"])
+def test_relocate_exact_and_footprint_agree_on_the_capsule_puncture(bundle, tet4_bundle, hole):
+    """Issue 24: the node relocation (K unchanged) and the exact remeshing puncture the capsule within
+    0.5 mm of each other, with the base force within 0.05 N on average, and the default footprint
+    contact within 0.5 mm of both.  (Before the exact remeshing kept interface nodes in place, it
+    moved the capsule's nodes onto the needle and punctured D4 at 9.75 mm against 15.25 mm.)"""
+    rel_d, rel_F = _capsule_puncture(Simulator(tet4_bundle, contact="node"), hole)
+    ex = Simulator(tet4_bundle, contact="node", remesh="exact")
+    ex_d, ex_F = _capsule_puncture(ex, hole)
+    fp_d, _ = _capsule_puncture(Simulator(bundle), hole)
+    assert None not in (rel_d, ex_d, fp_d)
+    assert abs(rel_d - ex_d) <= 0.5 and abs(fp_d - rel_d) <= 0.5 and abs(fp_d - ex_d) <= 0.5
+    assert np.abs(rel_F - ex_F).mean() <= 0.05
+    assert all(ex._movable[c.node] for c in ex.contacts if c.remeshed)
+
+
+def test_the_tip_is_located_in_the_deformed_mesh(bundle):
+    """Alg. 4.2-4.3: the tip's tet is the one whose deformed image holds the tip, and the tip's nominal
+    image maps onto the tip through that tet's corners' displacements; it differs from the earlier
+    estimate (the tip less the nearest contact's displacement) by a fraction of a mm on the sample."""
+    sim = Simulator(bundle)
+    checked = 0
+    for d in np.arange(1, 121) * 0.25:
+        base, R = sim.pose("D4", float(d))
+        r = sim.step(base, R, depth=float(d))
+        held = any(c.puncture for c in sim.contacts)
+        if d < 2 or held or sim.tip_element < 0:
+            continue
+        found = sim._locate_tip(r.tip, [])
+        assert found is not None
+        e, x = found
+        corners = sim.tets[e]
+        w = np.linalg.solve(
+            np.vstack([np.ones(4), (sim.points[corners] + sim._corner_displacements(corners)).T]),
+            np.concatenate([[1.0], r.tip]),
+        )
+        assert w.min() >= -1e-6  # the deformed tet holds the tip
+        assert np.linalg.norm(w @ sim.points[corners] - x) <= 1e-6  # and x is its image by the basis functions
+        checked += 1
+    assert checked >= 80
+    assert 0.0 < sim.tip_location_shift < 0.5
+    old = Simulator(bundle, tip_location="contact")
+    list(old.insert("D4", 30.0, 0.25))
+    assert old.tip_location_shift == 0.0
+    with pytest.raises(ConfigError, match="tip_location"):
+        Simulator(bundle, tip_location="walk")
