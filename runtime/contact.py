@@ -319,21 +319,23 @@ class _ContactSet:
         fn = new.footprint
         assert fn is not None and fn.cols is not None
         R_new = self._point_row(new).reshape(3, -1, 3)  # (3, c, 3): the new point's K^-1 row per stored node
-        blocks, mirror = [], []
-        for q in self.contacts:
-            fq = q.footprint
-            assert fq is not None and fq.cols is not None
-            blocks.append(np.einsum("b,ibj->ij", fq.weights, R_new[:, fq.cols, :]))  # C_new,q
-            if q is not new:  # C_q,new from q's own row, for the same symmetrisation as compliance_w
-                mirror.append(np.einsum("b,ibj->ij", fn.weights, self._point_row(q).reshape(3, -1, 3)[:, fn.cols, :]))
         w = len(self.contacts)
+        # C_new,q for every q at once: the new row at all footprints' nodes, weighted, summed per point
+        fps = [q.footprint for q in self.contacts]
+        cols = np.concatenate([f.cols for f in fps])
+        wts = np.concatenate([f.weights for f in fps])
+        starts = np.cumsum([0] + [len(f.cols) for f in fps[:-1]])
+        blocks = np.add.reduceat(R_new[:, cols, :] * wts[None, :, None], starts, axis=1)  # (3, w, 3)
         C = np.zeros((3 * w, 3 * w))
         C[:-3, :-3] = self._C_w
-        if mirror:
-            side = 0.5 * (np.hstack(blocks[:-1]) + np.vstack(mirror).T)
+        if w > 1:  # C_q,new from each q's own row, for the same symmetrisation as compliance_w
+            rows = np.stack([self._point_row(q) for q in self.contacts[:-1]]).reshape(w - 1, 3, -1, 3)
+            mirror = np.einsum("b,qibj->qij", fn.weights, rows[:, :, fn.cols, :])  # (w-1, 3, 3)
+            side = 0.5 * (blocks[:, :-1, :].reshape(3, -1) + mirror.reshape(-1, 3).T)
             C[-3:, :-3] = side
             C[:-3, -3:] = side.T
-        C[-3:, -3:] = 0.5 * (blocks[-1] + blocks[-1].T)
+        last = blocks[:, -1, :]
+        C[-3:, -3:] = 0.5 * (last + last.T)
         self._C_w = C
 
     def _nearest_tip_contact(self: Simulator) -> int | None:

@@ -238,6 +238,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         self._stored = np.zeros(len(self.points), bool)
         self._stored[stored] = True
         self._rows: dict[int, np.ndarray] = {}  # node -> its (3, 3c) rows of the stored K^-1 block
+        self._prefetched: list[tuple[np.ndarray, np.ndarray]] = []  # (point, axis) of the lines read (_prefetch)
         self._block: np.ndarray | None = None
         self.nominal: np.ndarray = self.points  # remesh "exact": the nominal mesh as moved (set in reset)
         self._prepare_tube(stored)
@@ -473,16 +474,23 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         needle line (so adding contact nodes later is a cache hit, not an HDF5 read in the loop)."""
         if self._block is not None or self.remesh == "exact":
             return
+        for p0, a0 in self._prefetched:  # the line is one read already (prepare): nothing to do in the loop
+            rel0 = point - p0
+            if (
+                abs(float(axis @ a0)) >= 1.0 - tol.sim_prefetch_turn
+                and float(np.linalg.norm(rel0 - (rel0 @ a0) * a0)) <= tol.sim_prefetch_offset
+            ):
+                return
         stored = np.flatnonzero(self._stored)
         rel = self.points[stored] - point
         d = np.linalg.norm(rel - np.outer(rel @ axis, axis), axis=1)
         radius = tol.sim_prefetch_radius + (tol.footprint_cutoff * self.sigma if self.contact == "footprint" else 0.0)
-        near = stored[d <= radius]
+        near = np.zeros(len(self.points), bool)
+        near[stored[d <= radius]] = True
         # and every corner of the tets around them: the tip is located in the deformed mesh by its tet's
         # corners' displacements (contact._locate_tip), whose rows need not be stored columns
-        ptr, idx = self._node_el
-        els = np.concatenate([idx[ptr[v] : ptr[v + 1]] for v in near]) if near.size else np.zeros(0, np.int64)
-        self._read_rows(np.union1d(near, self.tets[np.unique(els)].ravel()))
+        self._read_rows(np.unique(self.tets[near[self.tets].any(axis=1)]))
+        self._prefetched.append((np.asarray(point, float).copy(), np.asarray(axis, float).copy()))
 
     def _read_rows(self, nodes: np.ndarray) -> None:
         """Read the K^-1 rows (over the stored columns) of those of ``nodes`` not read yet, in one go."""

@@ -192,6 +192,10 @@ class Tolerances:
     frame_update: float = 1e-6
     #: A point whose smallest barycentric weight is above -this lies in the tet (tip location).
     sim_locate: float = 1e-9
+    #: A needle line within this offset (mm) and turn (1 - |cos|) of one whose K^-1 rows were read
+    #: (Simulator.prepare, or a first contact) is not read again: the radius read has room for it.
+    sim_prefetch_offset: float = 0.5
+    sim_prefetch_turn: float = 1e-4
     #: Tip location in the deformed mesh (Alg. 4.2): Newton passes through the deformed tets per step
     #: (one or two are used: the tip moves a fraction of a tet per step).
     tip_locate_passes: int = 8
