@@ -22,7 +22,8 @@ Device loop (issue 24): as a haptic device drives it, 1 kHz at 20 mm/s (0.02 mm 
 60 mm and back out (6,000 steps, first contact and every addition and release included), each step
 timed: p50 / p95 / p99 / max and a histogram, for the needle prepared (``Simulator.prepare``: the K^-1
 rows around the path read and its footprints precomputed before the loop) and, as the baseline in the
-same run, not prepared (the rows read at first contact, every footprint integrated in the loop).  The
+same run, not prepared (the rows read at first contact, every footprint integrated in the loop); on the
+sample, its finer mesh and a ~5,000-node bundle (the box meshed at 6 mm throughout).  The
 machine's noise beside it: a fixed numpy kernel (a 48 x 48 solve, about the working system's size)
 timed after every step, whose own p99 and max say how much of a step's tail is the machine's.  One
 BLAS thread, as :mod:`brachyprep.runtime.device` runs; the garbage collector left on (the device loop
@@ -41,23 +42,30 @@ import numpy as np
 
 from brachyprep.benchmarks.common import machine_info, table
 
-#: (label, prostate element size, box element size) in mm; None keeps the sample's scene.
-MESHES = [("default", None, None), ("fine", 4.0, 7.0), ("finer", 4.0, 6.3)]
+#: (label, prostate element size, box element size, box far element size) in mm; None keeps the sample's.
+MESHES = [("default", None, None, None), ("fine", 4.0, 7.0, None), ("finer", 4.0, 6.3, None)]
+#: The device loop's bundles: the sample, its finer mesh, and a ~5,000-node one (the box meshed at 6 mm
+#: throughout, not graded to 40 mm: 4,592 nodes, ~2 min of K^-1).
+LOOP_MESHES = [MESHES[0], MESHES[2], ("5k", 4.0, 6.0, 6.0)]
 
 
-def _bundle(tmp: Path, label: str, prostate: float | None, box: float | None) -> Path:
+def _bundle(tmp: Path, label: str, prostate: float | None, box: float | None, far: float | None = None) -> Path:
     from brachyprep.pipeline.engine.build import build
     from brachyprep.samples.generate import sample_dir
 
+    out = tmp / label
+    if (out / "bundle.vtkhdf").exists():
+        return out / "bundle.vtkhdf"
     scene = None
     if prostate is not None:
         text = (sample_dir() / "scene.toml").read_text()
         text = text.replace("element_size = 7.0 ", f"element_size = {prostate} ").replace(
             "element_size = 14.0 ", f"element_size = {box} "
         )
+        if far is not None:
+            text = text.replace("far_element_size = 40.0 ", f"far_element_size = {far} ")
         scene = tmp / f"{label}.toml"
         scene.write_text(text)
-    out = tmp / label
     build(sample_dir(), scene_file=scene, outdir=out)
     return out / "bundle.vtkhdf"
 
@@ -128,7 +136,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--quick", action="store_true", help="only the default bundle")
-    ap.add_argument("--loop-only", action="store_true", help="only the device loop (on the default bundle)")
+    ap.add_argument("--loop-only", action="store_true", help="only the device loop")
     args = ap.parse_args(argv)
     from brachyprep.runtime.bundle import open_bundle
     from brachyprep.runtime.simulate import Simulator
@@ -137,8 +145,8 @@ def main(argv=None) -> int:
     rows = []
     with tempfile.TemporaryDirectory() as td:
         loop_rows = []
-        for label, pr, bx in MESHES[:1] if args.quick or args.loop_only else MESHES[::2]:
-            path = _bundle(Path(td), label, pr, bx)
+        for label, pr, bx, far in MESHES[:1] if args.quick else LOOP_MESHES:
+            path = _bundle(Path(td), label, pr, bx, far)
             with open_bundle(path) as b:
                 for needle in ("rigid", "flexible"):
                     for prepared in (False, True):
@@ -171,8 +179,8 @@ def main(argv=None) -> int:
         print()
         if args.loop_only:
             return 0
-        for label, pr, bx in MESHES[:1] if args.quick else MESHES:
-            path = _bundle(Path(td), label, pr, bx)
+        for label, pr, bx, far in MESHES[:1] if args.quick else MESHES:
+            path = _bundle(Path(td), label, pr, bx, far)
             with open_bundle(path) as b:
                 n = len(b.points)
                 for needle in ("rigid", "flexible"):

@@ -189,6 +189,7 @@ class _ContactSet:
         """
         near = self._nearest_tip_contact()
         guess = tip - (np.zeros(3) if near is None else self._contact_displacement(near))
+        hint = self.tip_element if self.tip_element >= 0 else self._entry_hint
         # a puncture contact not yet punctured holds the tip (2.5): the tip's image is that contact's rest
         # position, on the organ's surface, where the deformed-element test would flicker between the two
         # regions (a footprint's averaged displacement is not the field's value at its centre)
@@ -197,7 +198,7 @@ class _ContactSet:
             x = self._tip_image + (tip - self._tip_prev)
         else:
             x = guess
-        e, _ = self.locate(x, near=self.tip_element)
+        e, _ = self.locate(x, near=hint)
         if self.tip_location == "deformed" and self.contacts and not held:
             base_pts = self.nominal if self.remesh == "exact" else self.points
             for _ in range(tol.tip_locate_passes):
@@ -312,6 +313,8 @@ class _ContactSet:
     def _grow_compliance(self: Simulator) -> None:
         """The condensed compliance with the footprint point just added (the last contact): its row and
         column blocks only, O(w), instead of all w^2 blocks again; the same sums as ``compliance_w``."""
+        if self._C_w is None and len(self.contacts) == 1:
+            self._C_w = np.zeros((0, 0))  # the first point: its own block only
         if self._C_w is None or len(self._C_w) != 3 * (len(self.contacts) - 1):
             self._C_w = None  # rebuilt whole when next needed
             return

@@ -245,6 +245,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         # the contact footprints' quadrature (node contacts have none: no tree to build at start-up)
         self._integrator = FootprintIntegrator(self.points, self.tets) if contact == "footprint" else None
         self._paths: dict[str, PathFootprints] = {}  # hole -> its footprints, precomputed (prepare)
+        self._entry_hint = -1  # the tet at the prepared hole's entry (prepare), where the first search starts
         #: footprints integrated in the loop because no prepared path served them (off the path, or none)
         self.footprints_integrated = 0
         #: points that joined with the footprint and row made in an earlier step (contact._look_ahead)
@@ -329,6 +330,8 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         base, R = self.pose(hole, 0.0)
         entry = base + self.needle.length * R[:, 2]  # the tip on the entry face
         self._prefetch(entry, R[:, 2])
+        # the tet the tip enters first: where the first contact's search starts (not the whole tube)
+        self._entry_hint, _ = self.locate(entry + tol.sim_entry_probe * R[:, 2])
         key = str(hole).strip()
         if self.contact == "footprint" and key not in self._paths:
             assert self._integrator is not None

@@ -195,6 +195,8 @@ class Tolerances:
     #: A needle line within this offset (mm) and turn (1 - |cos|) of one whose K^-1 rows were read
     #: (Simulator.prepare, or a first contact) is not read again: the radius read has room for it.
     sim_prefetch_offset: float = 0.5
+    #: mm past the entry face at which Simulator.prepare finds the first tet the tip enters.
+    sim_entry_probe: float = 0.01
     sim_prefetch_turn: float = 1e-4
     #: Tip location in the deformed mesh (Alg. 4.2): Newton passes through the deformed tets per step
     #: (one or two are used: the tip moves a fraction of a tet per step).
