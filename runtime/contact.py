@@ -221,6 +221,7 @@ class _ContactSet:
             self.tip_element, self.tip_region = -1, -1
             self._tip_image = None
             return None
+        self._image_motion = x - self._tip_image if self._tip_image is not None else np.zeros(3)
         self._tip_image, self._tip_prev = x, tip.copy()
         return e, x
 
@@ -240,9 +241,13 @@ class _ContactSet:
             if run < self.spacing:
                 if run >= self.spacing - tol.footprint_lead:
                     self._ahead_due = x  # made at the end of the step, if its budget allows (_look_ahead)
+                self._predict_crossing(e, x, reg)
                 return
-        ahead, self._ahead = self._ahead, None
-        if ahead is not None and float(np.linalg.norm(ahead.rest - x)) <= tol.footprint_recentre * self.sigma:
+        near_enough = tol.footprint_recentre * self.sigma
+        made = [a for a in (self._ahead, self._ahead_cross) if a is not None]
+        ahead = next((a for a in made if float(np.linalg.norm(a.rest - x)) <= near_enough), None)
+        self._ahead = self._ahead_cross = None
+        if ahead is not None:
             trial, fp = ahead, ahead.footprint  # made in an earlier step (_look_ahead), centred within tolerance
             self.footprints_ahead += 1
         else:
@@ -284,6 +289,47 @@ class _ContactSet:
         events.append(f"added point {self.region_names[reg]}" + (" (puncture)" if punct else ""))
         self._grow_compliance()
         self.ws, self._Xw, self._load_map = None, None, None
+
+    def _predict_crossing(self: Simulator, e: int, x: np.ndarray, reg: int) -> None:
+        """Where the tip's image, moving as in the last step, crosses into another region within
+        ``tol.footprint_lead`` mm: that point's footprint and K^-1 row are then made at the end of the
+        step (:meth:`_look_ahead_at`), so the step of the crossing (a puncture point) does not make them.
+        The image crosses the nominal interface continuously, so the crossing is found on the nominal
+        mesh by bisection along the motion (``tol.crossing_bisections`` tet tests)."""
+        v = self._image_motion
+        step = float(np.linalg.norm(v))
+        if step <= tol.sim_still or self.direction <= 0:
+            return
+        u = v / step
+        made = self._ahead_cross
+        if made is not None and float(np.linalg.norm(made.rest - x)) <= tol.footprint_lead + step:
+            return  # predicted already
+        e2, _ = self.locate(x + tol.footprint_lead * u, near=e)
+        if e2 < 0 or int(self.region[e2]) == reg:
+            return  # no crossing within the lead (or the tissue ends: no point to make)
+        lo, hi = 0.0, tol.footprint_lead
+        for _ in range(tol.crossing_bisections):
+            mid = 0.5 * (lo + hi)
+            em, _ = self.locate(x + mid * u, near=e)
+            if em >= 0 and int(self.region[em]) == reg:
+                lo = mid
+            else:
+                hi = mid
+        # the first image past the interface falls within one step of it: aim at half a step past
+        self._cross_due = x + (hi + 0.5 * step) * u
+
+    def _look_ahead_at(self: Simulator, at: np.ndarray) -> None:
+        """Make the predicted crossing's point (footprint and K^-1 row) now, within the step's budget."""
+        t0 = time.perf_counter()
+        if self._deadline is not None and t0 + self._ahead_seconds > self._deadline:
+            return  # would not fit in this step's budget: a later step predicts it again
+        fp = self._footprint(at)
+        if fp is None:
+            return
+        ahead = Contact(node=-1, rest=at, s=0.0, footprint=fp)
+        self._point_row(ahead)
+        self._ahead_cross = ahead
+        self._ahead_seconds = time.perf_counter() - t0
 
     def _look_ahead(self: Simulator, x: np.ndarray) -> None:
         """At the end of a step that added nothing, make the next point's footprint and K^-1 row where it will join

@@ -331,7 +331,10 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         entry = base + self.needle.length * R[:, 2]  # the tip on the entry face
         self._prefetch(entry, R[:, 2])
         # the tet the tip enters first: where the first contact's search starts (not the whole tube)
-        self._entry_hint, _ = self.locate(entry + tol.sim_entry_probe * R[:, 2])
+        first = entry + tol.sim_entry_probe * R[:, 2]
+        self._entry_hint, _ = self.locate(first)
+        if self._entry_hint >= 0:
+            self._ring(self._entry_hint)
         key = str(hole).strip()
         if self.contact == "footprint" and key not in self._paths:
             assert self._integrator is not None
@@ -339,6 +342,8 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
             self._paths[key] = path
             # and every stored node a footprint on the path can reach (a coarse tet reaches past the radius)
             self._read_rows(np.unique(np.concatenate(path.nodes)))
+        if self.contact == "footprint" and not self.contacts and self._entry_hint >= 0:
+            self._look_ahead_at(first)  # the entry point, made now: the first step at haptic rates uses it
         return time.perf_counter() - t0
 
     def _ring(self, e: int) -> np.ndarray:
@@ -377,6 +382,9 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         self._ahead: Contact | None = None  # footprint: the next point, made ahead (contact._look_ahead)
         self._deadline: float | None = None  # this step's budget ends (perf_counter seconds), or None
         self._ahead_due: np.ndarray | None = None  # the tip image a look-ahead is due from (this step)
+        self._ahead_cross: Contact | None = None  # footprint: the point of a predicted region crossing
+        self._cross_due: np.ndarray | None = None  # where a crossing's point is due to be made (this step)
+        self._image_motion = np.zeros(3)  # the tip image's motion over the last step, mm
         if self.remesh == "exact":
             if not np.array_equal(self.nominal, self.points):
                 self._init_exact()  # back to the bundle's mesh and its K
@@ -704,6 +712,9 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         if self._ahead_due is not None:  # work that can wait, last, within the budget (contact._look_ahead)
             x_due, self._ahead_due = self._ahead_due, None
             self._look_ahead(x_due)
+        if self._cross_due is not None:  # and a predicted region crossing's point (contact._predict_crossing)
+            x_due, self._cross_due = self._cross_due, None
+            self._look_ahead_at(x_due)
         elapsed = time.perf_counter() - t_start
         return StepResult(
             depth=depth,

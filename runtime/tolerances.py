@@ -194,9 +194,14 @@ class Tolerances:
     sim_locate: float = 1e-9
     #: A needle line within this offset (mm) and turn (1 - |cos|) of one whose K^-1 rows were read
     #: (Simulator.prepare, or a first contact) is not read again: the radius read has room for it.
+    #: Bisections along the tip image's motion that find a predicted region crossing (footprint_lead / 2^10:
+    #: 0.5 um at the default lead).
+    crossing_bisections: int = 10
     sim_prefetch_offset: float = 0.5
-    #: mm past the entry face at which Simulator.prepare finds the first tet the tip enters.
-    sim_entry_probe: float = 0.01
+    #: mm past the entry face at which Simulator.prepare finds the first tet the tip enters and makes the
+    #: entry point's footprint (used by a first step that ends within footprint_recentre sigma of it: at
+    #: sigma 3 mm, first steps of 0-0.09 mm, haptic rates).
+    sim_entry_probe: float = 0.03
     sim_prefetch_turn: float = 1e-4
     #: Tip location in the deformed mesh (Alg. 4.2): Newton passes through the deformed tets per step
     #: (one or two are used: the tip moves a fraction of a tet per step).

@@ -317,8 +317,8 @@ def test_an_insertion_tilted_by_5_degrees_follows_its_axis(bundle):
 
 def test_a_prepared_insertion_adds_points_without_integrating_and_grows_the_compliance_exactly(bundle):
     """Simulator.prepare: the K^-1 rows around the path are read and its footprints precomputed, so no
-    point is integrated or read in the loop; at haptic-rate steps (0.02 mm) each ordinary point is made a
-    step ahead (contact._look_ahead); the compliance grown block by block equals a rebuild, and so does
+    point is integrated or read in the loop; at haptic-rate steps (0.02 mm) every point is made ahead,
+    the region crossings included (contact._predict_crossing); the compliance grown block by block equals a rebuild, and so does
     the one left after retraction releases points; the forces are those of an unprepared insertion."""
     fine = Simulator(bundle)
     assert fine.prepare("D4") > 0
@@ -327,8 +327,10 @@ def test_a_prepared_insertion_adds_points_without_integrating_and_grows_the_comp
         base, R = fine.pose("D4", float(d))
         r = fine.step(base, R)
     assert fine.footprints_integrated == 0 and len(fine._rows) == read  # nothing integrated or read
-    punctures = sum(c.region != fine.contacts[k - 1].region for k, c in enumerate(fine.contacts) if k) + 1
-    assert fine.footprints_ahead == len(fine.contacts) - punctures  # all but the region crossings
+    # every point was made ahead: the entry point in prepare, each region crossing a step before the
+    # tip's image crossed (contact._predict_crossing), the others a spacing ahead (contact._look_ahead)
+    crossings = sum(c.region != fine.contacts[k - 1].region for k, c in enumerate(fine.contacts) if k)
+    assert crossings >= 1 and fine.footprints_ahead == len(fine.contacts)
     assert np.abs(fine._C_w - fine.compliance_w()).max() <= 1e-12 * np.abs(fine._C_w).max()
     plain = Simulator(bundle)
     for d in np.arange(1, 1501) * 0.02:
@@ -357,7 +359,8 @@ def test_a_step_over_its_budget_leaves_the_look_ahead_and_says_so(bundle):
         r = sim.step(base, R, budget=1e-9)
         over += r.over_budget
         assert r.seconds > 0
-    assert over == 750 and sim.footprints_ahead == 0 and len(sim.contacts) >= 3
+    # only the entry point was made ahead, in prepare (outside any step); nothing in the steps
+    assert over == 750 and sim.footprints_ahead == 1 and len(sim.contacts) >= 3
     base, R = sim.pose("D4", 15.02)
     r = sim.step(base, R, budget=10.0)
     assert not r.over_budget
