@@ -36,6 +36,7 @@ nav:
       - tag: stages/tag.md
   - The bundle: bundle.md
   - Runtime: runtime.md
+  - Export: export.md
   - Benchmarks: benchmarks.md
   - Stability: stability.md
   - Results:

@@ -29,6 +29,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("brachyprep.cli.inspect", "summarise the contours of a patient directory"),
     "report": ("brachyprep.cli.report", "regenerate the mesh quality report of a bundle or a build output folder"),
     "validate": ("brachyprep.cli.validate", "check a bundle: layout, checksums, versions and mesh invariants"),
+    "export": ("brachyprep.cli.export", "export a bundle's mesh: VTU, Gmsh, Abaqus, MEDIT, SOFA, 3D Slicer"),
     "simulate": ("brachyprep.cli.simulate", "simulate a needle insertion into a bundle: forces, plot, TRUS frames"),
     "bench": ("brachyprep.cli.bench", "cost against error over variants of a scene, and the stability cases"),
 }

@@ -318,8 +318,9 @@ def test_an_insertion_tilted_by_5_degrees_follows_its_axis(bundle):
 def test_a_prepared_insertion_adds_points_without_integrating_and_grows_the_compliance_exactly(bundle):
     """Simulator.prepare: the K^-1 rows around the path are read and its footprints precomputed, so no
     point is integrated or read in the loop; at haptic-rate steps (0.02 mm) every point is made ahead,
-    the region crossings included (contact._predict_crossing); the compliance grown block by block equals a rebuild, and so does
-    the one left after retraction releases points; the forces are those of an unprepared insertion."""
+    the region crossings included (contact._predict_crossing); the compliance grown block by block
+    equals a rebuild, and so does the one left after retraction releases points; the forces are those
+    of an unprepared insertion."""
     fine = Simulator(bundle)
     assert fine.prepare("D4") > 0
     read = len(fine._rows)

@@ -8,9 +8,11 @@ are serialised by a lock and always finalised.
 from __future__ import annotations
 
 import contextlib
+import os
 import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -25,6 +27,7 @@ __all__ = [
     "Corridor",
     "mesh_regions",
     "mesh_regions_isolated",
+    "write_msh",
     "ALGORITHMS_3D",
 ]
 
@@ -456,3 +459,50 @@ def mesh_arrangement_isolated(*args, **kwargs) -> tuple[np.ndarray, np.ndarray, 
     """:func:`mesh_arrangement` in a child process (:func:`run_isolated`): same arguments and result."""
     what = f"meshing the shared interfaces ({kwargs.get('algorithm', 'frontal')})"
     return run_isolated(mesh_arrangement, *args, what=what, **kwargs)
+
+
+#: VTK's 10-node tet order to gmsh's: the edge nodes of (1, 3) and (2, 3) trade places.
+VTK_TO_GMSH_TET10 = [0, 1, 2, 3, 4, 5, 6, 7, 9, 8]
+
+
+def write_msh(
+    path: Path,
+    points: np.ndarray,
+    cells: np.ndarray,
+    region: np.ndarray,
+    names: list[str],
+    fixed: np.ndarray,
+    version: str = "4.1",
+) -> None:
+    """Write a tet mesh as Gmsh MSH (ASCII, ``version`` "4.1" or "2.2") through gmsh's own writer: one
+    discrete volume and physical group per region (tag = region id + 1, named after it) and a physical
+    group "fixed" (dimension 0, tag = number of regions + 1) of point elements at the held nodes.  Node
+    tags are the node ids + 1 and, in MSH 4.1, a tet's element tag is its index + 1 (gmsh renumbers
+    2.2's elements); the file lists the tets region by region.
+
+    points (N, 3) mm; cells (k, 4) or (k, 10) in VTK order (reordered to gmsh's here); region (k,);
+    fixed (f,) node ids.  gmsh deduces the format from the suffix, so it writes ``<path>.msh`` first,
+    then renames it onto ``path``."""
+    quadratic = cells.shape[1] == 10
+    etype = 11 if quadratic else 4
+    gcells = np.asarray(cells, np.int64)[:, VTK_TO_GMSH_TET10] if quadratic else np.asarray(cells, np.int64)
+    scratch = Path(str(path) + ".msh")
+    with session("export") as g:
+        present = [r for r in range(len(names)) if np.any(region == r)]
+        for r in present:
+            g.model.addDiscreteEntity(3, r + 1)
+        g.model.mesh.addNodes(3, present[0] + 1, np.arange(1, len(points) + 1), np.asarray(points, float).ravel())
+        for r in present:  # a tet's element tag is its index in ``cells`` + 1, whatever its region
+            sel = np.flatnonzero(region == r)
+            g.model.mesh.addElementsByType(r + 1, etype, sel + 1, (gcells[sel] + 1).ravel())
+            g.model.addPhysicalGroup(3, [r + 1], r + 1, name=names[r])
+        first = len(cells) + 1
+        if len(fixed):
+            g.model.addDiscreteEntity(0, 1)
+            g.model.mesh.addElementsByType(1, 15, np.arange(first, first + len(fixed)), np.asarray(fixed) + 1)
+            g.model.addPhysicalGroup(0, [1], len(names) + 1, name="fixed")
+        g.option.setNumber("Mesh.MshFileVersion", float(version))
+        g.option.setNumber("Mesh.Binary", 0)
+        g.option.setNumber("Mesh.SaveAll", 0)
+        g.write(str(scratch))
+    os.replace(scratch, path)
