@@ -28,6 +28,7 @@ __all__ = [
     "mesh_regions",
     "mesh_regions_isolated",
     "write_msh",
+    "element_qualities",
     "ALGORITHMS_3D",
 ]
 
@@ -506,3 +507,16 @@ def write_msh(
         g.option.setNumber("Mesh.SaveAll", 0)
         g.write(str(scratch))
     os.replace(scratch, path)
+
+
+def element_qualities(points: np.ndarray, tets: np.ndarray, measures: Sequence[str] = ("minSICN", "gamma")) -> dict:
+    """gmsh's own element quality measures of a linear tet mesh (points (n, 3) mm, tets (k, 4)): name ->
+    (k,) values, 1 for the regular tet; "minSICN" (the signed inverse condition number, negative for an
+    inverted tet) and "gamma" (inscribed over circumscribed radius, normalised) among them
+    (gmsh.model.mesh.getElementQualities).  The mesh is loaded as a discrete volume in a session."""
+    with session("quality") as g:
+        g.model.addDiscreteEntity(3, 1)
+        g.model.mesh.addNodes(3, 1, np.arange(1, len(points) + 1), np.asarray(points, float).ravel())
+        tags = np.arange(1, len(tets) + 1)
+        g.model.mesh.addElementsByType(1, 4, tags, (np.asarray(tets, np.int64) + 1).ravel())
+        return {m: np.asarray(g.model.mesh.getElementQualities(tags, m), float) for m in measures}

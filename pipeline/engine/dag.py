@@ -47,8 +47,9 @@ class Stage:
     configure: Callable[[Any], Any]
     version: str
     summary: str
-    #: Optional pure function artifact -> {file name: bytes} the runner writes to the output folder.
-    outputs: Callable[[Any], dict[str, bytes]] | None = None
+    #: Optional pure function artifact (and, if it takes a second argument, the scene: to identify the files,
+    #: not to make them) -> {file name: bytes} the runner writes to the output folder.
+    outputs: Callable[..., dict[str, bytes]] | None = None
     #: A sink writes a file into the output folder itself (the one exception to "no I/O"):
     #: it is called with ``ctx=BuildContext`` and its cached artifact is reused only while
     #: ``intact(artifact, outdir)`` says the file it wrote is still there, unchanged.
@@ -202,7 +203,7 @@ def register_stage(
     inputs: tuple[str, ...],
     configure: Callable[[Any], Any],
     version: str,
-    outputs: Callable[[Any], dict[str, bytes]] | None = None,
+    outputs: Callable[..., dict[str, bytes]] | None = None,
     sink: bool = False,
     intact: Callable[[Any, Any], bool] | None = None,
 ) -> Callable[[Callable[..., Any]], Callable[..., Any]]:

@@ -157,6 +157,14 @@ def stage_key(stage: dag.Stage, cfg: Any, input_digests: list[str]) -> str:
     return hashlib.sha256(canonical_json(payload).encode()).hexdigest()
 
 
+def _wants_scene(outputs) -> bool:
+    """A stage's ``outputs`` may take the scene as a second argument, to identify the files it writes
+    (the quality report's scene SHA-256) without making its cached value depend on the whole scene."""
+    import inspect
+
+    return len(inspect.signature(outputs).parameters) >= 2
+
+
 @dataclass(frozen=True)
 class BuildContext:
     """What a sink stage gets besides its inputs: where to write and how the build went so far.
@@ -301,7 +309,8 @@ def _run_build(
         summarise = getattr(value, "summary", None)
         rec.summary = summarise() if callable(summarise) else {}
         if stage.outputs is not None:
-            for fname, data in stage.outputs(value).items():
+            files = stage.outputs(value, scene) if _wants_scene(stage.outputs) else stage.outputs(value)
+            for fname, data in files.items():
                 try:
                     atomic_write_bytes(outdir / fname, data)
                 except OSError as exc:
