@@ -23,7 +23,7 @@ Device loop (issue 24): as a haptic device drives it, 1 kHz at 20 mm/s (0.02 mm 
 timed: p50 / p95 / p99 / max and a histogram, for the needle prepared (``Simulator.prepare``: the K^-1
 rows around the path read and its footprints precomputed before the loop) and, as the baseline in the
 same run, not prepared (the rows read at first contact, every footprint integrated in the loop); on the
-sample, its finer mesh and a ~5,000-node bundle (the box meshed at 6 mm throughout).  The
+sample, its finer mesh and a ~5,000-node bundle (the box meshed at 5.8 mm throughout).  The
 machine's noise beside it: a fixed numpy kernel (a 48 x 48 solve, about the working system's size)
 timed after every step, whose own p99 and max say how much of a step's tail is the machine's.  One
 BLAS thread, as :mod:`brachyprep.runtime.device` runs; the garbage collector left on (the device loop
@@ -44,9 +44,9 @@ from brachyprep.benchmarks.common import machine_info, table
 
 #: (label, prostate element size, box element size, box far element size) in mm; None keeps the sample's.
 MESHES = [("default", None, None, None), ("fine", 4.0, 7.0, None), ("finer", 4.0, 6.3, None)]
-#: The device loop's bundles: the sample, its finer mesh, and a ~5,000-node one (the box meshed at 6 mm
-#: throughout, not graded to 40 mm: 4,592 nodes, ~2 min of K^-1).
-LOOP_MESHES = [MESHES[0], MESHES[2], ("5k", 4.0, 6.0, 6.0)]
+#: The device loop's bundles: the sample, its finer mesh, and a ~5,000-node one (the box meshed at 5.8 mm
+#: throughout, not graded to 40 mm; 6 mm gave 4,592 nodes; a few minutes of K^-1).
+LOOP_MESHES = [MESHES[0], MESHES[2], ("5k", 4.0, 5.8, 5.8)]
 
 
 def _bundle(tmp: Path, label: str, prostate: float | None, box: float | None, far: float | None = None) -> Path:

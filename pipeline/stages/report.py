@@ -161,16 +161,7 @@ def _render(points: np.ndarray, interfaces: dict[str, np.ndarray], box: np.ndarr
         )
     pl.add_legend()
     pl.camera_position = "iso"
-    img = pl.screenshot(return_img=True)
-    pl.close()
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    buf = io.BytesIO()
-    plt.imsave(buf, img, format="png")
-    return base64.b64encode(buf.getvalue()).decode()
+    return _image(pl)
 
 
 def _targets() -> dict:
