@@ -45,7 +45,7 @@ from brachyprep.benchmarks.common import machine_info, table
 #: (label, prostate element size, box element size, box far element size) in mm; None keeps the sample's.
 MESHES = [("default", None, None, None), ("fine", 4.0, 7.0, None), ("finer", 4.0, 6.3, None)]
 #: The device loop's bundles: the sample, its finer mesh, and a ~5,000-node one (the box meshed at 5.8 mm
-#: throughout, not graded to 40 mm; 6 mm gave 4,592 nodes; a few minutes of K^-1).
+#: throughout, not graded to 40 mm: 4,997 nodes; 6 mm gave 4,592; a few minutes of K^-1).
 LOOP_MESHES = [MESHES[0], MESHES[2], ("5k", 4.0, 5.8, 5.8)]
 
 
