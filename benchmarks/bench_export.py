@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from brachyprep.benchmarks.common import machine_info, table
+from brachyprep.benchmarks.common import machine_info, rtstruct_points, table
 
 FORMATS = (("vtu", ".vtu"), ("msh", ".msh"), ("msh22", ".msh"), ("inp", ".inp"), ("mesh", ".mesh"), ("sofa", ".scn"))
 
@@ -79,25 +79,6 @@ def _check(b, fmt: str, path: Path) -> bool:
     return bool(np.allclose(m.points, pts) and region_ok and np.array_equal(held, fixed))
 
 
-def _rtstruct_points(patient: Path, aliases: tuple[str, ...]) -> np.ndarray | None:
-    import pydicom
-
-    for f in sorted(patient.rglob("*")):
-        if not f.is_file():
-            continue
-        try:
-            ds = pydicom.dcmread(f, stop_before_pixels=True)
-        except Exception:  # noqa: BLE001 - not DICOM
-            continue
-        if ds.get("Modality") != "RTSTRUCT":
-            continue
-        names = {int(r.ROINumber): str(r.ROIName).lower() for r in ds.StructureSetROISequence}
-        for rc in ds.ROIContourSequence:
-            if names.get(int(rc.ReferencedROINumber)) in aliases:
-                return np.concatenate([np.asarray(c.ContourData, float).reshape(-1, 3) for c in rc.ContourSequence])
-    return None
-
-
 def _case(name: str, patient: Path, out: Path, work: Path, scene: Path | None, overrides=None, aliases=("prostate",)):
     from scipy.spatial import cKDTree
 
@@ -122,7 +103,7 @@ def _case(name: str, patient: Path, out: Path, work: Path, scene: Path | None, o
         t0 = time.perf_counter()
         export_bundle(b, "slicer", work / "slicer", force=True)
         dt = time.perf_counter() - t0
-        contour = _rtstruct_points(patient, aliases)
+        contour = rtstruct_points(patient, aliases)
         surf = work / "slicer" / "prostate.vtp"
         if contour is not None and surf.exists():
             import pyvista as pv

@@ -10,6 +10,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 __all__ = ["machine", "machine_info", "median_time", "table"]
 
 #: The packages a benchmark script names in its header line.
@@ -73,3 +75,25 @@ def emit(headers: list, rows: list, results: dict, json_path: Path | None) -> No
     print(table(headers, rows))
     if json_path is not None:
         json_path.write_text(json.dumps(results, indent=1, sort_keys=True) + "\n")
+
+
+def rtstruct_points(patient: Path, names: Sequence[str]) -> np.ndarray | None:
+    """(m, 3) DICOM patient (LPS) mm: every ContourData point of the first ROI whose name (lower case) is
+    one of ``names``, read straight from the RTSTRUCT under ``patient`` with pydicom (not through
+    brachyprep's extraction: an independent check of where exported geometry lands); None if none."""
+    import pydicom
+
+    for f in sorted(Path(patient).rglob("*")):
+        if not f.is_file():
+            continue
+        try:
+            ds = pydicom.dcmread(f, stop_before_pixels=True)
+        except Exception:  # noqa: BLE001 - not a DICOM file
+            continue
+        if ds.get("Modality") != "RTSTRUCT":
+            continue
+        roi = {int(r.ROINumber): str(r.ROIName).lower() for r in ds.StructureSetROISequence}
+        for rc in ds.ROIContourSequence:
+            if roi.get(int(rc.ReferencedROINumber)) in names:
+                return np.concatenate([np.asarray(c.ContourData, float).reshape(-1, 3) for c in rc.ContourSequence])
+    return None

@@ -46,6 +46,7 @@ import numpy as np
 from brachyprep.pipeline.engine.fsutil import atomic_path
 from brachyprep.runtime.bundle import Bundle, bundle_path, open_bundle
 from brachyprep.runtime.errors import ConfigError, OutputError
+from brachyprep.runtime.geometry import signed_volumes
 
 __all__ = ["FORMATS", "ExportResult", "export_bundle"]
 
@@ -257,7 +258,7 @@ def _write_medit(m: _Mesh, path: Path) -> None:
 def _write_sofa(m: _Mesh, path: Path, mesh_name: str) -> None:
     """The scene: one MechanicalObject on the loaded mesh; per region a child node with a topology of
     that region's tets (indices into the loaded mesh) and its TetrahedronFEMForceField."""
-    vol = _volumes(m.points, m.cells[:, :4])
+    vol = np.abs(signed_volumes(m.points, m.cells[:, :4]))
     mass = float(vol.sum()) * SOFA_DENSITY
     out = [
         '<?xml version="1.0"?>',
@@ -298,11 +299,6 @@ def _write_sofa(m: _Mesh, path: Path, mesh_name: str) -> None:
         ]
     out += ["  </Node>", "</Node>", ""]
     path.write_text("\n".join(out), encoding="utf-8")
-
-
-def _volumes(p: np.ndarray, t: np.ndarray) -> np.ndarray:
-    a, b_, c, d = (p[t[:, i]] for i in range(4))
-    return np.abs(np.einsum("ij,ij->i", np.cross(b_ - a, c - a), d - a)) / 6.0
 
 
 def _write_slicer(b: Bundle, m: _Mesh, folder: Path) -> list[Path]:

@@ -318,18 +318,29 @@ class _ContactSet:
         # the first image past the interface falls within one step of it: aim at half a step past
         self._cross_due = x + (hi + 0.5 * step) * u
 
-    def _look_ahead_at(self: Simulator, at: np.ndarray) -> None:
-        """Make the predicted crossing's point (footprint and K^-1 row) now, within the step's budget."""
+    def _ahead_fits(self: Simulator) -> bool:
+        """Whether making a point ahead (as long as the last one took) fits in this step's budget."""
+        return self._deadline is None or time.perf_counter() + self._ahead_seconds <= self._deadline
+
+    def _ahead_point(self: Simulator, at: np.ndarray) -> Contact | None:
+        """A contact point at ``at`` (3,) mm with its footprint and K^-1 row made now, timed for
+        :meth:`_ahead_fits`; None if no footprint load falls on a stored node there."""
         t0 = time.perf_counter()
-        if self._deadline is not None and t0 + self._ahead_seconds > self._deadline:
-            return  # would not fit in this step's budget: a later step predicts it again
         fp = self._footprint(at)
         if fp is None:
-            return
+            return None
         ahead = Contact(node=-1, rest=at, s=0.0, footprint=fp)
         self._point_row(ahead)
-        self._ahead_cross = ahead
         self._ahead_seconds = time.perf_counter() - t0
+        return ahead
+
+    def _look_ahead_at(self: Simulator, at: np.ndarray) -> None:
+        """Make the predicted crossing's point (footprint and K^-1 row) now, within the step's budget."""
+        if not self._ahead_fits():
+            return  # would not fit in this step's budget: a later step predicts it again
+        made = self._ahead_point(at)
+        if made is not None:
+            self._ahead_cross = made
 
     def _look_ahead(self: Simulator, x: np.ndarray) -> None:
         """At the end of a step that added nothing, make the next point's footprint and K^-1 row where it will join
@@ -344,17 +355,9 @@ class _ContactSet:
             and float(np.linalg.norm(self._ahead.rest - at)) <= tol.footprint_recentre * self.sigma
         ):
             return
-        t0 = time.perf_counter()
-        if self._deadline is not None and t0 + self._ahead_seconds > self._deadline:
+        if not self._ahead_fits():
             return  # would not fit in this step's budget: a later step makes it
-        fp = self._footprint(at)
-        if fp is None:
-            self._ahead = None
-            return
-        ahead = Contact(node=-1, rest=at, s=0.0, footprint=fp)
-        self._point_row(ahead)
-        self._ahead = ahead
-        self._ahead_seconds = time.perf_counter() - t0
+        self._ahead = self._ahead_point(at)
 
     def _grow_compliance(self: Simulator) -> None:
         """The condensed compliance with the footprint point just added (the last contact): its row and

@@ -10,6 +10,7 @@ import meshio
 import numpy as np
 import pytest
 
+from brachyprep.benchmarks.common import rtstruct_points
 from brachyprep.cli.main import main
 from brachyprep.pipeline.export import FLIP4, FLIP10, export_bundle
 from brachyprep.runtime.errors import ConfigError, OutputError
@@ -133,23 +134,6 @@ def test_the_sofa_scene_is_well_formed_and_refers_to_the_mesh_regions_and_fixed_
         assert f.get("mstate") == "@../dofs"
 
 
-def _rtstruct_points(sample_dir, roi_alias: str) -> np.ndarray:
-    """(m, 3) LPS mm: every ContourData point of the ROI named like ``roi_alias`` in the sample's RTSTRUCT."""
-    import pydicom
-
-    for f in sorted(sample_dir.iterdir()):
-        try:
-            ds = pydicom.dcmread(f, stop_before_pixels=True)
-        except Exception:  # noqa: BLE001 - not a DICOM file
-            continue
-        if ds.get("Modality") != "RTSTRUCT":
-            continue
-        number = next(int(r.ROINumber) for r in ds.StructureSetROISequence if r.ROIName.lower() == roi_alias)
-        rc = next(r for r in ds.ROIContourSequence if int(r.ReferencedROINumber) == number)
-        return np.concatenate([np.asarray(c.ContourData, float).reshape(-1, 3) for c in rc.ContourSequence])
-    raise AssertionError("no RTSTRUCT in the sample")
-
-
 def test_slicer_surfaces_lie_on_the_rtstruct_contours_in_the_patient_frame(bundle, tmp_path):
     import pyvista as pv
     from scipy.spatial import cKDTree
@@ -163,7 +147,8 @@ def test_slicer_surfaces_lie_on_the_rtstruct_contours_in_the_patient_frame(bundl
     assert {"prostate.vtp", "prostate.stl", "volume.vtu"} <= names and all(p.exists() for p in res.files)
     assert "SPACE=LPS" in (tmp_path / "slicer" / "prostate.stl").read_text().splitlines()[0]
     surf = pv.read(tmp_path / "slicer" / "prostate.vtp")
-    contour = _rtstruct_points(sample_dir(), "prostate")
+    contour = rtstruct_points(sample_dir(), ["prostate"])
+    assert contour is not None
     d, _ = cKDTree(contour).query(np.asarray(surf.points))
     # the kept surface's vertices are the culled contour nodes: they land back on the RTSTRUCT's points
     # (the tiling's few cap vertices close the ends and are not contour points)
