@@ -138,8 +138,11 @@ class Tolerances:
     #: they nearly touch are moved across it, this far beyond it (mm).
     arrangement_wedge: float = 0.3
     arrangement_cross: float = 0.5
+    #: Where gmsh cannot mesh the arrangement at all (a moved vertex lands on a cut curve: 0.003 mm edges no
+    #: collapse may remove), it is made again with each of these crossing distances in turn (mm).
+    arrangement_cross_retries: tuple[float, ...] = (1.0, 0.25)
     #: A nested structure out of its container by less than this (mm) only grazes it: it is pulled inside.
-    arrangement_graze: float = 0.5
+    arrangement_graze: float = 1.0
     #: Default probe axis below the image's bottom edge when nothing else places it (mm).
     probe_below_image: float = 10.0
     #: Stiffness ratios between regions above this are warned about (conditioning).

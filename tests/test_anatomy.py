@@ -80,9 +80,10 @@ EXPECTED = {
     "bladder_touching": "ok",  # shared contact patch: MMG (seed 2 keeps 1 tet at its rim)
     "noisy": "ok",
     "oblique": "ok",
-    "tiny_gland": "poor",  # 7 mm elements in a 16 mm gland whose urethra leaves it at apex and base: 128 poor
+    "tiny_gland": "ok",  # its urethra 0.1-0.3 mm inside the capsule and out at apex and base: the film is pulled
+    # open (arrangement.close_wedges; 128 poor tets before)
     "huge_gland": "ok",
-    "tiny_gland_urethra_out": "poor",  # the urethra runs along the capsule and out of it: 211 poor
+    "tiny_gland_urethra_out": "poor",  # the urethra runs along the capsule and out of it: 77 poor (211 before)
 }
 
 
@@ -118,9 +119,14 @@ def test_each_variation_builds_end_to_end_as_the_bench_says(tmp_path, variation)
         assert (r.outdir / BUNDLE_FILE_NAME).is_file()
         rep = r.artifacts["mesh"].surface_report
         assert ("arrangement" in rep) == (variation in SHARED), variation
-        if variation in SHARED:  # the drawn volumes survive the arrangement (the precedence takes overlaps)
-            changes = {n: v["change_pct"] for n, v in rep["regions"].items() if "change_pct" in v}
-            assert abs(changes["prostate"]) < 20.0 and all(abs(v) < 5.0 for n, v in changes.items() if n != "prostate")
+        # the drawn volumes survive the arrangement (the precedence takes overlaps; the prostate's structure
+        # volume holds its urethra): the gland's within 1 %, the others' within 5 %, but a urethra pulled in off
+        # the capsule it runs along (tiny_gland_urethra_out: -15 %)
+        assert ("structure_mm3" in rep["regions"]["prostate"]) == ("urethra" in rep["regions"])
+        changes = {n: v["change_pct"] for n, v in rep["regions"].items() if "change_pct" in v}
+        assert abs(changes["prostate"]) < 1.0, changes
+        for n, v in changes.items():
+            assert abs(v) < (20.0 if (n, variation) == ("urethra", "tiny_gland_urethra_out") else 5.0), (n, changes)
     assert outcome == EXPECTED[variation], detail
 
 
@@ -136,3 +142,20 @@ def test_the_same_contours_mesh_to_the_same_arrays_whatever_the_folder(tmp_path)
     a, b = meshes
     assert np.array_equal(a.points, b.points) and np.array_equal(a.tets, b.tets)
     assert np.array_equal(a.region, b.region)
+
+
+@pytest.mark.slow
+def test_a_touching_bladder_gmsh_cannot_mesh_is_arranged_again_with_another_crossing(tmp_path):
+    """Seed 3's bladder: with the vertices moved 0.5 mm across the contact, one landed 0.003 mm from a cut curve
+    (an edge no collapse may remove) and gmsh's front and Delaunay both failed: the build stopped with a mesher
+    error.  The arrangement is made again with the next crossing distance and meshes."""
+    from brachyprep.pipeline.geometry import quality
+    from brachyprep.runtime.tolerances import tol
+
+    patient = anatomy_patient(tmp_path / "p", "bladder_touching", seed=3)
+    m = build(patient, outdir=tmp_path / "out", until="mesh").artifacts["mesh"]
+    rep = m.surface_report
+    assert [r["cross_mm"] for r in rep["arrangement_retries"]] == [tol.arrangement_cross]
+    assert rep["arrangement_cross_mm"] == tol.arrangement_cross_retries[0]
+    q = quality.metrics(m.points, m.tets)
+    assert int(quality.outside_targets(q).sum()) <= 1 and q["min_dihedral"].min() > 12.0

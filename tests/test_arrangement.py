@@ -130,3 +130,44 @@ def test_a_bladder_pressed_into_the_gland_meshes_conforming_with_both_volumes(tm
     ref = _region_volumes(arr)
     assert vol[region == 1].sum() == pytest.approx(ref["prostate"], rel=1e-6)
     assert vol[region == 2].sum() == pytest.approx(ref["bladder"], rel=1e-6)
+
+
+@pytest.mark.parametrize("offset", [0.2, -0.8])
+def test_a_urethra_grazing_its_capsule_from_either_side_is_pulled_in_to_the_structure_gap(offset):
+    """A small gland's urethra runs 0.1-0.3 mm inside its capsule, or out of it by less than a millimetre: the
+    film of prostate between them (or of urethra outside) had 96 tets of 1-5 deg.  Its vertices within that band
+    are pulled in to tol.min_structure_gap; the rest of the tube stays where it was drawn."""
+    from brachyprep.runtime.tolerances import tol
+
+    tv, tf = _tube(radius=3.0, z0=-4.0, z1=4.0, planes=5)
+    for _ in range(3):  # move it along x until its nearest vertex lies `offset` mm inside the capsule
+        d0 = surfcheck.clearance_inside(tv, GLAND.vertices, GLAND.faces)
+        tv = tv + [d0.min() - offset, 0.0, 0.0]
+    d0 = surfcheck.clearance_inside(tv, GLAND.vertices, GLAND.faces)
+    assert d0.min() == pytest.approx(offset, abs=0.05)
+    surfs, _ = arrangement.close_wedges(
+        [("prostate", GLAND.vertices, GLAND.faces), ("urethra", tv, tf)], {"urethra": "prostate"}, {}
+    )
+    v = surfs[1][1]
+    d1 = surfcheck.clearance_inside(v, GLAND.vertices, GLAND.faces)
+    band = (d0 > -tol.arrangement_graze) & (d0 < tol.min_structure_gap)
+    assert band.sum() >= 2 and d1.min() > 0.9 * tol.min_structure_gap
+    assert np.allclose(v[~band], tv[~band])  # only the band moved
+    assert np.linalg.norm(v - tv, axis=1).max() <= tol.min_structure_gap - d0.min() + 1e-6
+
+
+def test_a_urethra_well_out_of_its_capsule_keeps_its_exit():
+    from brachyprep.runtime.tolerances import tol
+
+    tv, tf = _tube(radius=3.0, z0=-4.0, z1=4.0, planes=5)
+    for _ in range(3):  # 2.5 mm out
+        d0 = surfcheck.clearance_inside(tv, GLAND.vertices, GLAND.faces)
+        tv = tv + [d0.min() + 2.5, 0.0, 0.0]
+    d0 = surfcheck.clearance_inside(tv, GLAND.vertices, GLAND.faces)
+    surfs, _ = arrangement.close_wedges(
+        [("prostate", GLAND.vertices, GLAND.faces), ("urethra", tv, tf)], {"urethra": "prostate"}, {}
+    )
+    v = surfs[1][1]
+    far = d0 <= -tol.arrangement_graze
+    assert far.sum() >= 3 and np.allclose(v[far], tv[far])
+    assert surfcheck.clearance_inside(v, GLAND.vertices, GLAND.faces).min() < -2.0

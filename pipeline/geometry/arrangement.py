@@ -622,33 +622,44 @@ def close_wedges(
     surfaces: Sequence[tuple[str, np.ndarray, np.ndarray]],
     inside: dict[str, str],
     reach: dict[str, float],
+    cross: float | None = None,
 ) -> tuple[list[tuple[str, np.ndarray, np.ndarray]], dict]:
-    """Move the vertices that make thin wedges across the surface they nearly touch.
+    """Move the vertices that make thin wedges or films across the surface they nearly touch.
 
     Where a bladder rests on the prostate, the two tiled surfaces run within a fraction of a millimetre of
     each other around the contact (gmsh then finds overlapping facets) or part at a grazing angle (a wedge
     of tissue a few degrees wide, every tet in it that flat).  For each pair of structures that touch or
-    overlap (not a nested pair: a urethra leaving the gland is measured to mesh best untouched), every
-    vertex of either that lies outside the other within ``min(reach)`` mm of its surface is moved across
-    it, to ``tol.arrangement_cross`` mm beyond its closest point: the contact patch grows by that band,
-    and the scene's precedence decides which region the overlap becomes.  Returns the new surfaces and,
+    overlap (not a nested pair, nor a nested structure wholly inside its container), every vertex of either
+    that lies outside the other within ``min(reach)`` mm of its surface is moved across it, to ``cross`` mm
+    (default ``tol.arrangement_cross``) beyond its closest point: the contact patch grows by that band, and
+    the scene's precedence decides which region the overlap becomes.  A nested structure's vertices that
+    graze its container (see the first loop) are pulled inside it instead.  Returns the new surfaces and,
     per structure, the vertices moved and the largest move (mm).
     """
+    cross = tol.arrangement_cross if cross is None else cross
     out = [(n, np.asarray(v, float).copy(), np.asarray(f)) for n, v, f in surfaces]
     idx = {n: i for i, (n, _, _) in enumerate(out)}
     mans = [surfcheck.to_manifold(v, f) for _, v, f in out]
     report: dict[str, dict] = {}
+
+    def wholly_in(n: str) -> bool:
+        v_, (ov_, of_) = out[idx[n]][1], out[idx[inside[n]]][1:]
+        return bool(surfcheck.clearance_inside(v_, ov_, of_).min() > 0.0)
+
     for inner, outer in inside.items():
-        # A nested structure that only grazes its container (out by less than tol.arrangement_graze, a
-        # urethra drawn against the capsule) is pulled in to tol.min_structure_gap instead: a contact that
-        # thin has no tets of its own on either side.
+        # A nested structure's vertices that graze its container's surface (out of it by less than
+        # tol.arrangement_graze, or inside it by less than tol.min_structure_gap: a urethra drawn against
+        # the capsule, or running along it in a small gland) are pulled in to tol.min_structure_gap: a layer
+        # or contact that thin has no tets of its own on either side (a 0.1-0.3 mm film of prostate between
+        # a small gland's urethra and its capsule was 96 tets of 1-5 deg).  Vertices further out (a urethra
+        # that leaves the gland) stay: the two surfaces then cross steeply.
         if inner not in idx or outer not in idx:
             continue
         v, (ov, of) = out[idx[inner]][1], out[idx[outer]][1:]
         d = surfcheck.clearance_inside(v, ov, of)  # > 0 inside the container
-        if d.min() > tol.touch_gap or d.min() < -tol.arrangement_graze:
+        near = (d > -tol.arrangement_graze) & (d < tol.min_structure_gap)
+        if not near.any():
             continue
-        near = d < tol.min_structure_gap
         cp, nrm = _closest(v[near], ov, of)
         new = cp - tol.min_structure_gap * nrm
         moved = np.linalg.norm(new - v[near], axis=1)
@@ -660,6 +671,11 @@ def close_wedges(
         )
     for a, b in itertools.combinations([n for n, _, _ in out], 2):
         if inside.get(b) == a or inside.get(a) == b:
+            continue
+        if any(n in inside and inside[n] in idx and wholly_in(n) for n in (a, b)):
+            # a nested structure wholly inside its container meets the others through it: moving its vertices
+            # too (a urethra near a bladder that touches the gland's base) cut 0.01-mm slivers out of the
+            # container's contact patch (a generated touching bladder did not mesh)
             continue
         ma, mb = mans[idx[a]], mans[idx[b]]
         if (ma ^ mb).volume() <= tol.overlap_volume and ma.min_gap(mb, tol.gap_search) > tol.touch_gap:
@@ -673,7 +689,7 @@ def close_wedges(
             cp, _ = _closest(v[near], ov, of)
             step = cp - v[near]
             step /= np.maximum(np.linalg.norm(step, axis=1, keepdims=True), 1e-300)
-            new = cp + tol.arrangement_cross * step
+            new = cp + cross * step
             moved = np.linalg.norm(new - v[near], axis=1)
             v[near] = new
             mans[idx[mover]] = surfcheck.to_manifold(v, out[idx[mover]][2])

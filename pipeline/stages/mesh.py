@@ -306,13 +306,16 @@ def _arrange(
     inside: dict[str, str],
     leaves: dict[str, str],
     sizes: list[float],
+    cross: float | None = None,
 ) -> tuple[arrangement.Arrangement, dict, dict]:
     """The shared-interface arrangement of structures that touch, overlap or leave their container, its
-    wedges closed and its slivers mended (``sizes``: element size per region, box first, mm)."""
+    wedges closed (vertices moved ``cross`` mm across: :func:`arrangement.close_wedges`) and its slivers
+    mended (``sizes``: element size per region, box first, mm)."""
     surfs, moved = arrangement.close_wedges(
         [(n, v, f) for n, (v, f) in zip(names, tiled)],
         inside,
         {n: tol.arrangement_wedge * sizes[1 + i] for i, n in enumerate(names)},
+        cross=cross,
     )
     arr = arrangement.arrange(surfs, inside, leaves)
     arr, slivers = arrangement.clean(arr, sizes)
@@ -353,19 +356,35 @@ def _complex(
 
 
 def _region_volumes(
-    points: np.ndarray, tets: np.ndarray, region: np.ndarray, names: tuple[str, ...], surfaces: SurfaceSet
+    points: np.ndarray,
+    tets: np.ndarray,
+    region: np.ndarray,
+    names: tuple[str, ...],
+    surfaces: SurfaceSet,
+    inside: dict[str, str],
 ) -> dict:
-    """Each region's meshed volume (mm^3) against its structure's tiled surface, as drawn (before any
-    clipping or cut): the change is what the surfaces' chords and the scene's precedence took away."""
+    """Each region's meshed volume (mm^3) and its structure's against the structure's tiled surface, as drawn
+    (before any clipping or cut): the change is what the surfaces' chords, the arrangement's moves and the
+    scene's precedence took away.  A container's structure volume counts the structures nested in it where
+    they lie inside its drawn surface (the prostate's holds its urethra: its region alone is 2-16 % less)."""
     vol = np.abs(signed_volumes(points, tets))
     drawn = {s.name: s for s in (surfaces.unresolved or surfaces.surfaces)}
+    centroids = points[tets].mean(axis=1)
     out = {}
     for i, n in enumerate(names):
         v = float(vol[region == i].sum())
         out[n] = {"volume_mm3": v}
-        if n in drawn:
-            v0 = abs(surfcheck.volume(drawn[n].vertices, drawn[n].faces))
-            out[n].update(tiled_mm3=v0, change_pct=100.0 * (v - v0) / v0)
+        if n not in drawn:
+            continue
+        s = drawn[n]
+        v0 = abs(surfcheck.volume(s.vertices, s.faces))
+        nested = [names.index(m) for m, c in inside.items() if c == n and m in names]
+        sel = np.isin(region, nested)
+        if sel.any():
+            within = surfcheck.clearance_inside(centroids[sel], s.vertices, s.faces) > 0.0
+            v += float(vol[sel][within].sum())
+            out[n]["structure_mm3"] = v
+        out[n].update(tiled_mm3=v0, change_pct=100.0 * (v - v0) / v0)
     return out
 
 
@@ -464,7 +483,7 @@ def _corridor(surfaces: SurfaceSet, cfg: MeshConfig, placement: TemplatePlacemen
     return corridor, {"holes": sorted(holes), "size_mm": corridor.size, "reach_mm": corridor.reach}
 
 
-@register_stage("mesh", inputs=("tile", "template"), configure=configure, version="7")
+@register_stage("mesh", inputs=("tile", "template"), configure=configure, version="8")
 def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) -> MeshResult:
     """Conforming tetrahedral mesh of the box and every scene structure (gmsh advancing front)."""
     t0 = time.perf_counter()
@@ -499,21 +518,20 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
             )
         surf_list.append(new)
     arr = None
-    if arranged:
+
+    def arrange(cross: float) -> None:
+        nonlocal arr
         arr, report["arrangement_moves"], report["arrangement_slivers"] = _arrange(
-            names, surf_list[1:], inside, dict(cfg.leaves), [cfg.box_size] + [sizes[n] for n in names]
+            names, surf_list[1:], inside, dict(cfg.leaves), [cfg.box_size] + [sizes[n] for n in names], cross
         )
-        for n, mv in report["arrangement_moves"].items():
-            warnings.append(
-                f"structure '{n}': {mv['vertices_moved']} vertices moved by up to {mv['max_move_mm']:.2f} mm where it "
-                "touches or grazes another structure, so that the two share one interface (mesh summary: "
-                "arrangement_moves)"
-            )
         label = ("box", *names)
         report["arrangement"] = [
             {"on": p.origin, "inside": label[p.inner], "outside": label[p.outer], "triangles": int(len(p.tris))}
             for p in arr.patches
         ]
+
+    if arranged:
+        arrange(tol.arrangement_cross)
     volumes = [gmshio.VolumeSpec("box", 0, tuple(1 + i for i, n in enumerate(names) if n not in inside), cfg.box_size)]
     for i, n in enumerate(names):
         volumes.append(
@@ -604,21 +622,44 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
         mmg_surfaces.append((arr2, box_tris))
         return mesh_, rep_, arr2, info
 
-    try:
-        raw = first_mesh(cfg.algorithm)
-        primary_failed = None
-        first_algorithm = cfg.algorithm
-    except MeshingError as e:
-        if cfg.fallback in ("none", cfg.algorithm):
-            raise _mesher_failure(surfaces, [cfg.algorithm], e) from None
-        log.info("mesh: %s failed (%s); trying %s", cfg.algorithm, e.message, cfg.fallback)
-        try:
-            raw = first_mesh(cfg.fallback)
-        except MeshingError as e2:
-            raise _mesher_failure(surfaces, [cfg.algorithm, cfg.fallback], e2) from None
-        primary_failed = e.message
-        first_algorithm = cfg.fallback
-        report["fallback"] = {"algorithm": cfg.fallback, "kept": True, cfg.algorithm + "_failed": e.message}
+    # gmsh on the first algorithm, then the fallback; where both fail on an arrangement, the arrangement is made
+    # again with the next crossing distance (tol.arrangement_cross_retries) and both are tried on it
+    crossings = [tol.arrangement_cross, *(tol.arrangement_cross_retries if arranged else ())]
+    last_error = MeshingError("no mesher was run")
+    for attempt, cross in enumerate(crossings):
+        if attempt:
+            log.info("mesh: no mesh of the arrangement; making it again with a %g mm crossing", cross)
+            arrange(cross)
+        tried = [cfg.algorithm] if cfg.fallback in ("none", cfg.algorithm) else [cfg.algorithm, cfg.fallback]
+        failed: list[str] = []
+        raw = None
+        for algorithm in tried:
+            try:
+                raw = first_mesh(algorithm)
+                break
+            except MeshingError as e:
+                log.info("mesh: %s failed (%s)", algorithm, e.message)
+                failed.append(e.message)
+                last_error = e
+        if raw is not None:
+            break
+        if attempt + 1 == len(crossings):
+            raise _mesher_failure(surfaces, tried, last_error) from None
+        report.setdefault("arrangement_retries", []).append({"cross_mm": cross, "failed": failed[-1]})
+    first_algorithm = algorithm
+    if arranged:
+        report["arrangement_cross_mm"] = cross
+    primary_failed = None
+    if failed:  # the first algorithm failed, its fallback meshed
+        primary_failed = failed[0]
+        report["fallback"] = {"algorithm": cfg.fallback, "kept": True, cfg.algorithm + "_failed": failed[0]}
+    if arranged:
+        for n, mv in report["arrangement_moves"].items():
+            warnings.append(
+                f"structure '{n}': {mv['vertices_moved']} vertices moved by up to {mv['max_move_mm']:.2f} mm where it "
+                "touches or grazes another structure, so that the two share one interface (mesh summary: "
+                "arrangement_moves)"
+            )
 
     # The chain, each link tried only while poor tets are left, the best mesh kept (fewer poor tets, then the
     # larger minimum dihedral): gmsh + repair -> the fallback algorithm + repair -> MMG + gmsh + repair ->
@@ -786,7 +827,7 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
                 "hausdorff_mm"
             ]
             report["adapt"]["surfaces"][n] = dev
-    report["regions"] = _region_volumes(pts, tets, region, ("box",) + tuple(names), surfaces)
+    report["regions"] = _region_volumes(pts, tets, region, ("box",) + tuple(names), surfaces, inside)
     materials = dict(cfg.materials)
     region_names = ("box",) + tuple(names)
     fixed, report["support"] = fixed_nodes(pts, interfaces, box, cfg, names[0], tets, region, region_names)

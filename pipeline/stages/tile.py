@@ -684,7 +684,7 @@ def surface_files(result: SurfaceSet) -> dict[str, bytes]:
     }
 
 
-@register_stage("tile", inputs=("cull",), configure=configure, version="3", outputs=surface_files)
+@register_stage("tile", inputs=("cull",), configure=configure, version="4", outputs=surface_files)
 def tile(culled: CullResult, cfg: TileConfig) -> SurfaceSet:
     """Closed outward surfaces from the culled contours, consistent across structures, with accuracy."""
     warnings: list[str] = []
@@ -703,8 +703,10 @@ def tile(culled: CullResult, cfg: TileConfig) -> SurfaceSet:
         order.append(s.name)
     tiled = dict(surfaces)
     surfaces, consistency = _consistency(surfaces, order, cfg, warnings)
+    # the mesh stage arranges structures that touch, and a nested one that comes within tol.min_structure_gap of
+    # its container's surface (the film between them is pulled open there: arrangement.close_wedges)
     touching = any(
-        rep.get("min_gap_mm", np.inf) <= tol.touch_gap or rep.get("min_clearance_mm", np.inf) <= tol.touch_gap
+        rep.get("min_gap_mm", np.inf) <= tol.touch_gap or rep.get("min_clearance_mm", np.inf) < tol.min_structure_gap
         for rep in consistency.values()
     )
     accuracy = {}
