@@ -1,6 +1,6 @@
 """Everyday contour variations, built at the default scene: does each one mesh, and how well?
 
-    python benchmarks/bench_anatomy.py [--seeds 1,2] [--json benchmarks/results_anatomy.json] [--override JSON]
+    python benchmarks/bench_anatomy.py [--seeds 1,2,3] [--json benchmarks/results_anatomy.json] [--override JSON]
 
 Each patient comes from :func:`brachyprep.samples.synthetic.anatomy_patient` (a TRUS-like patient
 made independently of the committed sample: the urethra touching the capsule or running out of the

@@ -186,3 +186,52 @@ def test_the_touching_bladder_rim_mends_with_mmg_smoothing_the_creases(tmp_path)
     on_box = np.isclose(m.points, lo).any(axis=1) | np.isclose(m.points, hi).any(axis=1)
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     assert on_box.sum() > 8 and all(np.isclose(m.points, c).all(axis=1).any() for c in corners)  # box kept
+
+
+def _ring_tets(height: float, radius: float = 1.0):
+    th = np.radians([90.0, 210.0, 330.0])
+    ring = np.c_[radius * np.cos(th), radius * np.sin(th), np.zeros(3)]
+    return np.vstack([ring, [[0.0, 0.0, height], [0.0, 0.0, -height]]])
+
+
+def test_the_repair_flips_three_tets_around_a_long_edge_into_two_and_two_flat_ones_into_three():
+    """3-2: three tets around a 4 mm edge through a 1 mm ring have 152 deg at the ring's edges; the two on the
+    ring's face have 66-76 deg.  2-3: two flat tets on a 3.5 mm face (16.7 / 151 deg) become three around the
+    edge joining their apexes (33 / 120 deg).  Neither flip is undone, and none crosses a surface face."""
+    from brachyprep.pipeline.geometry import meshrepair
+
+    P = _ring_tets(2.0)
+    T, _ = right_handed(P, np.array([[0, 1, 3, 4], [1, 2, 3, 4], [2, 0, 3, 4]]))
+    assert quality.metrics(P, T)["max_dihedral"].max() > 150.0
+    old, new = meshrepair._flip_one(P, T, np.zeros(3, int), 0, set(), set())
+    assert sorted(old) == [0, 1, 2] and len(new) == 2
+    q = quality.metrics(P, new)
+    assert q["min_dihedral"].min() > 60.0 and q["max_dihedral"].max() < 80.0
+    assert np.isclose(np.abs(signed_volumes(P, new)).sum(), np.abs(signed_volumes(P, T)).sum())
+    assert meshrepair._flip_one(P, new, np.zeros(2, int), 0, set(), set()) is None
+    # the shared ring edge a surface edge: no 3-2 flip around it (every edge of the star is on the surface here)
+    edges = {(min(a, b), max(a, b)) for t in T for a in t for b in t if a != b}
+    assert meshrepair._flip_one(P, T, np.zeros(3, int), 0, edges, set()) is None
+
+    P = _ring_tets(0.3, radius=2.0)
+    T, _ = right_handed(P, np.array([[0, 1, 2, 3], [0, 1, 2, 4]]))
+    old, new = meshrepair._flip_one(P, T, np.zeros(2, int), 0, set(), set())
+    assert len(new) == 3 and quality.metrics(P, new)["min_dihedral"].min() > 33.0
+    assert np.all(signed_volumes(P, new) > 0)
+    assert meshrepair._flip_one(P, T, np.zeros(2, int), 0, set(), {(0, 1, 2)}) is None  # a surface face
+    assert meshrepair._flip_one(P, T, np.array([0, 1]), 0, set(), set()) is None  # two regions
+
+
+def test_a_node_on_a_rim_slides_along_the_rim_only():
+    """A node where three patches meet (a contact rim: each of its curve edges on three triangles) is pinned
+    for sliding within a surface but may slide along its curve, between its two curve neighbours, and stays on
+    the curve as it was handed in."""
+    from brachyprep.pipeline.geometry import meshrepair
+
+    # three half-planes (fans) meeting along the x axis: the curve 0-1-2 (nodes at x = 0, 1, 2)
+    P = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [1.0, 1, 0], [1.0, -0.5, 0.87], [1.0, -0.5, -0.87]])
+    tris = np.array([[0, 1, 3], [1, 2, 3], [0, 1, 4], [1, 2, 4], [0, 1, 5], [1, 2, 5]])
+    s = meshrepair._Slider(P, tris, np.zeros(0, np.int64))
+    assert not s.free[1] and s.curve[1] in ((0, 2), (2, 0)) and 0 not in s.curve  # 0 and 2: one curve edge
+    x = meshrepair._on_segments(np.array([1.4, 0.3, 0.2]), P[[0, 1]], P[[1, 2]])
+    assert np.allclose(x, [1.4, 0.0, 0.0])

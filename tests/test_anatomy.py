@@ -77,13 +77,13 @@ EXPECTED = {
     "uneven_spacing": "ok",
     "tiny_apex": "ok",
     "rectum_close": "ok",  # the rectum 1 mm behind the gland: MMG grades the gap
-    "bladder_touching": "ok",  # shared contact patch: MMG (seed 2 keeps 1 tet at its rim)
+    "bladder_touching": "ok",  # shared contact patch: MMG (seed 3 keeps 1 tet at its rim)
     "noisy": "ok",
     "oblique": "ok",
     "tiny_gland": "ok",  # its urethra 0.1-0.3 mm inside the capsule and out at apex and base: the film is pulled
     # open (arrangement.close_wedges; 128 poor tets before)
     "huge_gland": "ok",
-    "tiny_gland_urethra_out": "poor",  # the urethra runs along the capsule and out of it: 77 poor (211 before)
+    "tiny_gland_urethra_out": "poor",  # the urethra runs along the capsule and out of it: 76 poor (211 before)
 }
 
 

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from brachyprep.pipeline.geometry import quality, surfcheck
-from brachyprep.runtime.geometry import EDGES, right_handed
+from brachyprep.runtime.geometry import EDGES, right_handed, signed_volumes
 from brachyprep.runtime.tolerances import tol
 
 __all__ = ["RepairReport", "repair", "poor_count"]
@@ -49,6 +49,7 @@ class RepairReport:
     min_dihedral_after: float
     max_dihedral_before: float
     max_dihedral_after: float
+    flips: int = 0  # 2-3 and 3-2 flips
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -200,6 +201,65 @@ def _split_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: 
     return None
 
 
+def _oriented(P: np.ndarray, tets: list[list[int]]) -> np.ndarray | None:
+    """The tets (m, 4) with corners 3 and 4 swapped where needed to be right-handed, or None if one of them
+    is (nearly) flat (tol.degenerate_tet)."""
+    t = np.array(tets, np.int64)
+    v = signed_volumes(P, t)
+    scale = quality.edge_lengths(P, t).mean(axis=1) ** 3
+    if np.any(np.abs(v) <= tol.degenerate_tet * scale):
+        return None
+    t[v < 0, 2], t[v < 0, 3] = t[v < 0, 3], t[v < 0, 2].copy()
+    return t
+
+
+def _flip_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: set, surf_faces: set) -> tuple | None:
+    """The textbook topological flips around tet k, which move no node: a 2-3 flip of an interior face (the
+    two tets on it become three around the edge joining their apexes) or a 3-2 flip of an interior edge with
+    three tets around it (they become two on the face of the three other corners), within one region and
+    never across a surface face or edge.  gmsh's optimisers flip, but before the repair; after its moves and
+    splits (and on MMG's surfaces, where gmsh's optimiser never ran on the repaired tets) nothing flipped.
+    Returns (old tet indices, new tets (m, 4)) for the first flip that :func:`_improves` them, else None."""
+    tet = [int(v) for v in T[k]]
+    for i in range(4):  # 2-3: the face opposite corner i
+        face = [tet[j] for j in range(4) if j != i]
+        if tuple(sorted(face)) in surf_faces:
+            continue
+        share = np.nonzero(np.isin(T, face).sum(axis=1) == 3)[0]
+        share = share[share != k]
+        if len(share) != 1 or R[share[0]] != R[k]:
+            continue
+        j = int(share[0])
+        d, e = tet[i], int(next(v for v in T[j] if v not in face))
+        a, b, c = face
+        cand = [[a, b, d, e], [b, c, d, e], [c, a, d, e]]
+        vol = signed_volumes(P, np.array(cand, np.int64))
+        if not (np.all(vol > 0) or np.all(vol < 0)):
+            continue  # the edge d-e passes outside the face: no 2-3 flip
+        new = _oriented(P, cand)
+        old = np.array([k, j])
+        if new is not None and _improves(P, T[old], P, new):
+            return old, new
+    for e_ in range(6):  # 3-2: an edge with three tets around it
+        a, b = tet[EDGES[e_][0]], tet[EDGES[e_][1]]
+        if (min(a, b), max(a, b)) in surf_edges:
+            continue
+        star = np.nonzero(np.any(T == a, axis=1) & np.any(T == b, axis=1))[0]
+        if len(star) != 3 or np.any(R[star] != R[k]):
+            continue
+        ring = sorted(set(T[star].ravel().tolist()) - {a, b})
+        if len(ring) != 3:
+            continue
+        cand = [ring + [a], ring + [b]]
+        vol = signed_volumes(P, np.array(cand, np.int64))
+        if vol[0] * vol[1] >= 0:
+            continue  # a and b on one side of the ring's plane
+        new = _oriented(P, cand)
+        if new is not None and _improves(P, T[star], P, new):
+            return star, new
+    return None
+
+
 class _Slider:
     """Surface nodes that may slide within their surface (see module docstring): for each, the reference
     triangles it may move over (its two-ring on the surface handed in) and its tangent plane."""
@@ -232,6 +292,17 @@ class _Slider:
         self.free = np.zeros(len(P), bool)
         self.free[np.unique(tris)] = True
         self.free &= ~pinned
+        # a node on exactly two feature edges lies on a curve (a contact rim, where three patches meet, or a
+        # crease) and may slide along it, between its two neighbours on the curve; a junction stays
+        fe = ue[feature]
+        deg = np.bincount(fe.ravel(), minlength=len(P))
+        excluded = np.zeros(len(P), bool)
+        excluded[exclude] = True
+        self.curve: dict[int, tuple[int, int]] = {}
+        for v in np.nonzero((deg == 2) & ~excluded)[0]:
+            w = fe[np.any(fe == v, axis=1)].ravel()
+            w = w[w != v]
+            self.curve[int(v)] = (int(w[0]), int(w[1]))
         order = np.argsort(tris.ravel(), kind="stable")
         self._flat, self._starts = order // 3, np.searchsorted(tris.ravel()[order], np.arange(len(P) + 1))
 
@@ -250,10 +321,58 @@ class _Slider:
         return self.P0[self.tris[two]], np.stack([t1, np.cross(n, t1)])
 
 
+def _on_segments(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The closest point to x (3,) on the segments a[i]-b[i] (m, 3), mm."""
+    ab = b - a
+    t = np.clip(np.einsum("mi,mi->m", x - a, ab) / np.maximum(np.einsum("mi,mi->m", ab, ab), 1e-300), 0.0, 1.0)
+    c = a + t[:, None] * ab
+    return c[int(np.argmin(np.einsum("mi,mi->m", c - x, c - x)))]
+
+
+def _slide_on_curve(
+    P: np.ndarray, T: np.ndarray, v: int, slider: _Slider, budget: _Budget
+) -> tuple[int, np.ndarray] | None:
+    """Slide curve node v along its curve (the two segments to its curve neighbours as handed in)."""
+    w1, w2 = slider.curve[v]
+    a = slider.P0[[w1, v]]
+    b = slider.P0[[v, w2]]
+    t = slider.P0[w2] - slider.P0[w1]
+    t /= max(float(np.linalg.norm(t)), 1e-300)
+    star = T[np.any(T == v, axis=1)]
+    ids = np.unique(star)
+    local = np.searchsorted(ids, star)
+    P_loc = P[ids].copy()
+    iv = int(np.searchsorted(ids, v))
+    x_base = P[v].copy()
+
+    def place(y):
+        return _on_segments(x_base + y[0] * t, a, b)
+
+    def score(y):
+        P_loc[iv] = place(y)
+        return -_worst_of(P_loc[local])
+
+    y0 = np.zeros(1)
+    res = budget.minimize(score, y0, _simplex(y0, P[star]))
+    if res is not None and np.isfinite(res.fun):
+        x = place(res.x)
+        Q = P.copy()
+        Q[v] = x
+        if _improves(P, star, Q, star):
+            return v, x
+    return None
+
+
 def _slide_one(P: np.ndarray, T: np.ndarray, k: int, slider: _Slider, budget: _Budget) -> tuple[int, np.ndarray] | None:
-    """Slide one surface corner of tet k within its surface to where the worst tet around it is best."""
+    """Slide one surface corner of tet k within its surface (or a curve node along its curve) to where the
+    worst tet around it is best."""
     for v in T[k]:
         v = int(v)
+        if v in slider.curve:
+            move = _slide_on_curve(P, T, v, slider, budget)
+            if move is not None:
+                return move
+            continue
         if v >= len(slider.free) or not slider.free[v]:
             continue
         ref, tang = slider.chart(v)
@@ -389,6 +508,8 @@ def repair(
         for a, b in ((0, 1), (1, 2), (2, 0)):
             e = np.sort(np.asarray(tri)[:, [a, b]], axis=1)
             surf_edges.update(map(tuple, e.tolist()))
+    surf_faces = {tuple(sorted(map(int, t))) for tri in all_tris for t in np.asarray(tri)}
+    flips = 0
     slider = (
         _Slider(P, np.concatenate([np.asarray(t, np.int64) for t in surface_tris]), on_box)
         if slide and surface_tris
@@ -416,6 +537,17 @@ def repair(
                 hopeless[star] = False
                 moved += 1
                 continue
+        flip = _flip_one(P, T, R, k, surf_edges, surf_faces)
+        if flip is not None:
+            old_, new_ = flip
+            keep = np.ones(len(T), bool)
+            keep[old_] = False
+            T = np.concatenate([T[keep], new_])
+            R = np.concatenate([R[keep], np.full(len(new_), R[old_[0]])])
+            badv = np.concatenate([badv[keep], _badness(P, new_)])
+            hopeless = np.concatenate([hopeless[keep], np.zeros(len(new_), bool)])
+            flips += 1
+            continue
         split = _split_one(P, T, R, k, surf_edges, budget) if added < max_nodes else None
         if split is None and slide and added < max_nodes:
             split = _insert_one(P, T, k, budget)
@@ -444,13 +576,15 @@ def repair(
         min_dihedral_after=float(d1.min()),
         max_dihedral_before=float(d0.max()),
         max_dihedral_after=float(d1.max()),
+        flips=flips,
     )
     log.info(
-        "mesh repair: %d poor tets -> %d, %d nodes added, %d moves, dihedral %.2f..%.2f -> %.2f..%.2f deg",
+        "mesh repair: %d poor tets -> %d, %d nodes added, %d moves, %d flips, dihedral %.2f..%.2f -> %.2f..%.2f deg",
         report.bad_before,
         report.bad_after,
         added,
         moved,
+        flips,
         report.min_dihedral_before,
         report.max_dihedral_before,
         report.min_dihedral_after,
