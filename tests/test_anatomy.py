@@ -147,15 +147,34 @@ def test_the_same_contours_mesh_to_the_same_arrays_whatever_the_folder(tmp_path)
 @pytest.mark.slow
 def test_a_touching_bladder_gmsh_cannot_mesh_is_arranged_again_with_another_crossing(tmp_path):
     """Seed 3's bladder: with the vertices moved 0.5 mm across the contact, one landed 0.003 mm from a cut curve
-    (an edge no collapse may remove) and gmsh's front and Delaunay both failed: the build stopped with a mesher
-    error.  The arrangement is made again with the next crossing distance and meshes."""
-    from brachyprep.pipeline.geometry import quality
+    (an edge no collapse may remove) and gmsh's front and Delaunay both failed (gmsh ends with a segmentation
+    fault there): the build stopped with a mesher error.  The arrangement is made again with the next crossing
+    distance and meshes.  Built in a fresh interpreter, so the test runner's own process never forks the
+    crashing gmsh child (that took an xdist worker down)."""
+    import json
+    import subprocess
+    import sys
+
     from brachyprep.runtime.tolerances import tol
 
     patient = anatomy_patient(tmp_path / "p", "bladder_touching", seed=3)
-    m = build(patient, outdir=tmp_path / "out", until="mesh").artifacts["mesh"]
-    rep = m.surface_report
-    assert [r["cross_mm"] for r in rep["arrangement_retries"]] == [tol.arrangement_cross]
-    assert rep["arrangement_cross_mm"] == tol.arrangement_cross_retries[0]
-    q = quality.metrics(m.points, m.tets)
-    assert int(quality.outside_targets(q).sum()) <= 1 and q["min_dihedral"].min() > 12.0
+    code = (
+        "import json, sys\n"
+        "from pathlib import Path\n"
+        "import numpy as np\n"
+        "from brachyprep.pipeline.engine.build import build\n"
+        "from brachyprep.pipeline.geometry import quality\n"
+        "m = build(Path(sys.argv[1]), outdir=Path(sys.argv[2]), until='mesh').artifacts['mesh']\n"
+        "q = quality.metrics(m.points, m.tets)\n"
+        "rep = m.surface_report\n"
+        "print(json.dumps({'retries': rep['arrangement_retries'], 'cross': rep['arrangement_cross_mm'],\n"
+        "    'poor': int(quality.outside_targets(q).sum()), 'min': float(q['min_dihedral'].min())}))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(patient), str(tmp_path / "out")], capture_output=True, text=True, timeout=900
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert [x["cross_mm"] for x in r["retries"]] == [tol.arrangement_cross]
+    assert r["cross"] == tol.arrangement_cross_retries[0]
+    assert r["poor"] <= 1 and r["min"] > 12.0

@@ -722,8 +722,21 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
         # a contact rim's wedge closing leaves, a wider one smooths them (more nodes, so only where needed)
         attempts: list[dict] = []
         chosen: tuple[dict, int] | None = None
-        for ridge in tol.adapt_ridge_angles:
-            if attempts and not outside_targets():
+        ridges = tol.adapt_ridge_angles
+        # two structures in contact (not one nested in the other): their rim's creases are what the wider angle
+        # smooths, and the default angle left 2-5x the poor tets on every such case (benchmarks/
+        # results_mesh_cases.md, results_anatomy.md), so the wider one goes first, the default only if it fails
+        contact = arr is not None and any(
+            p.inner
+            and p.outer
+            and inside.get(names[p.inner - 1]) != names[p.outer - 1]
+            and inside.get(names[p.outer - 1]) != names[p.inner - 1]
+            for p in arr.patches
+        )
+        if contact:
+            ridges = tuple(reversed(ridges))
+        for ridge in ridges:
+            if attempts and (not outside_targets() or (contact and "failed" not in attempts[-1])):
                 break  # a wider ridge angle costs nodes: only for tets outside the targets, not the window
             try:
                 a_mesh, a_rep, a_arr, adapt_info = adapted(raw, first_algorithm, ridge)
