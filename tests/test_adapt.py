@@ -173,15 +173,15 @@ def test_the_eclipse_phantom_meets_every_target_at_the_default_scene(tmp_path):
 
 @pytest.mark.slow
 def test_the_touching_bladder_rim_mends_with_mmg_smoothing_the_creases(tmp_path):
-    """The Eclipse Bladder touches the PTV: MMG at its default ridge angle (45 deg) keeps the creases the wedge
-    closing leaves near the contact rim, and 21 tets poor there; at 80 deg it smooths them and 7 are left
+    """The Eclipse Bladder touches the PTV: MMG at its default ridge angle (45 deg) kept the creases the wedge
+    closing leaves near the contact rim, and 19-21 tets poor there; at 80 deg it smooths them, so a contact goes
+    to 80 deg first and only there (one MMG run), and with the repair's rim slides and flips 3 tets are left
     (benchmarks/results_mesh_cases.md), conforming, the box's 90 deg edges kept."""
     res = build_eclipse(tmp_path, '[structures.bladder]\naliases = ["Bladder"]\nmaterial = "tissue"\n')
     m = res.artifacts["renumber"]
     rep = res.artifacts["mesh"].surface_report["adapt"]
-    by_angle = {a["ridge_angle_deg"]: a for a in rep["attempts"]}
-    assert by_angle[45.0]["poor_tets"] > 15 and by_angle[80.0]["kept"] and rep["ridge_angle_deg"] == 80.0
-    assert _poor(m) <= 10 and all(c["conforming"] for c in m.conformity.values())
+    assert [a["ridge_angle_deg"] for a in rep["attempts"]] == [80.0] and rep["kept"]
+    assert _poor(m) <= 3 and all(c["conforming"] for c in m.conformity.values())
     lo, hi = res.artifacts["mesh"].box
     on_box = np.isclose(m.points, lo).any(axis=1) | np.isclose(m.points, hi).any(axis=1)
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])

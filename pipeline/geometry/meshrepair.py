@@ -329,30 +329,22 @@ def _on_segments(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return c[int(np.argmin(np.einsum("mi,mi->m", c - x, c - x)))]
 
 
-def _slide_on_curve(
-    P: np.ndarray, T: np.ndarray, v: int, slider: _Slider, budget: _Budget
+def _best_place(
+    P: np.ndarray, T: np.ndarray, v: int, place, dim: int, budget: _Budget
 ) -> tuple[int, np.ndarray] | None:
-    """Slide curve node v along its curve (the two segments to its curve neighbours as handed in)."""
-    w1, w2 = slider.curve[v]
-    a = slider.P0[[w1, v]]
-    b = slider.P0[[v, w2]]
-    t = slider.P0[w2] - slider.P0[w1]
-    t /= max(float(np.linalg.norm(t)), 1e-300)
+    """Move node v to ``place(y)`` (y: ``dim`` coordinates, 0 = where it is) where the worst tet around it is
+    best (Nelder-Mead), if that :func:`_improves` them: (v, new position) or None."""
     star = T[np.any(T == v, axis=1)]
     ids = np.unique(star)
     local = np.searchsorted(ids, star)
     P_loc = P[ids].copy()
     iv = int(np.searchsorted(ids, v))
-    x_base = P[v].copy()
-
-    def place(y):
-        return _on_segments(x_base + y[0] * t, a, b)
 
     def score(y):
         P_loc[iv] = place(y)
         return -_worst_of(P_loc[local])
 
-    y0 = np.zeros(1)
+    y0 = np.zeros(dim)
     res = budget.minimize(score, y0, _simplex(y0, P[star]))
     if res is not None and np.isfinite(res.fun):
         x = place(res.x)
@@ -363,6 +355,18 @@ def _slide_on_curve(
     return None
 
 
+def _slide_on_curve(
+    P: np.ndarray, T: np.ndarray, v: int, slider: _Slider, budget: _Budget
+) -> tuple[int, np.ndarray] | None:
+    """Slide curve node v along its curve (the two segments to its curve neighbours as handed in)."""
+    w1, w2 = slider.curve[v]
+    a, b = slider.P0[[w1, v]], slider.P0[[v, w2]]
+    t = slider.P0[w2] - slider.P0[w1]
+    t /= max(float(np.linalg.norm(t)), 1e-300)
+    x_base = P[v].copy()
+    return _best_place(P, T, v, lambda y: _on_segments(x_base + y[0] * t, a, b), 1, budget)
+
+
 def _slide_one(P: np.ndarray, T: np.ndarray, k: int, slider: _Slider, budget: _Budget) -> tuple[int, np.ndarray] | None:
     """Slide one surface corner of tet k within its surface (or a curve node along its curve) to where the
     worst tet around it is best."""
@@ -370,34 +374,18 @@ def _slide_one(P: np.ndarray, T: np.ndarray, k: int, slider: _Slider, budget: _B
         v = int(v)
         if v in slider.curve:
             move = _slide_on_curve(P, T, v, slider, budget)
-            if move is not None:
-                return move
+        elif v < len(slider.free) and slider.free[v]:
+            ref, tang = slider.chart(v)
+            x_base = P[v].copy()
+
+            def place(y, ref=ref, tang=tang, x_base=x_base):
+                return surfcheck.closest_points((x_base + y @ tang)[None], ref[None])[0]
+
+            move = _best_place(P, T, v, place, 2, budget)
+        else:
             continue
-        if v >= len(slider.free) or not slider.free[v]:
-            continue
-        ref, tang = slider.chart(v)
-        star = T[np.any(T == v, axis=1)]
-        ids = np.unique(star)
-        local = np.searchsorted(ids, star)
-        P_loc = P[ids].copy()
-        iv = int(np.searchsorted(ids, v))
-        x_base = P[v].copy()
-
-        def place(y, ref=ref, tang=tang, x_base=x_base):
-            return surfcheck.closest_points((x_base + y @ tang)[None], ref[None])[0]
-
-        def score(y, local=local, P_loc=P_loc, iv=iv):
-            P_loc[iv] = place(y)
-            return -_worst_of(P_loc[local])
-
-        y0 = np.zeros(2)
-        res = budget.minimize(score, y0, _simplex(y0, P[star]))
-        if res is not None and np.isfinite(res.fun):
-            x = place(res.x)
-            Q = P.copy()
-            Q[v] = x
-            if _improves(P, star, Q, star):
-                return v, x
+        if move is not None:
+            return move
     return None
 
 
