@@ -167,8 +167,17 @@ def test_a_touching_bladder_gmsh_cannot_mesh_is_arranged_again_with_another_cros
         "m = build(Path(sys.argv[1]), outdir=Path(sys.argv[2]), until='mesh').artifacts['mesh']\n"
         "q = quality.metrics(m.points, m.tets)\n"
         "rep = m.surface_report\n"
+        "from brachyprep.runtime.errors import MeshingError\n"
+        "from brachyprep.runtime.tolerances import tol\n"
+        "object.__setattr__(tol, 'arrangement_cross_retries', ())  # without the retry: the one-line error\n"
+        "try:\n"
+        "    build(Path(sys.argv[1]), outdir=Path(sys.argv[2]) / 'bare', until='mesh')\n"
+        "    refused = ''\n"
+        "except MeshingError as e:\n"
+        "    refused = str(e)\n"
         "print(json.dumps({'retries': rep['arrangement_retries'], 'cross': rep['arrangement_cross_mm'],\n"
-        "    'poor': int(quality.outside_targets(q).sum()), 'min': float(q['min_dihedral'].min())}))\n"
+        "    'poor': int(quality.outside_targets(q).sum()), 'min': float(q['min_dihedral'].min()),\n"
+        "    'refused': refused}))\n"
     )
     out = subprocess.run(
         [sys.executable, "-c", code, str(patient), str(tmp_path / "out")], capture_output=True, text=True, timeout=900
@@ -178,3 +187,6 @@ def test_a_touching_bladder_gmsh_cannot_mesh_is_arranged_again_with_another_cros
     assert [x["cross_mm"] for x in r["retries"]] == [tol.arrangement_cross]
     assert r["cross"] == tol.arrangement_cross_retries[0]
     assert r["poor"] <= 1 and r["min"] > 12.0
+    # with no other crossing to try: our one line, naming what was tried, never gmsh's words
+    assert "(frontal and delaunay and arrangements crossing 0.5 mm tried)" in r["refused"], r["refused"]
+    assert "\n" not in r["refused"] and "(fix: " in r["refused"] and "gmsh" not in r["refused"].lower()

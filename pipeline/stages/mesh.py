@@ -626,13 +626,18 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
     # again with the next crossing distance (tol.arrangement_cross_retries) and both are tried on it
     crossings = [tol.arrangement_cross, *(tol.arrangement_cross_retries if arranged else ())]
     last_error = MeshingError("no mesher was run")
+    tried = [cfg.algorithm] if cfg.fallback in ("none", cfg.algorithm) else [cfg.algorithm, cfg.fallback]
     for attempt, cross in enumerate(crossings):
-        if attempt:
-            log.info("mesh: no mesh of the arrangement; making it again with a %g mm crossing", cross)
-            arrange(cross)
-        tried = [cfg.algorithm] if cfg.fallback in ("none", cfg.algorithm) else [cfg.algorithm, cfg.fallback]
         failed: list[str] = []
         raw = None
+        if attempt:
+            log.info("mesh: no mesh of the arrangement; making it again with a %g mm crossing", cross)
+            try:
+                arrange(cross)
+            except MeshingError as e:  # this crossing's arrangement is not closed: the next one may be
+                last_error = e
+                report["arrangement_retries"].append({"cross_mm": cross, "failed": e.message})
+                continue
         for algorithm in tried:
             try:
                 raw = first_mesh(algorithm)
@@ -643,9 +648,11 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
                 last_error = e
         if raw is not None:
             break
-        if attempt + 1 == len(crossings):
-            raise _mesher_failure(surfaces, tried, last_error) from None
         report.setdefault("arrangement_retries", []).append({"cross_mm": cross, "failed": failed[-1]})
+    if raw is None:
+        if arranged:
+            tried = [*tried, f"arrangements crossing {' / '.join(f'{c:g}' for c in crossings)} mm"]
+        raise _mesher_failure(surfaces, tried, last_error) from None
     first_algorithm = algorithm
     if arranged:
         report["arrangement_cross_mm"] = cross
