@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from brachyprep.pipeline.geometry import quality, surfcheck
+from brachyprep.runtime.errors import MeshingError
 from brachyprep.runtime.geometry import EDGES, right_handed, signed_volumes
 from brachyprep.runtime.tolerances import tol
 
@@ -202,15 +203,11 @@ def _split_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: 
 
 
 def _oriented(P: np.ndarray, tets: list[list[int]]) -> np.ndarray | None:
-    """The tets (m, 4) with corners 3 and 4 swapped where needed to be right-handed, or None if one of them
-    is (nearly) flat (tol.degenerate_tet)."""
-    t = np.array(tets, np.int64)
-    v = signed_volumes(P, t)
-    scale = quality.edge_lengths(P, t).mean(axis=1) ** 3
-    if np.any(np.abs(v) <= tol.degenerate_tet * scale):
+    """The tets (m, 4) made right-handed (:func:`right_handed`), or None if one of them is (nearly) flat."""
+    try:
+        return right_handed(P, tets)[0]
+    except MeshingError:
         return None
-    t[v < 0, 2], t[v < 0, 3] = t[v < 0, 3], t[v < 0, 2].copy()
-    return t
 
 
 def _flip_one(P: np.ndarray, T: np.ndarray, R: np.ndarray, k: int, surf_edges: set, surf_faces: set) -> tuple | None:
@@ -294,15 +291,14 @@ class _Slider:
         self.free &= ~pinned
         # a node on exactly two feature edges lies on a curve (a contact rim, where three patches meet, or a
         # crease) and may slide along it, between its two neighbours on the curve; a junction stays
-        fe = ue[feature]
-        deg = np.bincount(fe.ravel(), minlength=len(P))
-        excluded = np.zeros(len(P), bool)
-        excluded[exclude] = True
-        self.curve: dict[int, tuple[int, int]] = {}
-        for v in np.nonzero((deg == 2) & ~excluded)[0]:
-            w = fe[np.any(fe == v, axis=1)].ravel()
-            w = w[w != v]
-            self.curve[int(v)] = (int(w[0]), int(w[1]))
+        around: dict[int, list[int]] = {}
+        for a, b in ue[feature].tolist():
+            around.setdefault(a, []).append(b)
+            around.setdefault(b, []).append(a)
+        excluded = set(np.asarray(exclude).tolist())
+        self.curve: dict[int, tuple[int, int]] = {
+            v: (w[0], w[1]) for v, w in sorted(around.items()) if len(w) == 2 and v not in excluded
+        }
         order = np.argsort(tris.ravel(), kind="stable")
         self._flat, self._starts = order // 3, np.searchsorted(tris.ravel()[order], np.arange(len(P) + 1))
 
@@ -461,6 +457,19 @@ def _relocate_one(
     return None
 
 
+def _replace(P: np.ndarray, T: np.ndarray, R: np.ndarray, badv: np.ndarray, hopeless: np.ndarray, gone, new):
+    """The mesh with tets ``gone`` (indices, all of one region) replaced by ``new`` (m, 4) of that region, their
+    badness computed and their hopeless flags cleared: (T, R, badv, hopeless)."""
+    keep = np.ones(len(T), bool)
+    keep[gone] = False
+    return (
+        np.concatenate([T[keep], new]),
+        np.concatenate([R[keep], np.full(len(new), R[gone[0]])]),
+        np.concatenate([badv[keep], _badness(P, new)]),
+        np.concatenate([hopeless[keep], np.zeros(len(new), bool)]),
+    )
+
+
 def repair(
     points: np.ndarray,
     tets: np.ndarray,
@@ -527,13 +536,7 @@ def repair(
                 continue
         flip = _flip_one(P, T, R, k, surf_edges, surf_faces)
         if flip is not None:
-            old_, new_ = flip
-            keep = np.ones(len(T), bool)
-            keep[old_] = False
-            T = np.concatenate([T[keep], new_])
-            R = np.concatenate([R[keep], np.full(len(new_), R[old_[0]])])
-            badv = np.concatenate([badv[keep], _badness(P, new_)])
-            hopeless = np.concatenate([hopeless[keep], np.zeros(len(new_), bool)])
+            T, R, badv, hopeless = _replace(P, T, R, badv, hopeless, *flip)
             flips += 1
             continue
         split = _split_one(P, T, R, k, surf_edges, budget) if added < max_nodes else None
@@ -544,13 +547,7 @@ def repair(
             continue
         x, star, children = split
         P = np.vstack([P, x[None, :]])
-        children = np.where(children < 0, len(P) - 1, children)
-        keep = np.ones(len(T), bool)
-        keep[star] = False
-        T = np.concatenate([T[keep], children])
-        R = np.concatenate([R[keep], np.tile(R[star], len(children) // len(star))])
-        badv = np.concatenate([badv[keep], _badness(P, children)])
-        hopeless = np.concatenate([hopeless[keep], np.zeros(len(children), bool)])
+        T, R, badv, hopeless = _replace(P, T, R, badv, hopeless, star, np.where(children < 0, len(P) - 1, children))
         added += 1
     bad1 = _badness(P, T)
     d1 = quality.dihedral_angles(P, T)
