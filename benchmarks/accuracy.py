@@ -75,7 +75,10 @@ def sphere_octant(a: float, b: float, h: float) -> tuple[np.ndarray, np.ndarray,
     (points (n, 3), right-handed tets (k, 4), inner-surface triangles (t, 3))."""
     import gmsh
 
-    gmsh.initialize(interruptible=False)
+    from brachyprep.pipeline.adapters.gmshio import keep_signal_dispositions
+
+    with keep_signal_dispositions():  # gmsh resets SIGPIPE and SIGINT to the default: keep Python's
+        gmsh.initialize(interruptible=False)
     try:
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.model.add("octant")

@@ -48,7 +48,10 @@ def test_gmsh_files_have_a_named_physical_group_per_region_and_the_fixed_nodes(b
     tets = np.concatenate([c.data for c in m.cells if c.type == "tetra10"])
     order = np.concatenate([np.flatnonzero(bundle.region == r) for r in range(len(bundle.region_names))])
     assert np.array_equal(tets, bundle.tets10[order])
-    gmsh.initialize(["-nopopup"])
+    from brachyprep.pipeline.adapters.gmshio import keep_signal_dispositions
+
+    with keep_signal_dispositions():  # gmsh resets SIGPIPE and SIGINT: keep the test worker's
+        gmsh.initialize(["-nopopup"])
     try:
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.open(str(path))

@@ -506,3 +506,36 @@ def test_a_crash_inside_the_mesher_is_a_meshing_error_not_the_end_of_the_build()
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "refused: gmsh crashed while meshing the volume (frontal)" in out.stdout
+
+
+def test_a_gmsh_session_leaves_the_process_signal_handling_as_python_set_it():
+    """gmsh.initialize resets SIGPIPE and SIGINT to the default.  With SIGPIPE at the default, the parent's write
+    to the pipe of a child gmsh had crashed killed the build (exit -13, seen in CI on the touching bladder of
+    seed 3); with SIGINT at the default, Ctrl-C ends a build without removing its temporary files.  After a
+    session, in the main thread and in another: a write to a closed pipe is a BrokenPipeError and SIGINT is a
+    KeyboardInterrupt.  In a fresh interpreter, so the test runner's signal handling is not touched."""
+    import subprocess
+    import sys
+
+    code = (
+        "import os, signal, threading\n"
+        "from brachyprep.pipeline.adapters import gmshio\n"
+        "def one():\n"
+        "    with gmshio.session():\n"
+        "        pass\n"
+        "one()\n"
+        "t = threading.Thread(target=one); t.start(); t.join()\n"
+        "r, w = os.pipe(); os.close(r)\n"
+        "try:\n"
+        "    os.write(w, b'x')\n"
+        "except BrokenPipeError:\n"
+        "    print('pipe: BrokenPipeError')\n"
+        "try:\n"
+        "    os.kill(os.getpid(), signal.SIGINT)\n"
+        "    import time; time.sleep(1)\n"
+        "except KeyboardInterrupt:\n"
+        "    print('sigint: KeyboardInterrupt')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, (out.returncode, out.stderr[-2000:])
+    assert out.stdout.split("\n")[:2] == ["pipe: BrokenPipeError", "sigint: KeyboardInterrupt"]

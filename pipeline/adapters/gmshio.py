@@ -20,6 +20,7 @@ from brachyprep.runtime.errors import MeshingError
 
 __all__ = [
     "session",
+    "keep_signal_dispositions",
     "remesh_surface",
     "Grading",
     "box_surface",
@@ -70,12 +71,50 @@ def _quiet_stdout() -> Iterator[None]:
                 logging.getLogger(__name__).debug("mesher output: %s", text[:2000])
 
 
+#: Signals whose process-wide disposition ``gmsh.initialize`` resets to the default, restored after it.
+#: SIGPIPE: Python ignores it (a write to a closed pipe raises BrokenPipeError); at the default it kills
+#: the process, as the process pool's pipe to a child that gmsh had crashed did (exit -13).  SIGINT:
+#: Python's handler raises KeyboardInterrupt, so a Ctrl-C unwinds and removes the temporary files.
+_GMSH_RESET_SIGNALS = ("SIGPIPE", "SIGINT")
+
+
+@contextlib.contextmanager
+def keep_signal_dispositions() -> Iterator[None]:
+    """Save the C-level dispositions of :data:`_GMSH_RESET_SIGNALS` and put them back afterwards, from any
+    thread (``sigaction`` through ctypes: :func:`signal.signal` works only in the main thread, and Python's
+    own record of a handler does not see a library's change).  A no-op where libc has no ``sigaction``."""
+    import ctypes
+    import ctypes.util
+    import signal
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        sigaction = libc.sigaction
+    except (OSError, AttributeError):
+        yield
+        return
+    # struct sigaction is opaque here: 512 bytes hold it on every POSIX libc (152 on glibc x86-64).
+    saved = {}
+    for name in _GMSH_RESET_SIGNALS:
+        num = getattr(signal, name, None)
+        if num is not None:
+            buf = ctypes.create_string_buffer(512)
+            if sigaction(int(num), None, buf) == 0:
+                saved[int(num)] = buf
+    try:
+        yield
+    finally:
+        for num, buf in saved.items():
+            sigaction(num, buf, None)
+
+
 @contextlib.contextmanager
 def session(name: str = "brachyprep", threads: int = 1) -> Iterator[object]:
     import gmsh
 
     with _LOCK, _quiet_stdout():
-        gmsh.initialize(interruptible=False)
+        with keep_signal_dispositions():
+            gmsh.initialize(interruptible=False)
         try:
             gmsh.option.setNumber("General.Terminal", 0)
             gmsh.option.setNumber("General.NumThreads", threads)
