@@ -556,6 +556,7 @@ class Bundle:
         self._cache: dict[str, np.ndarray] = {}
         self._checked: set[str] = set()
         self._edge_recovery: EdgeRecovery | None = None
+        self._fe_points: np.ndarray | None = None
         self._grads: np.ndarray | None = None  # the mesh tets' shape-function gradients (tag weights)
 
     def _fail(self, problems: list[str]) -> BundleFormatError:
@@ -680,11 +681,15 @@ class Bundle:
 
     @property
     def fe_points(self) -> np.ndarray:
-        """(N, 3) mm, the finite-element nodes: the mesh points, then (tet10) the edge midpoints."""
-        t10 = self.tets10
-        if t10 is None:
-            return self.points
-        return _edge_node_points(self.points, t10)
+        """(N, 3) mm, the finite-element nodes: the mesh points, then (tet10) the edge midpoints (made once,
+        read-only: the simulator asks for them at every TRUS frame)."""
+        if self._fe_points is None:
+            t10 = self.tets10
+            P = self.points if t10 is None else _edge_node_points(self.points, t10)
+            P = np.array(P, dtype=np.float64)
+            P.flags.writeable = False
+            self._fe_points = P
+        return self._fe_points
 
     def edge_recovery(self) -> EdgeRecovery | None:
         """The map from corner to edge-node displacements (element "tet10"), else None (cached)."""

@@ -608,7 +608,11 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
             if self._block is None and ds.size * 8 <= tol.sim_block_cache_bytes:
                 self._block = np.asarray(ds[()], dtype=np.float64)  # small enough: read once, keep
             if self._block is not None:
-                return (self._block[rows][:, cols] @ f).reshape(-1, 3)
+                if len(rows) * len(cols) * tol.sim_gather_cost > self._block.size:
+                    g = np.zeros(self._block.shape[1])
+                    np.add.at(g, cols, f)
+                    return (self._block @ g)[rows].reshape(-1, 3)
+                return (self._block[np.ix_(rows, cols)] @ f).reshape(-1, 3)
             order = np.argsort(cols)  # too big to keep: read just the contact columns (h5py wants them sorted)
             A = np.empty((ds.shape[0], len(cols)))
             A[:, order] = ds[:, cols[order]]

@@ -246,6 +246,11 @@ class Tolerances:
     sim_depth_slack: float = 1e-6
     #: Displacements of more nodes than this are computed from the whole K^-1 block (read once).
     sim_row_read_nodes: int = 64
+    #: From the kept block, the asked rows' displacements come from one product with the whole block (a
+    #: streaming matrix-vector product) when the rows times the loaded columns exceed the block's size over
+    #: this, and from a copy of just those entries otherwise (a gather costs about this many times more per
+    #: entry than the product; on the sample, all nodes under a 411-column footprint load: 8 -> 1 ms).
+    sim_gather_cost: float = 8.0
     #: TRUS synthesis: a pixel whose smallest weight in a deformed tet is above -this lies in it
     #: (float32 weights; the deformed-to-nominal map is continuous, so a pixel this far outside its
     #: tet is mapped with an error of this times the element size times the map's gradient jump).
