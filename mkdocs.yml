@@ -37,6 +37,7 @@ nav:
   - The bundle: bundle.md
   - Runtime: runtime.md
   - Export: export.md
+  - Interactive view: view.md
   - Benchmarks: benchmarks.md
   - Stability: stability.md
   - Results:

@@ -14,6 +14,22 @@ import numpy as np
 
 __all__ = ["machine", "machine_info", "median_time", "table"]
 
+#: Headless Chromium for the viewer's bench and browser test: Debian's (Playwright cannot download its own
+#: here), SwiftShader for WebGL without a GPU, the page composited on the CPU directly (not through
+#: SwiftShader's GL), and, as the machine notes say, no background networking (the closed network
+#: refuses Chromium's connections many at a time).
+CHROMIUM = os.environ.get("BRACHYPREP_CHROMIUM", "/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-gpu-compositing",
+]
+
 #: The packages a benchmark script names in its header line.
 VERSIONED = ("brachyprep", "numpy", "scipy", "gmsh", "mmgpy", "trimesh", "manifold3d", "vtk")
 

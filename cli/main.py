@@ -31,6 +31,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "validate": ("brachyprep.cli.validate", "check a bundle: layout, checksums, versions and mesh invariants"),
     "export": ("brachyprep.cli.export", "export a bundle's mesh: VTU, Gmsh, Abaqus, MEDIT, SOFA, 3D Slicer"),
     "simulate": ("brachyprep.cli.simulate", "simulate a needle insertion into a bundle: forces, plot, TRUS frames"),
+    "view": ("brachyprep.cli.view", "an interactive page for a bundle: regions, needle insertion, forces, TRUS"),
     "bench": ("brachyprep.cli.bench", "cost against error over variants of a scene, and the stability cases"),
 }
 

@@ -149,3 +149,20 @@ def test_the_mesh_page_prose_is_the_committed_mesh_cases():
     assert c2["outside_targets"] == 0 and c["eclipse, cull 3, MMG off"]["repair"]["bad_after"] == 1
     assert c2["fallback"]["kept"] and ecl_off["fallback"]["kept"]
     assert ecl["outside_targets"] == 0 and a["kept"] and a["poor_tets_gmsh_unrepaired"] > 30
+
+
+def test_the_view_page_speed_is_the_committed_bench():
+    """The figures docs/view.md and docs/status.md quote from benchmarks/results_view.json, as they round them."""
+    rows = {r["client"]: r for r in json.loads((REPO / "benchmarks" / "results_view.json").read_text())["rows"]}
+    alone, trus = rows["server alone"], rows["server with TRUS"]
+    page = next(r for k, r in rows.items() if k.startswith("the page") and "TRUS frames off" not in k)
+    off = next(r for k, r in rows.items() if k.startswith("the page") and "TRUS frames off" in k)
+    text = " ".join((DOCS / "view.md").read_text().split())
+    for phrase in (
+        f"answers a move in {alone['round trip ms (median)']:.1f} ms alone (median)",
+        f"and {trus['round trip ms (median)']:.1f} ms while TRUS frames are made beside it",
+        f"the page applied {page['updates/s']:.1f} updates a second with TRUS frames ({page['TRUS frames/s']:.1f} "
+        f"frames a second) and {off['updates/s']:.1f} without",
+        f"it drew the 3D view {page['3D draws/s']:.1f} times a second",
+    ):
+        assert phrase in text, phrase

@@ -51,6 +51,12 @@ def test_wheel_contains_schemas_sample_and_entry_point(wheel):
         "brachyprep/pipeline/stages/extract.py",
         "brachyprep/runtime/errors.py",
         "brachyprep/cli/main.py",
+        "brachyprep/cli/__main__.py",
+        "brachyprep/cli/viewer/index.html",
+        "brachyprep/cli/viewer/app.js",
+        "brachyprep/cli/viewer/vendor/three.module.min.js",
+        "brachyprep/cli/viewer/vendor/OrbitControls.min.js",
+        "brachyprep/cli/viewer/vendor/LICENSE-three.txt",
     ):
         assert required in names, required
     assert not any(n.startswith(("tests/", "brachyprep/tests")) for n in names)
