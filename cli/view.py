@@ -218,7 +218,7 @@ class ViewSession:
         self.seq = 0
         self.epoch = 0  # the seq at which the current hole's history began
         self._state: dict = self._idle_state()
-        self._frame: tuple | None = None  # (seq, displacements (N, 3), nominal (N, 3), knots, tip) for TRUS
+        self._frame: tuple | None = None  # (seq, corner displacements (n, 3), nominal (N, 3), knots, tip): TRUS
 
     def warm(self) -> None:
         """Make every acquired plane's tables now (about 0.3 s a plane on the sample the first time a

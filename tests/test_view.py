@@ -235,7 +235,9 @@ def test_the_page_in_a_browser_follows_the_slider_with_forces_and_trus(sample_bu
             digest = page.get_attribute("#trus", "data-digest")
             u_max = float(page.text_content("#umax"))
             page.select_option("#clip-axis", "0")  # the clip plane and a region toggle draw without errors
-            page.uncheck("[data-region='box']")
+            assert not page.is_checked("[data-region='box']")  # the outer box starts hidden
+            page.check("[data-region='box']")
+            page.uncheck("[data-region='urethra']")
             page.wait_for_timeout(200)
             shots = Path(os.environ.get("BRACHYPREP_TEST_ARTIFACTS") or tmp_path)
             shots.mkdir(parents=True, exist_ok=True)

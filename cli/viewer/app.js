@@ -9,6 +9,10 @@ const $ = (id) => document.getElementById(id);
 const COLOURS = { box: 0xb8b8b8, prostate: 0xd9775b, urethra: 0xe9c46a, rectum: 0x6a994e, bladder: 0x4f86c6 };
 const PALETTE = [0x9b5de5, 0xf15bb5, 0x00bbf9, 0x00f5d4, 0xfee440];
 const OPACITY = { box: 0.06 };
+// shown unticked: the box's surface is the outer box, a translucent cube over everything (and the most
+// expensive thing to draw on a software WebGL)
+const HIDDEN = new Set(['box']);
+const NEEDLE_MATERIAL = new THREE.MeshLambertMaterial({ color: 0x333333 });
 // turbo-like stops for |u| (the legend's gradient)
 const STOPS = [[0.19, 0.07, 0.23], [0.27, 0.53, 0.98], [0.10, 0.89, 0.71], [0.64, 0.99, 0.24],
   [0.98, 0.73, 0.22], [0.89, 0.27, 0.04], [0.48, 0.02, 0.01]];
@@ -70,7 +74,8 @@ function softwareGL() {
     const gl = document.createElement('canvas').getContext('webgl2') || document.createElement('canvas').getContext('webgl');
     const ext = gl.getExtension('WEBGL_debug_renderer_info');
     const name = String(gl.getParameter(ext ? ext.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
-    return /swiftshader|llvmpipe|softpipe|software/i.test(name) ? name : null;
+    const m = name.match(/swiftshader|llvmpipe|softpipe|software/i);
+    return m ? m[0] : null;
   } catch (e) { return null; }
 }
 
@@ -86,7 +91,7 @@ function buildScene() {
   viewer.softwareGL = soft;
   renderer = new THREE.WebGLRenderer({ antialias: !soft });
   renderer.setPixelRatio(soft ? 0.5 : window.devicePixelRatio);
-  if (soft) $('bundle-info').textContent += ` Software WebGL (${soft.split(' ')[0]}): antialiasing off.`;
+  if (soft) $('bundle-info').textContent += `. Software WebGL (${soft}): antialiasing off, at most 20 draws a second.`;
   renderer.setSize(view.clientWidth, view.clientHeight);
   renderer.localClippingEnabled = true;
   viewer.drawNow = () => { renderer.render(scene3, camera); renderer.getContext().finish(); };  // for the bench
@@ -124,16 +129,17 @@ function buildScene() {
     g.computeVertexNormals();
     const colour = COLOURS[reg.name] ?? PALETTE[r % PALETTE.length];
     const opacity = OPACITY[reg.name] ?? 0.55;
-    const m = new THREE.MeshPhongMaterial({ color: colour, side: THREE.DoubleSide, transparent: true,
+    const m = new THREE.MeshLambertMaterial({ color: colour, side: THREE.DoubleSide, transparent: true,
       opacity, depthWrite: false, vertexColors: false });
     const mesh = new THREE.Mesh(g, m);
+    mesh.visible = !HIDDEN.has(reg.name);
     mesh.renderOrder = r;
     mesh.userData = { name: reg.name, colour };
     meshes.push(mesh);
     scene3.add(mesh);
     const row = document.createElement('div');
     row.className = 'region';
-    row.innerHTML = `<input type="checkbox" checked data-region="${reg.name}">` +
+    row.innerHTML = `<input type="checkbox" ${mesh.visible ? 'checked' : ''} data-region="${reg.name}">` +
       `<span><span class="swatch" style="display:inline-block;background:#${colour.toString(16).padStart(6, '0')}">` +
       `</span> ${reg.name} <small>(${reg.triangles.length / 3})</small></span>` +
       `<input type="range" min="0" max="1" step="0.05" value="${opacity}" data-opacity="${reg.name}">`;
@@ -222,7 +228,7 @@ function applyState(st) {
     for (let i = 0; i < st.knots.length; i += 3) pts.push(new THREE.Vector3(st.knots[i], st.knots[i + 1], st.knots[i + 2]));
     const curve = new THREE.CatmullRomCurve3(pts);
     needleMesh = new THREE.Mesh(new THREE.TubeGeometry(curve, 4 * pts.length, sc.needle_diameter_mm / 2, 8),
-      new THREE.MeshPhongMaterial({ color: 0x333333 }));
+      NEEDLE_MATERIAL);
     scene3.add(needleMesh);
   }
   $('depth-readout').textContent = st.depth.toFixed(2);
@@ -250,7 +256,7 @@ function drawPlot(st) {
   for (const [, f] of hist) { fmax = Math.max(fmax, f); fmin = Math.min(fmin, f); }
   if (run) for (const f of run.axial_force_N) { fmax = Math.max(fmax, f); fmin = Math.min(fmin, f); }
   fmax *= 1.1;
-  const X = (d) => L + (d / maxDepth) * (W - L - R), Y = (f) => H - B - ((f - fmin) / (fmax - fmin)) * (H - B - T);
+  const X = (d) => L + (d / maxDepth) * (W - L - R - 12), Y = (f) => H - B - ((f - fmin) / (fmax - fmin)) * (H - B - T);
   g.strokeStyle = '#999'; g.fillStyle = '#333'; g.font = '11px system-ui'; g.lineWidth = 1;
   g.beginPath(); g.moveTo(L, T); g.lineTo(L, H - B); g.lineTo(W - R, H - B); g.stroke();
   for (let k = 0; k <= 4; k++) {
@@ -416,6 +422,11 @@ async function main() {
   for (const id of ['clip-axis', 'clip-pos', 'clip-flip']) $(id).addEventListener('input', setClip);
   $('trus-on').addEventListener('change', requestTrus);
   $('follow').addEventListener('change', (e) => { $('probe-z').disabled = e.target.checked; requestTrus(); });
+  if (!sc.trus_planes.length) {
+    for (const id of ['trus', 'trus-on', 'follow', 'probe-z']) $(id).disabled = true;
+    $('trus').hidden = true;
+    $('no-trus').hidden = false;
+  }
   const pz = $('probe-z');
   pz.max = String(Math.max(sc.trus_planes.length - 1, 0));
   pz.addEventListener('input', requestTrus);
