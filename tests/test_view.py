@@ -192,13 +192,16 @@ def _have_browser() -> bool:
 
 @pytest.mark.skipif(not _have_browser() and not os.environ.get("CI"), reason="needs playwright and Chromium")
 def test_the_page_in_a_browser_follows_the_slider_with_forces_and_trus(sample_bundle, tmp_path):
-    """Opens the page in headless Chromium, picks D4, moves the depth slider to 30 mm: the force readout
-    is the simulator's at 30 mm, the TRUS frame changes, the mesh moves, and the console has no errors.
-    The screenshot is kept (``BRACHYPREP_TEST_ARTIFACTS``, else the test's folder)."""
+    """Opens the page (with a `simulate` run folder) in headless Chromium, picks D4, moves the depth slider
+    to 30 mm: the force readout is the simulator's at 30 mm, the TRUS frame changes, the mesh moves; then
+    plays the run back, which matches its recorded forces; and the console has no errors.  The screenshot
+    is kept (``BRACHYPREP_TEST_ARTIFACTS``, else the test's folder)."""
     from playwright.sync_api import sync_playwright
 
+    run = tmp_path / "run"
+    assert main(["simulate", str(sample_bundle), "--hole", "C3", "--depth", "10", "-o", str(run), "-q"]) == 0
     proc = subprocess.Popen(
-        [sys.executable, "-m", "brachyprep.cli", "view", str(sample_bundle), "--no-browser"],
+        [sys.executable, "-m", "brachyprep.cli", "view", str(sample_bundle), str(run), "--no-browser"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -216,10 +219,8 @@ def test_the_page_in_a_browser_follows_the_slider_with_forces_and_trus(sample_bu
             page.on("pageerror", lambda exc: problems.append(str(exc)))
             page.goto(url)
             page.wait_for_selector("#status[data-ready='1']", timeout=120_000)
-            assert page.input_value("#hole") == "D4"
-            page.select_option("#hole", "C3")  # another hole, then back: the select drives the simulator
-            page.wait_for_function("window.viewer.state && window.viewer.state.hole === 'C3'", timeout=60_000)
-            page.select_option("#hole", "D4")
+            assert page.input_value("#hole") == "C3"  # the run's hole
+            page.select_option("#hole", "D4")  # the select drives the simulator
             page.wait_for_function("window.viewer.state && window.viewer.state.hole === 'D4'", timeout=60_000)
             page.wait_for_function("document.getElementById('trus').dataset.digest", timeout=120_000)
             force0 = page.text_content("#axial")
@@ -242,12 +243,16 @@ def test_the_page_in_a_browser_follows_the_slider_with_forces_and_trus(sample_bu
             shots = Path(os.environ.get("BRACHYPREP_TEST_ARTIFACTS") or tmp_path)
             shots.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(shots / "view_D4_30mm.png"))
+            page.click("#play-run")  # back to C3, from outside the tissue: the run's 40 steps
+            page.wait_for_function("window.viewer.runDifference !== undefined", timeout=120_000)
+            replay = page.evaluate("[window.viewer.runDifference, window.viewer.state.hole, window.viewer.state.depth]")
             page_errors = page.evaluate("window.viewer.errors")
             browser.close()
         ref = list(Simulator(sample_bundle).insert("D4", 30.0, 0.25))[-1].axial_force
         assert force0 == "0.000" and force == f"{ref:.3f}" and ref > 0.1
         assert digest and digest != digest0
         assert u_max > 0.01 and pos0 == [0, 0, 0]
+        assert replay[1:] == ["C3", 10.0] and replay[0] < 1e-5  # forces.csv keeps 6 digits
         assert problems == [] and page_errors == []
         assert (shots / "view_D4_30mm.png").stat().st_size > 10_000
     finally:
