@@ -8,8 +8,9 @@ run leaves no half-written folder):
 * ``force_vs_depth.png``: axial base force against insertion depth, with the events marked;
 * ``trus/frame_NNNN.png`` every ``--trus-every`` steps: the synthesised TRUS image of the plane
   at or just behind the needle tip (or ``--probe-z``), the needle overlaid;
-* ``run.json``: the arguments, the bundle's build key, timings (median step, median TRUS frame)
-  and every event.
+* ``run.json``: the arguments, the bundle's build key, timings (median step; median and slowest TRUS
+  frame; ``trus_warm_s``, what the frames need made before the loop: the planes' tables, the K^-1
+  block read, a 10-node model's edge recovery) and every event.
 """
 
 from __future__ import annotations
@@ -159,11 +160,19 @@ def run(args: argparse.Namespace) -> int:
             for w in warnings:
                 log.warning("%s", w)
             synth = None
+            trus_warm_s = 0.0
             if args.trus_every:
                 from brachyprep.runtime.trus import TrusSynthesizer
 
                 synth = TrusSynthesizer(bundle)
                 (tmp / "trus").mkdir()
+                # the planes the run's frames will show, made before the loop: no frame stalls at a new plane
+                if args.probe_z is not None:
+                    planes = [args.probe_z]
+                else:
+                    tip_end = float(sim.box[0, 2]) + args.depth
+                    planes = [z for z in synth.slice_z if z <= tip_end] or [synth.plane_behind(tip_end)]
+                trus_warm_s = synth.warm(planes) + sim.keep_block()
             rows, events, step_s, trus_s = [], [], [], []
             t_prev = time.perf_counter()
             for i, r in enumerate(sim.insert(args.hole, args.depth, args.speed), start=1):
@@ -241,6 +250,8 @@ def run(args: argparse.Namespace) -> int:
                 "step_ms_median": 1e3 * float(np.median(step_s)),
                 "trus_frames": len(trus_s),
                 "trus_ms_median": 1e3 * float(np.median(trus_s)) if trus_s else None,
+                "trus_ms_max": 1e3 * float(np.max(trus_s)) if trus_s else None,
+                "trus_warm_s": trus_warm_s if synth is not None else None,
                 "events": events,
                 "warnings": warnings,
             }

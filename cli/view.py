@@ -221,16 +221,16 @@ class ViewSession:
         self._frame: tuple | None = None  # (seq, corner displacements (n, 3), nominal (N, 3), knots, tip): TRUS
 
     def warm(self) -> None:
-        """Make every acquired plane's tables now (about 0.3 s a plane on the sample the first time a
-        frame needs it, 30-40 ms after), one plane at a time so that frames asked for meanwhile come
-        between them.  ``run`` calls it on a background thread while the page loads."""
+        """Make every acquired plane's tables now (:meth:`TrusSynthesizer.warm`), one plane at a time so
+        that frames asked for meanwhile come between them.  ``run`` calls it on a background thread while
+        the page loads."""
         if self.synth is None:
             return
         for z in self.synth.slice_z:
             if self._closed:
                 return
             with self._trus_lock:
-                self.synth.image(float(z))
+                self.synth.warm([float(z)])
             self.planes_ready += 1
 
     def status(self) -> dict:

@@ -582,6 +582,18 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
             c.row = np.einsum("n,nij->ij", fp.weights, np.stack([self._node_rows(int(n)) for n in fp.nodes]))
         return c.row
 
+    def keep_block(self) -> float:
+        """Read the whole K^-1 block now and keep it, if it fits ``tol.sim_block_cache_bytes`` (a TRUS frame
+        needs every node's displacement, and the first would read it: ~1 s on the sample), and with a
+        10-node bundle factorise its edge-node recovery; returns the seconds it took.  ``brachyprep
+        simulate`` calls it before the loop when it writes TRUS frames."""
+        t0 = time.perf_counter()
+        ds = self.bundle.dataset("/fem/kinv/block")
+        if self._block is None and ds.size * 8 <= tol.sim_block_cache_bytes:
+            self._block = np.asarray(ds[()], dtype=np.float64)
+        self.bundle.edge_recovery()
+        return time.perf_counter() - t0
+
     def displacements(self, nodes=None) -> np.ndarray:
         """(m, 3) displacements (mm) of any finite-element nodes (default all N) for the current contact
         forces: u = (K^-1)_01 f_1 (2.2), reading only the K^-1 rows asked for.  Nodes 0..n-1 are the mesh
@@ -606,7 +618,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         if len(nodes) > tol.sim_row_read_nodes:
             ds = self.bundle.dataset("/fem/kinv/block")
             if self._block is None and ds.size * 8 <= tol.sim_block_cache_bytes:
-                self._block = np.asarray(ds[()], dtype=np.float64)  # small enough: read once, keep
+                self._block = np.asarray(ds[()], dtype=np.float64)  # small enough: read once, keep (keep_block)
             if self._block is not None:
                 if len(rows) * len(cols) * tol.sim_gather_cost > self._block.size:
                     g = np.zeros(self._block.shape[1])

@@ -27,6 +27,8 @@ import logging
 import math
 import os
 import threading
+import time
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -156,6 +158,19 @@ class TrusSynthesizer:
         x = self.offset[s, 0] + self._cols * self.spacing[1]
         y = self.offset[s, 1] + self._rows * self.spacing[0]
         return np.broadcast_to(x[None, :], self.shape), np.broadcast_to(y[:, None], self.shape)
+
+    def warm(self, planes: Iterable[float] | None = None) -> float:
+        """Make now what the first frame of each of these planes (mm; default every acquired plane) would
+        make: each pixel's start element (the voxel tags, and with a 10-node model the sub-tet their
+        weights name) and the elements the plane's tags start in.  On the sample that is ~0.3 s a plane,
+        the difference between a first frame at a plane and a later one (~35 ms).  A loop that calls it
+        for the planes it will visit (``brachyprep simulate``, ``brachyprep view``) does not stall at each
+        new plane.  Returns the seconds it took."""
+        t0 = time.perf_counter()
+        zs = self.slice_z if planes is None else planes
+        for s in sorted({self.slice_index(float(z)) for z in zs}):
+            self._slice_elements(s)
+        return time.perf_counter() - t0
 
     def _start_elements(self, s: int) -> np.ndarray:
         """(R, C) each pixel's nominal element on slice s (tags upsampled by the stride)."""

@@ -244,6 +244,7 @@ def test_simulate_writes_the_force_log_plot_and_trus_frames(sample_bundle, tmp_p
     assert mpimg.imread(run / "force_vs_depth.png").shape[0] > 100
     summary = json.loads((run / "run.json").read_text())
     assert summary["steps"] == 60 and summary["trus_frames"] == 3 and summary["events"]
+    assert summary["trus_warm_s"] > 0 and summary["trus_ms_max"] >= summary["trus_ms_median"] > 0
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary folder left
     # a second run replaces the folder whole, when asked to (--force)
     again = ["simulate", str(sample_bundle), "--hole", "c3.5", "--depth", "5", "-o", str(run), "-q"]

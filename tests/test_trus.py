@@ -252,3 +252,22 @@ def test_a_format_1_bundle_with_int32_tags_and_stored_weights_still_reads(sample
         img = synth.image(20.0, np.zeros((len(b.fe_points), 3)))
         synth.close()
         assert np.array_equal(img, b.read("/images/pixels")[synth.slice_index(20.0)])
+
+
+def test_warming_the_planes_fills_their_tables_and_changes_no_image(bundle, inserted):
+    """warm() makes what a plane's first frame would (each pixel's start element, the elements the tags
+    start in), for the planes asked for only; the frames are bit-identical to an unwarmed synthesiser's."""
+    sim, r, u = inserted
+    cold, warm = TrusSynthesizer(bundle, threads=1), TrusSynthesizer(bundle, threads=1)
+    try:
+        planes = [float(z) for z in warm.slice_z[2:5]]
+        assert warm.warm(planes) > 0
+        done = {k[1] for k in warm._tags if isinstance(k, tuple) and k[0] == "elements"}
+        assert done == {warm.slice_index(z) for z in planes}
+        for z in planes + [float(warm.slice_z[-1])]:  # the last plane was not warmed
+            a = cold.image(z, u, needle=r.knots, nominal=sim.nominal_points())
+            b = warm.image(z, u, needle=r.knots, nominal=sim.nominal_points())
+            assert np.array_equal(a, b), z
+    finally:
+        cold.close()
+        warm.close()
