@@ -75,10 +75,10 @@ def main(argv=None) -> int:
             [
                 "compression",
                 "tag weights",
-                "file MB",
-                "tags MB",
-                "fem MB",
-                "images MB",
+                "file MiB",
+                "tags MiB",
+                "fem MiB",
+                "images MiB",
                 "write s (median)",
                 "validate s",
                 "open + mesh s",
@@ -120,15 +120,15 @@ def main(argv=None) -> int:
             ["check (gzip bundle, medians)", "seconds", "what"],
             [
                 ["open_bundle: structure, attribute checksum, bounds", t_open, "every open"],
-                ["+ K^-1 whole (SHA-256, finite, bounds)", t_k - t_open, f"{k_mb:.1f} MB, before the first step"],
-                ["+ tag elements whole", t_w - t_open, f"{w_mb:.1f} MB, before the first TRUS frame"],
+                ["+ K^-1 whole (SHA-256, finite, bounds)", t_k - t_open, f"{k_mb:.1f} MiB raw, before the first step"],
+                ["+ tag elements whole", t_w - t_open, f"{w_mb:.1f} MiB raw, before the first TRUS frame"],
                 [
                     "+ tag weights derived, every slice",
                     t_d - t_open,
                     f"{n_slices} slices; the runtime derives a slice's when its first frame needs it",
                 ],
                 ["validate (everything)", rows[-1][7], "brachyprep validate"],
-                ["SHA-256 of the file (cached bundle intact)", t_sha, f"{path.stat().st_size / 2**20:.0f} MB"],
+                ["SHA-256 of the file (cached bundle intact)", t_sha, f"{path.stat().st_size / 2**20:.1f} MiB"],
             ],
         )
     )

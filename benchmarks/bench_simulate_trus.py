@@ -7,7 +7,10 @@ the plane behind the tip every 20th step (a new plane at most frames: the issue'
 step.  Each with what the frames need made before the loop (the default: the planes' tables,
 ``TrusSynthesizer.warm``; the K^-1 block read and a 10-node model's edge recovery factorised,
 ``Simulator.keep_block``) and, as the baseline in the same run, without (both replaced by no-ops: the
-first frame, and each new plane's first frame, make them).  Reported: frames, median and slowest
+first frame, and each new plane's first frame, make them).  Every node's displacement per frame
+comes from each contact point's kept response field (the default, ``tol.sim_field_bytes``) or, as the
+baseline before it, from the whole K^-1 block's product and the edge recovery's sparse solve each
+frame.  Reported: frames, median and slowest
 frame (ms, as ``run.json``'s ``trus_ms_median`` and ``trus_ms_max``), the warm-up before the loop (s)
 and frames/s at the median.  One process, the
 synthesiser's default threads; the machine line says the rest.
@@ -24,9 +27,13 @@ from brachyprep.benchmarks.common import machine_info, table
 
 
 def main(argv: list[str] | None = None) -> int:
+    from dataclasses import replace
+
     from brachyprep.cli.main import main as cli
     from brachyprep.pipeline.engine.build import build
+    from brachyprep.runtime import simulate
     from brachyprep.runtime.simulate import Simulator
+    from brachyprep.runtime.tolerances import tol
     from brachyprep.runtime.trus import TrusSynthesizer
     from brachyprep.samples.generate import sample_dir
 
@@ -42,12 +49,18 @@ def main(argv: list[str] | None = None) -> int:
     ]
     rows, out = [], []
     warm, keep = TrusSynthesizer.warm, Simulator.keep_block
+    variants = [  # (made before the loop, every node's displacement from)
+        (True, "response fields"),
+        (True, "block + edge solve (before)"),
+        (False, "block + edge solve (before)"),
+    ]
     with tempfile.TemporaryDirectory() as tmp:
         bundle = build(sample_dir(), outdir=Path(tmp) / "sample").outdir / "bundle.vtkhdf"
         for label, extra in modes:
-            for warmed in (True, False):
+            for warmed, source in variants:
                 TrusSynthesizer.warm = warm if warmed else (lambda self, planes=None: 0.0)
                 Simulator.keep_block = keep if warmed else (lambda self: 0.0)
+                simulate.tol = tol if source == "response fields" else replace(tol, sim_field_bytes=0)
                 run = Path(tmp) / f"run-{len(rows)}"
                 code = cli(
                     [
@@ -65,11 +78,13 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 TrusSynthesizer.warm = warm
                 Simulator.keep_block = keep
+                simulate.tol = tol
                 assert code == 0, label
                 r = json.loads((run / "run.json").read_text())
                 row = [
                     label,
-                    "made before the loop" if warmed else "made by the first frames (baseline)",
+                    "made before the loop" if warmed else "made by the first frames",
+                    source,
                     r["trus_frames"],
                     r["trus_ms_median"],
                     r["trus_ms_max"],
@@ -77,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
                     1e3 / r["trus_ms_median"],
                 ]
                 rows.append(row)
-    headers = ["frames of", "plane tables, K^-1 block, edge recovery", "frames", "ms median", "ms max"]
+    headers = ["frames of", "plane tables, K^-1 block, edge recovery", "every node's u from", "frames"]
+    headers += ["ms median", "ms max"]
     headers += ["warm-up s", "frames/s (median)"]
     print(f"D4 to {args.depth:g} mm, 0.25 mm a step")
     print(table(headers, rows))

@@ -13,7 +13,7 @@ chunk it reads, lazy reads included.  :class:`Bundle` verifies the SHA-256 of
 every dataset it reads whole.
 
 Versioning: ``format_version`` is semver.  A reader refuses a major version it
-does not read (:data:`READABLE_MAJORS`: this one reads 1.x and 2.x), accepts any
+does not read (:data:`READABLE_MAJORS`: this one reads 1.x, 2.x and 3.x), accepts any
 minor (a new minor only adds) and ignores what it does not know.
 """
 
@@ -42,6 +42,7 @@ from brachyprep.runtime.bundlecheck import (
 )
 from brachyprep.runtime.errors import BundleFormatError
 from brachyprep.runtime.geometry import signed_volumes
+from brachyprep.runtime.tolerances import tol
 
 __all__ = [
     "FORMAT",
@@ -76,8 +77,11 @@ FORMAT = "brachyprep-bundle"
 FORMAT_VERSION = layout()["format_version"]
 #: the major format versions this reader reads: 2.0 dropped the required /tags/weights (derived at load,
 #: :meth:`Bundle.tag_weights`) and stores /tags/element in the smallest integer type; a 1.x bundle is
-#: a 2.0 one with its weights stored, and is read as such
-READABLE_MAJORS = (1, 2)
+#: a 2.0 one with its weights stored, and is read as such; 3.0 stores K's upper triangle only (a 2.x
+#: reader would take it for the whole K, so the major changed)
+READABLE_MAJORS = (1, 2, 3)
+#: from this major on, /fem/K holds K's upper triangle with the diagonal (3.0: the sample's K 6.7 -> 3.4 MB)
+K_UPPER_FROM = 3
 BUNDLE_FILE_NAME = layout()["file_name"]
 
 
@@ -488,6 +492,11 @@ def _invariants(f, dims: Dims, v: list[str]) -> None:
         ip = f["/fem/K/indptr"][()]
         if ip.size and (ip[0] != 0 or ip[-1] != dims.values.get("nnz", -1) or np.any(np.diff(ip) < 0)):
             v.append("/fem/K/indptr: not a CSR row pointer over /fem/K/data")
+        elif (_major(_attr_str(f.attrs.get("format_version", ""))) or 0) >= K_UPPER_FROM and "/fem/K/indices" in f:
+            rows = np.repeat(np.arange(len(ip) - 1), np.diff(ip))
+            below = int(np.sum(f["/fem/K/indices"][()] < rows))
+            if below:
+                v.append(f"/fem/K: {below} entries below the diagonal; format 3.x stores the upper triangle only")
     if "/fem/K" in f:
         shp = np.asarray(f["/fem/K"].attrs.get("shape", [])).tolist()
         if shp != [3 * N, 3 * N]:
@@ -757,12 +766,20 @@ class Bundle:
         )
 
     def K(self):
+        """(3N, 3N) CSR the constrained stiffness (N/mm).  From format 3.0 the bundle stores its upper
+        triangle (K is symmetric), and the lower is mirrored from it (:func:`~brachyprep.runtime.fem.mirror_upper`:
+        bit for bit the matrix the kinv stage solved with); 1.x and 2.x store the whole matrix."""
         import scipy.sparse as sp
 
         shape = tuple(int(s) for s in self.attrs("/fem/K")["shape"])
-        return sp.csr_matrix(
+        K = sp.csr_matrix(
             (self.read("/fem/K/data"), self.read("/fem/K/indices"), self.read("/fem/K/indptr")), shape=shape
         )
+        if (_major(self.format_version) or 0) >= K_UPPER_FROM:
+            from brachyprep.runtime.fem import mirror_upper
+
+            K = mirror_upper(K)
+        return K
 
 
 #: the elements this reader knows
@@ -800,6 +817,16 @@ class EdgeRecovery:
         self._lu = spla.splu(
             Kc[e, e].tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
         )
+
+    def edges(self, u_corners: np.ndarray) -> np.ndarray:
+        """(3(N - n), m) the edge nodes' displacements from (3n, m) corner displacement columns (m fields
+        at once, ``tol.edge_recovery_slab`` columns a solve, so the temporaries stay small)."""
+        U = np.asarray(u_corners, float)
+        out = np.empty((self._K_ec.shape[0], U.shape[1]), order="F")  # columns are what callers gather
+        step = max(1, tol.edge_recovery_slab)
+        for j in range(0, U.shape[1], step):
+            out[:, j : j + step] = -self._lu.solve(np.asarray(self._K_ec @ U[:, j : j + step]))
+        return out
 
     def __call__(self, u_corners: np.ndarray) -> np.ndarray:
         """(N, 3) all nodes' displacements (mm) from the (n, 3) corners' (or (n, 3, m) for m fields)."""

@@ -53,6 +53,7 @@ class Contact:
     remeshed: bool = False
     footprint: Footprint | None = None
     row: np.ndarray | None = None  # footprint: its K^-1 row over the stored columns (Simulator._point_row)
+    field: np.ndarray | None = None  # (3N, 3) every FE node's displacement per unit force (Simulator._field)
 
 
 def _frames(t: np.ndarray, lateral: np.ndarray) -> np.ndarray:

@@ -397,6 +397,26 @@ def subdivide_tet10(tets10: np.ndarray) -> np.ndarray:
     return np.asarray(tets10, np.int64)[:, _SUBTETS].reshape(-1, 4)
 
 
+def upper_triangle(K: sp.spmatrix) -> sp.csr_matrix:
+    """K's upper triangle with the diagonal, CSR with sorted indices: what a bundle stores of K (3.0)."""
+    U = sp.triu(K, format="csr")
+    U.sort_indices()
+    return U
+
+
+def mirror_upper(U: sp.spmatrix) -> sp.csr_matrix:
+    """The symmetric matrix whose upper triangle (with the diagonal) is U's: U + strict_upper(U)^T.
+
+    The two terms have disjoint patterns, so no entry is a sum: ``mirror_upper(upper_triangle(K))`` is
+    bit for bit what a reader rebuilds from the stored triangle.  The kinv stage solves with this K (an
+    assembled K is symmetric only to rounding, 1e-16 of its largest entry), so the K^-1 columns and the
+    bundle's K are of one matrix."""
+    U = sp.triu(U, format="csr")
+    K = (U + sp.triu(U, 1, format="csr").T).tocsr()
+    K.sort_indices()
+    return K
+
+
 def apply_dirichlet(K: sp.csr_matrix, fixed_nodes: np.ndarray) -> sp.csr_matrix:
     """Rows and columns of the fixed nodes' dofs replaced by identity (A.33)."""
     n = K.shape[0]

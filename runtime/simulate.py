@@ -399,6 +399,8 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         self._tip_prev = np.zeros(3)
         self._g_step: tuple[int, np.ndarray] | None = None  # (step, the contact forces on the stored columns)
         self._lc: tuple | None = None  # (the load map, its loaded nodes' stored-column dofs)
+        self._fs: tuple | None = None  # (the load map, the contacts' response fields side by side (3N, 3w))
+        self._edge_block: np.ndarray | None = None  # tet10: the block's edge-node rows (keep_block), F order
         #: the largest distance (mm) between the tip's nominal image found in the deformed mesh and the
         #: earlier estimate (tip less the nearest contact's displacement), over the steps since reset
         self.tip_location_shift = 0.0
@@ -584,25 +586,90 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
 
     def keep_block(self) -> float:
         """Read the whole K^-1 block now and keep it, if it fits ``tol.sim_block_cache_bytes`` (a TRUS frame
-        needs every node's displacement, and the first would read it: ~1 s on the sample), and with a
-        10-node bundle factorise its edge-node recovery; returns the seconds it took.  ``brachyprep
-        simulate`` calls it before the loop when it writes TRUS frames."""
+        needs every node's displacement, and the first would read it), and with a 10-node bundle factorise
+        its edge-node recovery and, if it fits ``tol.sim_field_bytes``, make the block's edge rows (the edge
+        nodes' displacements under each stored column's unit load: one solve over all the columns, ~2 s
+        on the sample's 753), so that a frame needs no sparse solve; returns the seconds it took.
+        ``brachyprep simulate`` calls it before the loop when it writes TRUS frames."""
         t0 = time.perf_counter()
         ds = self.bundle.dataset("/fem/kinv/block")
         if self._block is None and ds.size * 8 <= tol.sim_block_cache_bytes:
             self._block = np.asarray(ds[()], dtype=np.float64)
-        self.bundle.edge_recovery()
+        recover = self.bundle.edge_recovery()
+        if (
+            recover is not None
+            and self._block is not None
+            and self._edge_block is None
+            and 3 * (self.n_fe - len(self.points)) * self._block.shape[1] * 8 <= tol.sim_field_bytes
+        ):
+            self._edge_block = recover.edges(self._block)
         return time.perf_counter() - t0
+
+    def _field(self, c: Contact) -> np.ndarray:
+        """(3N, 3) contact point c's response field: every finite-element node's displacement (mm, scene
+        frame) per unit force (N) on c along x, y, z, kept on c.  Its corners' are its loaded nodes' stored
+        K^-1 columns weighted as the load map weights them (the footprint, or the node itself); with a
+        10-node model its edge nodes' are the same columns of the block's edge rows (:meth:`keep_block`).
+        Made when a frame first needs every node's displacement after c joined (a gather, ~1 ms), so that
+        a frame is one (3N x 3w) product, not a product with the whole block and a sparse solve."""
+        if c.field is None:
+            if c.footprint is not None:
+                nodes, W = c.footprint.nodes, np.kron(np.asarray(c.footprint.weights, float)[:, None], np.eye(3))
+            else:
+                nodes, W = np.array([c.node], np.int64), np.eye(3)
+            cols = self._cols(nodes)
+            # the whole block times the weights scattered onto its columns: a gather of the footprint's
+            # columns first allocated a fresh (rows x columns) array per point, whose first touch cost
+            # more than the product (the sample's edge rows: 4-30 ms against 4 ms)
+            G = np.zeros((3 * len(self._col), 3))
+            G[cols] = W
+            if self._block is not None:
+                u = self._block @ G
+            else:
+                order = np.argsort(cols)  # h5py wants the columns sorted
+                A = np.empty((3 * len(self.points), len(cols)))
+                A[:, order] = self.bundle.dataset("/fem/kinv/block")[:, cols[order]]
+                u = A @ W
+            if self.n_fe > len(self.points):
+                assert self._edge_block is not None  # _fields_apply
+                u = np.vstack([u, self._edge_block @ G])
+            c.field = np.ascontiguousarray(u)
+        return c.field
+
+    def _fields_apply(self) -> bool:
+        """Whether every node's displacement comes from the response fields (:meth:`_field`): with node or
+        footprint contacts on the stored block (not the exact remeshing's columns), and for a 10-node model
+        once :meth:`keep_block` made the block's edge rows (without them a field would cost three sparse
+        solves, a frame's old way one)."""
+        return self.remesh != "exact" and (self.n_fe == len(self.points) or self._edge_block is not None)
+
+    def _field_matrix(self) -> np.ndarray | None:
+        """(3N, 3w) the contacts' response fields side by side (:meth:`_field`), kept until the contact set
+        changes; None if they would not fit ``tol.sim_field_bytes``."""
+        lm = self._loads()
+        if self._fs is None or self._fs[0] is not lm:
+            if 3 * self.n_fe * 3 * len(self.contacts) * 8 > tol.sim_field_bytes:
+                return None
+            self._fs = (lm, np.hstack([self._field(c) for c in self.contacts]))
+        return self._fs[1]
 
     def displacements(self, nodes=None) -> np.ndarray:
         """(m, 3) displacements (mm) of any finite-element nodes (default all N) for the current contact
         forces: u = (K^-1)_01 f_1 (2.2), reading only the K^-1 rows asked for.  Nodes 0..n-1 are the mesh
         nodes; with a 10-node bundle n..N-1 are its edge nodes, whose displacement is recovered exactly
         from all corners' (:class:`~brachyprep.runtime.bundle.EdgeRecovery`)."""
+        every = nodes is None
         nodes = np.arange(self.n_fe) if nodes is None else np.asarray(nodes, np.int64).reshape(-1)
         if not self.contacts:
             return np.zeros((len(nodes), 3))
         n = len(self.points)
+        if self._fields_apply() and (every or len(nodes) > tol.sim_row_read_nodes or nodes.max() >= n):
+            F = self._field_matrix()
+            if F is not None:  # each contact point's kept response field: one small product
+                f = self._forces_scene().ravel()
+                if every:
+                    return (F @ f).reshape(-1, 3)
+                return (F[fem.node_dofs(nodes)] @ f).reshape(-1, 3)
         if nodes.size and nodes.max() >= n:
             recover = self.bundle.edge_recovery()
             if recover is None:

@@ -188,6 +188,12 @@ class Tolerances:
     bundle_chunk_bytes: int = 1 << 20
     #: gzip level of compressed bundle datasets (4: most of level 9's ratio at a fraction of its time).
     bundle_gzip_level: int = 4
+    #: K^-1's block is chunked this many nodes' rows at a time (the simulator reads a node's 3 rows) and
+    #: compressed at this gzip level with the byte shuffle: float64 compliances keep ~63 % of their size
+    #: at any level (the sample: 12.2 -> 7.9 MB), and level 1 decompresses a node's rows in ~20 us and
+    #: the whole block in ~40 ms (level 4: 30 us, 80 ms).
+    bundle_kinv_chunk_nodes: int = 1
+    bundle_kinv_gzip_level: int = 1
     #: Needle mesh layers are about this many shaft diameters long (TET4 bending accuracy vs cost).
     needle_layer_diameters: float = 1.0
     #: A contact node's local frame entry (a direction cosine) changing by more than this rebuilds KW
@@ -251,6 +257,13 @@ class Tolerances:
     #: this, and from a copy of just those entries otherwise (a gather costs about this many times more per
     #: entry than the product; on the sample, all nodes under a 411-column footprint load: 8 -> 1 ms).
     sim_gather_cost: float = 8.0
+    #: Every node's displacement (TRUS frames) comes from each contact point's kept response field (every
+    #: finite-element node's displacement per unit force of the point: its loaded columns of K^-1, with a
+    #: 10-node model of K^-1's edge rows too, made by Simulator.keep_block) while the fields of the contact
+    #: set, and those edge rows, each fit in this many bytes; beyond, from the block and a sparse solve.
+    sim_field_bytes: int = 256 << 20
+    #: The edge recovery of many displacement fields at once solves this many at a time.
+    edge_recovery_slab: int = 128
     #: TRUS synthesis: a pixel whose smallest weight in a deformed tet is above -this lies in it
     #: (float32 weights; the deformed-to-nominal map is continuous, so a pixel this far outside its
     #: tet is mapped with an error of this times the element size times the map's gradient jump).

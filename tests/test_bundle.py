@@ -39,7 +39,7 @@ def test_round_trip_matches_the_stage_artifacts(built):
     a = built.artifacts
     m, k, t, cs = a["renumber"], a["kinv"], a["tag"], a["extract"]
     with open_bundle(built.outdir / BUNDLE_FILE_NAME) as b:
-        assert b.attrs()["format"] == "brachyprep-bundle" and b.format_version == "2.0.0"
+        assert b.attrs()["format"] == "brachyprep-bundle" and b.format_version == "3.0.0"
         assert np.array_equal(b.points, m.points) and np.array_equal(b.tets, m.tets)
         assert np.array_equal(b.region, m.region) and b.region_names == list(m.region_names)
         assert np.array_equal(np.nonzero(b.read("/VTKHDF/PointData/fixed"))[0], np.sort(m.fixed))
@@ -134,6 +134,32 @@ def test_pyvista_and_vtk_hdf_reader_open_the_bundle(built):
     assert o.GetCellData().GetArray("region").GetRange() == (0.0, float(len(m.region_names) - 1))
 
 
+def test_k_is_stored_as_its_upper_triangle_and_a_2x_bundle_with_every_entry_reads_the_same_k(built, copy):
+    """Format 3.0 stores K's upper triangle (K is symmetric: the kinv stage solves with the mirrored one);
+    a 2.x bundle stores every entry and must still read, as the same matrix; a 3.x file with entries below
+    the diagonal is refused by the validator."""
+    with open_bundle(copy) as b:
+        K = b.K()
+    assert abs(K - K.T).max() == 0 and abs(K - built.artifacts["kinv"].K).max() == 0
+    with h5py.File(copy, "r") as f:
+        ip = f["/fem/K/indptr"][()]
+        assert np.all(f["/fem/K/indices"][()] >= np.repeat(np.arange(K.shape[0]), np.diff(ip)))
+        assert f["/fem/K/data"].shape[0] < 0.52 * K.nnz  # measured 0.508 (the diagonal is stored once)
+    full = K.tocsr()
+    full.sort_indices()
+    arrays = {"data": full.data, "indices": full.indices.astype(np.int64), "indptr": full.indptr.astype(np.int64)}
+    for name, arr in arrays.items():
+        _rewrite(copy, f"/fem/K/{name}", lambda a, arr=arr: arr)
+    res = validate(copy)
+    assert any("entries below the diagonal; format 3.x stores the upper triangle only" in v for v in res.violations)
+    with h5py.File(copy, "r+") as f:
+        f.attrs["format_version"] = "2.0.0"
+        f.attrs[ATTRIBUTES_DIGEST] = attributes_digest(f)
+    assert validate(copy).ok
+    with open_bundle(copy) as b:
+        assert b.format_version == "2.0.0" and abs(b.K() - K).max() == 0
+
+
 def _rewrite(path: Path, ds_path: str, fn) -> None:
     """Change a dataset's values and refresh its checksum (so only the semantic check can catch it)."""
     with h5py.File(path, "r+") as f:
@@ -150,7 +176,12 @@ def _rewrite(path: Path, ds_path: str, fn) -> None:
 def _flip_byte(path: Path, ds_path: str, at: int = 100) -> None:
     with h5py.File(path, "r") as f:
         ds = f[ds_path]
-        off = ds.id.get_offset() if ds.chunks is None else ds.id.get_chunk_info(0).byte_offset
+        if ds.chunks is None:
+            off = ds.id.get_offset()
+        else:  # its largest chunk (a compressed chunk of zeros is a few bytes)
+            info = max((ds.id.get_chunk_info(i) for i in range(ds.id.get_num_chunks())), key=lambda c: c.size)
+            assert info.size > at
+            off = info.byte_offset
     with open(path, "r+b") as fh:
         fh.seek(off + at)
         b = fh.read(1)
@@ -165,7 +196,7 @@ def _flip_byte(path: Path, ds_path: str, at: int = 100) -> None:
         ("flip-chunked", "/fem/kinv/block: cannot be read"),
         ("drop", "/fem/K/data: required dataset is missing"),
         ("drop-in-optional-group", "/images/slice_z: missing although /images is present"),
-        ("major", "major version 3"),
+        ("major", "major version 4"),
         ("nan", "/fem/kinv/block: 1 NaN/inf values"),
         ("left-handed", "not right-handed"),
         ("index", "/fem/fixed_nodes: index out of range"),
@@ -186,7 +217,7 @@ def test_the_validator_catches_each_corruption(copy, case, expect):
             del f["/images/slice_z"]
     elif case == "major":
         with h5py.File(copy, "r+") as f:
-            f.attrs["format_version"] = "3.0.0"
+            f.attrs["format_version"] = "4.0.0"
     elif case == "nan":
         _rewrite(copy, "/fem/kinv/block", lambda a: np.where(np.arange(a.size).reshape(a.shape) == 7, np.nan, a))
     elif case == "left-handed":
@@ -205,7 +236,7 @@ def test_the_validator_catches_each_corruption(copy, case, expect):
 
 def test_validate_cli_exit_codes_and_listing(copy, capsys):
     assert main(["validate", str(copy)]) == 0
-    assert "valid brachyprep bundle 2.0.0" in capsys.readouterr().out
+    assert "valid brachyprep bundle 3.0.0" in capsys.readouterr().out
     _flip_byte(copy, "/VTKHDF/Points")
     with h5py.File(copy, "r+") as f:
         del f["/regions/names"]
@@ -227,18 +258,18 @@ def test_the_runtime_refuses_a_new_major_and_a_corrupt_dataset(copy):
     with open_bundle(copy) as b, pytest.raises(BundleFormatError, match="fails its checksum"):
         b.points
     with h5py.File(copy, "r+") as f:
-        f.attrs["format_version"] = "3.1.0"
+        f.attrs["format_version"] = "4.1.0"
     with pytest.raises(BundleFormatError, match="not readable by this brachyprep"):
         open_bundle(copy)
     with h5py.File(copy, "r+") as f:
-        f.attrs["format_version"] = "2.7.0"  # a newer minor only adds: still readable
+        f.attrs["format_version"] = "3.7.0"  # a newer minor only adds: still readable
         f.create_dataset("/future/extra", data=np.arange(3))
     with pytest.raises(BundleFormatError, match="attribute checksum mismatch"):
         open_bundle(copy)  # changed after writing: the attributes' checksum no longer matches
     with h5py.File(copy, "r+") as f:
         f.attrs[ATTRIBUTES_DIGEST] = attributes_digest(f)  # what a newer writer would have written
     with open_bundle(copy) as b:
-        assert b.format_version == "2.7.0"
+        assert b.format_version == "3.7.0"
     assert validate(copy).unknown == ["/future", "/future/extra"]
 
 

@@ -135,8 +135,10 @@ def test_a_bundle_damaged_in_place_is_not_served_as_cached(sample_build, tmp_pat
     import h5py
 
     with h5py.File(path, "r") as f:
-        ds = f["/fem/kinv/block"]
-        off = ds.id.get_chunk_info(0).byte_offset
+        ds = f["/fem/kinv/block"]  # its largest chunk (compressed: a fixed node's zero rows take a few bytes)
+        info = max((ds.id.get_chunk_info(i) for i in range(ds.id.get_num_chunks())), key=lambda c: c.size)
+        assert info.size > 4064
+        off = info.byte_offset
     with open(path, "r+b") as fh:  # same size, same build key: only the content differs
         fh.seek(off + 4000)
         b = fh.read(64)

@@ -45,6 +45,7 @@ from brachyprep.pipeline.stages.report import QualityReport
 from brachyprep.pipeline.stages.tag import VoxelTags, tag_weights, tagged_images
 from brachyprep.pipeline.stages.template import TemplatePlacement
 from brachyprep.pipeline.stages.tile import SurfaceSet
+from brachyprep.runtime import fem
 from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, FORMAT, FORMAT_VERSION, Dims, dtype_ok, match_entry, sha256_of
 from brachyprep.runtime.bundlecheck import ATTRIBUTES_DIGEST, attributes_digest
 from brachyprep.runtime.errors import InternalError
@@ -148,12 +149,11 @@ class _Writer:
         if is_str:
             kw["dtype"] = h5py.string_dtype("utf-8")
         elif arr.ndim >= 1 and arr.nbytes >= tol.bundle_chunk_min_bytes:
-            kw["chunks"] = _chunks(path, arr)
+            kw["chunks"] = _chunks(path, arr, self.compression == "gzip")
             kw["fletcher32"] = True
-            if (
-                self.compression == "gzip" and path != "/fem/kinv/block"
-            ):  # K^-1 is read row by row; it barely compresses
-                kw.update(compression="gzip", compression_opts=tol.bundle_gzip_level, shuffle=True)
+            if self.compression == "gzip":  # K^-1: a node's rows a chunk, a fast level (tol)
+                level = tol.bundle_kinv_gzip_level if path == "/fem/kinv/block" else tol.bundle_gzip_level
+                kw.update(compression="gzip", compression_opts=level, shuffle=True)
         ds = self.f.create_dataset(path, data=arr, **kw)
         ds.attrs["sha256"] = sha256_of(check)
         for name, value in attrs.items():
@@ -163,10 +163,12 @@ class _Writer:
             self.progress(path)
 
 
-def _chunks(path: str, arr: np.ndarray) -> tuple[int, ...] | bool:
+def _chunks(path: str, arr: np.ndarray, compressed: bool) -> tuple[int, ...] | bool:
     budget = tol.bundle_chunk_bytes
-    if path == "/fem/kinv/block":  # whole rows of a few nodes: the simulator reads rows
+    if path == "/fem/kinv/block":  # whole rows of a few nodes: the simulator reads a node's rows
         rows = max(3, min(arr.shape[0], (budget // max(1, arr.shape[1] * arr.itemsize)) // 3 * 3))
+        if compressed:  # a chunk is decompressed whole to read any row of it
+            rows = min(rows, 3 * tol.bundle_kinv_chunk_nodes)
         return (rows, arr.shape[1])
     if path.startswith("/tags/") or path == "/images/pixels":  # bands of rows of one slice
         row_bytes = int(np.prod(arr.shape[2:])) * arr.itemsize
@@ -263,8 +265,7 @@ def write_bundle(
                 w.put(f"/mesh/interfaces/{name}", np.asarray(tris, np.int64))
             # FEM
             w.group("/fem", element=kinv.element)
-            K = kinv.K.tocsr()
-            K.sort_indices()
+            K = fem.upper_triangle(kinv.K)  # format 3.0: K is symmetric, its upper half is stored
             w.group("/fem/K", shape=np.array(K.shape, np.int64), units="N/mm")
             w.put("/fem/K/data", K.data.astype(np.float64))
             w.put("/fem/K/indices", K.indices.astype(np.int64))

@@ -309,7 +309,7 @@ def kinv(m: TetMesh, placement: TemplatePlacement, cfg: KinvConfig) -> KinvResul
         K_free = fem.assemble_stiffness_tet10(points10, tets10, E, nu)
     else:
         K_free = fem.assemble_stiffness(m.points, m.tets, E, nu)
-    K = fem.apply_dirichlet(K_free, fixed)
+    K = fem.mirror_upper(fem.apply_dirichlet(K_free, fixed))  # exactly symmetric: the bundle stores its upper half
     if cfg.mode == "full" and tets10 is None:
         nodes = np.arange(len(m.points))
         X = dense_inverse(K)
