@@ -18,8 +18,9 @@ Sections (each prints a Markdown table; ``--json`` also writes the numbers):
    at a fixed plane, with the plane following the needle tip during an insertion (the CLI's
    ``--trus-every 1``), and swept along z 0.5 mm a frame (a probe on its stepper: every frame a new
    plane); medians.  The image time is the synthesiser's; the displacements every node's from the
-   simulator's (a 10-node model recovers the edge nodes' from the corners' by one sparse solve),
-   which the CLI's per-frame time also holds.
+   simulator's after its ``keep_block`` (as ``brachyprep simulate`` does): from the contact points'
+   response fields where K^-1's edge rows fit ``tol.sim_field_bytes``, else from the block and one
+   sparse solve for a 10-node model's edge nodes; the CLI's per-frame time holds both.
 """
 
 from __future__ import annotations
@@ -128,12 +129,14 @@ def _trus_rows(name: str, bundle_path: Path, repeats: int) -> list[dict]:
         shape = synth.shape
         box = sim.box
         depth = float(min(40.0, 0.8 * (box[1, 2] - box[0, 2])))
+        # what brachyprep simulate makes before its loop (the block, the edge rows while they fit)
+        warm = sim.keep_block()
         # following the tip: a frame every step of an insertion at 0.25 mm a step (a new slice every few)
         times, recover = [], []
         for r in sim.insert(hole, depth, 0.25):
             z = synth.plane_behind(float(r.tip[2]))
             t0 = time.perf_counter()
-            u = sim.displacements()  # every node's (tet10: the edge nodes' from the corners', one solve)
+            u = sim.displacements()  # every node's: the response fields, or the block and one edge solve
             t1 = time.perf_counter()
             synth.image(z, u, needle=r.knots, nominal=sim.nominal_points())
             times.append(time.perf_counter() - t1)
@@ -165,6 +168,8 @@ def _trus_rows(name: str, bundle_path: Path, repeats: int) -> list[dict]:
                 "fps": 1.0 / med,
                 "displacements_ms_median": None if extra is None else 1e3 * float(np.median(extra)),
                 "displacements_ms_p95": None if extra is None else 1e3 * float(np.percentile(extra, 95)),
+                "warm_s": None if extra is None else warm,
+                "fields": None if extra is None else sim._fields_apply(),
             }
         )
     return rows
@@ -255,6 +260,8 @@ def main(argv=None) -> int:
                     "image ms p95",
                     "frames/s",
                     "+ displacements ms median / p95",
+                    "from",
+                    "warm-up s",
                 ],
                 [
                     [r["case"], r["pixels"], r["mode"], r["frames"], r["ms_median"], r["ms_p95"], r["fps"]]
@@ -263,6 +270,11 @@ def main(argv=None) -> int:
                         if r["displacements_ms_median"] is None
                         else f"{r['displacements_ms_median']:.3g} / {r['displacements_ms_p95']:.3g}"
                     ]
+                    + (
+                        ["-", "-"]
+                        if r["warm_s"] is None
+                        else ["response fields" if r["fields"] else "block + edge solve", r["warm_s"]]
+                    )
                     for r in tr
                 ],
             )
