@@ -7,6 +7,7 @@ import threading
 import time
 from dataclasses import dataclass
 
+import numpy as np
 import pytest
 
 from brachyprep.pipeline.engine import dag
@@ -135,12 +136,14 @@ def test_corrupt_or_truncated_cache_entries_are_rebuilt_not_served(tmp_path):
 def _forge(path, stage: str, key: str, payload: bytes, secret: bytes) -> None:
     """Write a well-formed entry (checksum right) authenticated with ``secret``."""
     import hashlib
+    import zlib
 
     from brachyprep.pipeline.engine import cache
 
     digest = hashlib.sha256(payload).digest()
+    packed = zlib.compress(payload)
     path.write_bytes(
-        cache._HEADER.pack(cache._MAGIC, digest, cache._mac(secret, stage, key, digest), len(payload)) + payload
+        cache._HEADER.pack(cache._MAGIC, digest, cache._mac(secret, stage, key, digest), len(packed)) + packed
     )
 
 
@@ -177,6 +180,30 @@ def test_a_shared_cache_is_not_an_execution_path_nor_a_way_to_change_results(tmp
     # an entry moved to another slot is not served either (the HMAC names stage and key)
     store.path("tag", first.records["tag"].key).write_bytes(store.path("kinv", k_kinv).read_bytes())
     assert store.load("tag", first.records["tag"].key) is None
+
+
+def test_cache_entries_are_compressed_and_an_uncompressed_0_2_entry_is_a_miss(tmp_path):
+    """Entries hold the pickle zlib-compressed (the sample's cache 41 -> 23 MiB); the digest, which later
+    stages' keys hold, stays the pickle's, and an entry of the earlier layout (BPCACHE2, the pickle as is)
+    is rebuilt, not misread."""
+    import hashlib
+    import pickle
+
+    from brachyprep.pipeline.engine import cache
+
+    store = ArtifactStore(tmp_path)
+    value = {"tags": np.zeros((100, 480, 640), np.int16), "k": np.linspace(0.0, 1.0, 100_000)}
+    saved = store.save("s", "k", value)
+    size = store.path("s", "k").stat().st_size
+    pickled = pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
+    assert size < 0.1 * len(pickled)
+    assert saved.digest == hashlib.sha256(pickled).hexdigest() == cache.artifact_digest(value)
+    hit = store.load("s", "k")
+    assert hit is not None and hit.digest == saved.digest and np.array_equal(hit.value["k"], value["k"])
+    digest = hashlib.sha256(pickled).digest()
+    old = cache._HEADER.pack(b"BPCACHE2", digest, cache._mac(cache.cache_key(), "s", "k", digest), len(pickled))
+    store.path("s", "k").write_bytes(old + pickled)
+    assert store.load("s", "k") is None and not store.path("s", "k").exists()
 
 
 def test_cache_save_is_atomic_no_temp_files_left(tmp_path):

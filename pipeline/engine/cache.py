@@ -2,10 +2,14 @@
 
 An entry is one file ``<root>/<stage>/<key>.art``::
 
-    b"BPCACHE2" | sha256(payload) (32 bytes) | HMAC-SHA256(cache key, stage NUL key NUL sha256) (32 bytes)
+    b"BPCACHE3" | sha256(pickle) (32 bytes) | HMAC-SHA256(cache key, stage NUL key NUL sha256) (32 bytes)
                 | len(payload) (8 bytes, little endian) | payload
 
-where ``payload`` is the pickled artifact.  Writes go to a temporary file in the
+where ``pickle`` is the pickled artifact (its sha256 is the artifact's content hash, which later
+stages' keys hold) and ``payload`` that pickle zlib-compressed at ``tol.cache_zlib_level`` (level 1:
+the sample's cache 41.4 -> 23.0 MiB for 0.5 s of compression over the build, 0.3 s of it K^-1's; a
+read decompresses in a quarter of that).  Until 0.2.0 (``BPCACHE2``) the payload was the pickle itself;
+such entries are misses (bad magic) and are rebuilt.  Writes go to a temporary file in the
 same folder (``.<key>.<random>.<pid>.tmp``) and are renamed into place, so a reader sees a whole entry
 or none; a temporary whose writer is gone (killed mid-write) and that is an hour old is removed by the next
 save there.
@@ -38,6 +42,7 @@ import secrets
 import struct
 import sys
 import tempfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -46,12 +51,13 @@ import numpy as np
 
 from brachyprep.pipeline.engine.fsutil import remove_stale_temporaries
 from brachyprep.runtime.errors import CacheError
+from brachyprep.runtime.tolerances import tol
 
 __all__ = ["ArtifactStore", "CachedArtifact", "artifact_digest", "freeze", "cache_key", "KEY_ENV"]
 
 log = logging.getLogger(__name__)
 
-_MAGIC = b"BPCACHE2"
+_MAGIC = b"BPCACHE3"
 _HEADER = struct.Struct("<8s32s32sQ")
 #: the environment variable naming the cache key file
 KEY_ENV = "BRACHYPREP_CACHE_KEY"
@@ -235,10 +241,16 @@ class ArtifactStore:
                 problem = "bad magic (another format version)"
             elif len(payload) != length:
                 problem = f"truncated payload ({len(payload)} of {length} bytes)"
-            elif hashlib.sha256(payload).digest() != digest:
-                problem = "checksum mismatch"
             elif not hmac.compare_digest(mac, _mac(cache_key(), stage, key, digest)):
                 problem = "not authenticated (written without this cache's key, or altered)"
+            else:
+                try:
+                    payload = zlib.decompress(payload)
+                except zlib.error as exc:
+                    problem = f"cannot decompress ({exc})"
+                else:
+                    if hashlib.sha256(payload).digest() != digest:
+                        problem = "checksum mismatch"
         if problem is None:
             try:
                 value = _loads(payload)
@@ -255,8 +267,10 @@ class ArtifactStore:
 
     def save(self, stage: str, key: str, value: Any) -> CachedArtifact:
         """Store ``value`` atomically and return it (its arrays made read-only) with its content hash."""
-        payload = _dumps(freeze(value))
-        digest = hashlib.sha256(payload).digest()
+        pickled = _dumps(freeze(value))
+        digest = hashlib.sha256(pickled).digest()
+        payload = zlib.compress(pickled, tol.cache_zlib_level)
+        del pickled
         path = self.path(stage, key)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)

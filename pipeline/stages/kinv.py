@@ -35,6 +35,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -121,6 +122,23 @@ class KinvResult:
     seconds: float
     warnings: tuple[str, ...] = ()
     tets10: np.ndarray | None = None  # (k, 10) with element "tet10": corners, then edge nodes n + j
+
+    def __getstate__(self) -> dict:
+        """What the stage cache pickles: K as its upper triangle with 32-bit column indices (K is exactly
+        symmetric, :func:`~brachyprep.runtime.fem.mirror_upper`), which takes the sample's entry from 23.7 to
+        ~16 MiB before compression and its compression time with it."""
+        state = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        U = fem.upper_triangle(self.K)
+        indices = U.indices.astype(np.int32) if U.shape[1] < 2**31 else U.indices
+        state["K"] = {"shape": tuple(U.shape), "data": U.data, "indices": indices, "indptr": U.indptr.astype(np.int64)}
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        K = state["K"]
+        if isinstance(K, dict):
+            K = fem.mirror_upper(sp.csr_matrix((K["data"], K["indices"], K["indptr"]), shape=tuple(K["shape"])))
+        for name, value in {**state, "K": K}.items():
+            object.__setattr__(self, name, value)
 
     def summary(self) -> dict:
         return {
