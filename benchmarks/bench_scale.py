@@ -19,8 +19,9 @@ Sections (each prints a Markdown table; ``--json`` also writes the numbers):
    ``--trus-every 1``), and swept along z 0.5 mm a frame (a probe on its stepper: every frame a new
    plane); medians.  The image time is the synthesiser's; the displacements every node's from the
    simulator's after its ``keep_block`` (as ``brachyprep simulate`` does): from the contact points'
-   response fields where K^-1's edge rows fit ``tol.sim_field_bytes``, else from the block and one
-   sparse solve for a 10-node model's edge nodes; the CLI's per-frame time holds both.
+   response fields, made from K^-1's edge rows where they fit ``tol.sim_field_bytes`` and otherwise
+   by edge solves (a point's first frame: one solve with the other new points'); the CLI's per-frame
+   time holds both.
 """
 
 from __future__ import annotations
@@ -169,7 +170,7 @@ def _trus_rows(name: str, bundle_path: Path, repeats: int) -> list[dict]:
                 "displacements_ms_median": None if extra is None else 1e3 * float(np.median(extra)),
                 "displacements_ms_p95": None if extra is None else 1e3 * float(np.percentile(extra, 95)),
                 "warm_s": None if extra is None else warm,
-                "fields": None if extra is None else sim._fields_apply(),
+                "fields": None if extra is None else sim._edge_block is not None or sim.n_fe == len(sim.points),
             }
         )
     return rows
@@ -273,7 +274,10 @@ def main(argv=None) -> int:
                     + (
                         ["-", "-"]
                         if r["warm_s"] is None
-                        else ["response fields" if r["fields"] else "block + edge solve", r["warm_s"]]
+                        else [
+                            "response fields" if r["fields"] else "response fields by edge solves",
+                            r["warm_s"],
+                        ]
                     )
                     for r in tr
                 ],

@@ -4,7 +4,8 @@
 
 D4 to ``--depth`` mm at 0.25 mm a step, the frames of: a fixed plane (``--probe-z``, every 4th step),
 the plane behind the tip every 20th step (a new plane at most frames: the issue's stall) and every 4th
-step.  Each with what the frames need made before the loop (the default: the planes' tables,
+step, and a probe swept along z 0.5 mm a frame (``--probe-sweep``: every frame a new plane, mostly
+between the acquired slices).  Each with what the frames need made before the loop (the default: the planes' tables,
 ``TrusSynthesizer.warm``; the K^-1 block read and a 10-node model's edge recovery factorised,
 ``Simulator.keep_block``) and, as the baseline in the same run, without (both replaced by no-ops: the
 first frame, and each new plane's first frame, make them).  Every node's displacement per frame
@@ -46,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
         ("fixed plane z = 30 mm, every 4th step", ["--trus-every", "4", "--probe-z", "30"]),
         ("behind the tip, every 20th step", ["--trus-every", "20"]),
         ("behind the tip, every 4th step", ["--trus-every", "4"]),
+        ("probe sweep 0.5 mm a frame, every 4th step", ["--trus-every", "4", "--probe-sweep", "0.5"]),
     ]
     rows, out = [], []
     warm, keep = TrusSynthesizer.warm, Simulator.keep_block

@@ -7,7 +7,7 @@ run leaves no half-written folder):
   resistance, contact counts, stick/slip switches, node-relocation error, events;
 * ``force_vs_depth.png``: axial base force against insertion depth, with the events marked;
 * ``trus/frame_NNNN.png`` every ``--trus-every`` steps: the synthesised TRUS image of the plane
-  at or just behind the needle tip (or ``--probe-z``), the needle overlaid;
+  at or just behind the needle tip (or ``--probe-z``, or swept along z: ``--probe-sweep``), the needle overlaid;
 * ``run.json``: the arguments, the bundle's build key, timings (median step; median and slowest TRUS
   frame; ``trus_warm_s``, what the frames need made before the loop: the planes' tables, the K^-1
   block read, a 10-node model's edge recovery) and every event.
@@ -20,6 +20,7 @@ import csv
 import io
 import json
 import logging
+import math
 import os
 import shutil
 import tempfile
@@ -68,6 +69,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="TRUS plane z (mm, scene frame); default: the acquired slice at or just behind the tip",
     )
     p.add_argument(
+        "--probe-sweep",
+        type=float,
+        default=None,
+        metavar="MM",
+        help="sweep the TRUS plane MM per frame from the first acquired slice to the last and back, as a "
+        "stepper moves the probe (instead of following the tip or --probe-z)",
+    )
+    p.add_argument(
         "--interpolation", choices=["nearest", "linear", "cubic"], default="linear", help="TRUS slice interpolation"
     )
     p.add_argument(
@@ -92,6 +101,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "-o", "--out", type=Path, default=None, help="run folder (default ./brachyprep-run/<hole>-<depth>mm)"
     )
     p.add_argument("--force", action="store_true", help="replace the run folder if it exists")
+
+
+class _Sweep:
+    """The plane of a probe swept along z by its stepper: ``step`` mm a frame from ``lo`` to ``hi`` and
+    back (mm, scene frame), reflected at the ends."""
+
+    def __init__(self, lo: float, hi: float, step: float):
+        self.lo, self.hi, self.step = lo, hi, step
+        self.z, self.sign = lo, 1.0
+
+    def next(self) -> float:
+        z = self.z
+        if self.hi > self.lo:
+            nxt = self.z + self.sign * self.step
+            while not self.lo <= nxt <= self.hi:  # reflect (a step longer than the range bounces again)
+                if nxt > self.hi:
+                    nxt, self.sign = 2 * self.hi - nxt, -1.0
+                else:
+                    nxt, self.sign = 2 * self.lo - nxt, 1.0
+            self.z = nxt
+        return z
 
 
 def _png(path: Path, img: np.ndarray) -> None:
@@ -139,6 +169,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--speed must be > 0 mm per step (got {args.speed})")
     if args.trus_every < 0:
         raise ConfigError(f"--trus-every must be >= 0 (got {args.trus_every})")
+    if args.probe_sweep is not None and args.probe_z is not None:
+        raise ConfigError("--probe-sweep and --probe-z both place the TRUS plane", hint="pass one of them")
+    if args.probe_sweep is not None and not (math.isfinite(args.probe_sweep) and args.probe_sweep > 0):
+        raise ConfigError(f"--probe-sweep must be a positive step in mm (got {args.probe_sweep:g})")
     path = bundle_path(args.bundle)
     out = args.out or Path("brachyprep-run") / f"{args.hole}-{args.depth:g}mm"
     out = out.resolve()
@@ -169,6 +203,9 @@ def run(args: argparse.Namespace) -> int:
                 # the planes the run's frames will show, made before the loop: no frame stalls at a new plane
                 if args.probe_z is not None:
                     planes = [args.probe_z]
+                elif args.probe_sweep is not None:
+                    planes = list(synth.slice_z)  # the sweep passes them all
+                    sweep = _Sweep(float(np.min(synth.slice_z)), float(np.max(synth.slice_z)), args.probe_sweep)
                 else:
                     tip_end = float(sim.box[0, 2]) + args.depth
                     planes = [z for z in synth.slice_z if z <= tip_end] or [synth.plane_behind(tip_end)]
@@ -202,7 +239,12 @@ def run(args: argparse.Namespace) -> int:
                 events += [{"step": i, "depth_mm": r.depth, "event": e} for e in r.events]
                 if synth is not None and i % args.trus_every == 0:
                     t0 = time.perf_counter()
-                    z = args.probe_z if args.probe_z is not None else synth.plane_behind(float(r.tip[2]))
+                    if args.probe_z is not None:
+                        z = args.probe_z
+                    elif args.probe_sweep is not None:
+                        z = sweep.next()
+                    else:
+                        z = synth.plane_behind(float(r.tip[2]))
                     img = synth.image(
                         z,
                         sim.displacements(),
@@ -248,6 +290,15 @@ def run(args: argparse.Namespace) -> int:
                 "max_relocation_mm": max(r["relocation_mm"] for r in rows),
                 "max_footprint_lost": max(r["footprint_lost"] for r in rows),
                 "step_ms_median": 1e3 * float(np.median(step_s)),
+                "trus_plane": (
+                    None
+                    if synth is None
+                    else f"z = {args.probe_z:g} mm"
+                    if args.probe_z is not None
+                    else f"sweep, {args.probe_sweep:g} mm a frame"
+                    if args.probe_sweep is not None
+                    else "behind the tip"
+                ),
                 "trus_frames": len(trus_s),
                 "trus_ms_median": 1e3 * float(np.median(trus_s)) if trus_s else None,
                 "trus_ms_max": 1e3 * float(np.max(trus_s)) if trus_s else None,

@@ -54,6 +54,7 @@ class Contact:
     footprint: Footprint | None = None
     row: np.ndarray | None = None  # footprint: its K^-1 row over the stored columns (Simulator._point_row)
     field: np.ndarray | None = None  # (3N, 3) every FE node's displacement per unit force (Simulator._field)
+    frames: int = 0  # how many every-node displacement requests (TRUS frames) saw it (Simulator._field_displacements)
 
 
 def _frames(t: np.ndarray, lateral: np.ndarray) -> np.ndarray:

@@ -399,7 +399,6 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         self._tip_prev = np.zeros(3)
         self._g_step: tuple[int, np.ndarray] | None = None  # (step, the contact forces on the stored columns)
         self._lc: tuple | None = None  # (the load map, its loaded nodes' stored-column dofs)
-        self._fs: tuple | None = None  # (the load map, the contacts' response fields side by side (3N, 3w))
         self._edge_block: np.ndarray | None = None  # tet10: the block's edge-node rows (keep_block), F order
         #: the largest distance (mm) between the tip's nominal image found in the deformed mesh and the
         #: earlier estimate (tip less the nearest contact's displacement), over the steps since reset
@@ -605,53 +604,87 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
             self._edge_block = recover.edges(self._block)
         return time.perf_counter() - t0
 
+    def _load_columns(self, c: Contact) -> tuple[np.ndarray, np.ndarray]:
+        """Contact c's loaded stored-column dofs (3k,) and the map (3k, 3) from its force to theirs: its
+        footprint's weights, or the identity on its node (as :meth:`_loads` maps them)."""
+        if c.footprint is not None:
+            nodes, W = c.footprint.nodes, np.kron(np.asarray(c.footprint.weights, float)[:, None], np.eye(3))
+        else:
+            nodes, W = np.array([c.node], np.int64), np.eye(3)
+        return self._cols(nodes), W
+
+    def _corner_response(self, G: np.ndarray) -> np.ndarray:
+        """(3n, m) the corners' displacements under loads G (3c, m) on the stored columns: the whole kept
+        block times G (a gather of the loaded columns first allocated a fresh (rows x columns) array,
+        whose first touch cost more than the product: the sample's edge rows 4-30 ms against 4 ms), or
+        just the loaded columns read from the bundle when the block is not kept."""
+        if self._block is not None:
+            return self._block @ G
+        cols = np.flatnonzero(np.any(G != 0.0, axis=1))
+        order = np.argsort(cols)  # h5py wants the columns sorted
+        A = np.empty((3 * len(self.points), len(cols)))
+        A[:, order] = self.bundle.dataset("/fem/kinv/block")[:, cols[order]]
+        return A @ G[cols]
+
     def _field(self, c: Contact) -> np.ndarray:
         """(3N, 3) contact point c's response field: every finite-element node's displacement (mm, scene
         frame) per unit force (N) on c along x, y, z, kept on c.  Its corners' are its loaded nodes' stored
         K^-1 columns weighted as the load map weights them (the footprint, or the node itself); with a
-        10-node model its edge nodes' are the same columns of the block's edge rows (:meth:`keep_block`).
-        Made when a frame first needs every node's displacement after c joined (a gather, ~1 ms), so that
-        a frame is one (3N x 3w) product, not a product with the whole block and a sparse solve."""
+        10-node model its edge nodes' are the same columns of K^-1's edge rows (:meth:`keep_block`) or,
+        where those are not kept, three edge recoveries (one sparse solve each)."""
         if c.field is None:
-            if c.footprint is not None:
-                nodes, W = c.footprint.nodes, np.kron(np.asarray(c.footprint.weights, float)[:, None], np.eye(3))
-            else:
-                nodes, W = np.array([c.node], np.int64), np.eye(3)
-            cols = self._cols(nodes)
-            # the whole block times the weights scattered onto its columns: a gather of the footprint's
-            # columns first allocated a fresh (rows x columns) array per point, whose first touch cost
-            # more than the product (the sample's edge rows: 4-30 ms against 4 ms)
+            cols, W = self._load_columns(c)
             G = np.zeros((3 * len(self._col), 3))
             G[cols] = W
-            if self._block is not None:
-                u = self._block @ G
-            else:
-                order = np.argsort(cols)  # h5py wants the columns sorted
-                A = np.empty((3 * len(self.points), len(cols)))
-                A[:, order] = self.bundle.dataset("/fem/kinv/block")[:, cols[order]]
-                u = A @ W
+            u = self._corner_response(G)
             if self.n_fe > len(self.points):
-                assert self._edge_block is not None  # _fields_apply
-                u = np.vstack([u, self._edge_block @ G])
+                if self._edge_block is not None:
+                    ue = self._edge_block @ G
+                else:
+                    recover = self.bundle.edge_recovery()
+                    assert recover is not None
+                    ue = recover.edges(u)
+                u = np.vstack([u, ue])
             c.field = np.ascontiguousarray(u)
         return c.field
 
-    def _fields_apply(self) -> bool:
-        """Whether every node's displacement comes from the response fields (:meth:`_field`): with node or
-        footprint contacts on the stored block (not the exact remeshing's columns), and for a 10-node model
-        once :meth:`keep_block` made the block's edge rows (without them a field would cost three sparse
-        solves, a frame's old way one)."""
-        return self.remesh != "exact" and (self.n_fe == len(self.points) or self._edge_block is not None)
+    def _field_displacements(self) -> np.ndarray | None:
+        """(N, 3) every finite-element node's displacement from the contact points' response fields
+        (:meth:`_field`), or None where they do not apply (the exact remeshing's columns; fields that
+        would not fit ``tol.sim_field_bytes``; a 10-node model whose edge rows are not kept and whose
+        block is not either).
 
-    def _field_matrix(self) -> np.ndarray | None:
-        """(3N, 3w) the contacts' response fields side by side (:meth:`_field`), kept until the contact set
-        changes; None if they would not fit ``tol.sim_field_bytes``."""
-        lm = self._loads()
-        if self._fs is None or self._fs[0] is not lm:
-            if 3 * self.n_fe * 3 * len(self.contacts) * 8 > tol.sim_field_bytes:
-                return None
-            self._fs = (lm, np.hstack([self._field(c) for c in self.contacts]))
-        return self._fs[1]
+        With the edge rows kept (or a 4-node model) every point's field is made when first needed: a
+        product with the block (and the edge rows), ~6 ms on the sample, once.  Without them a field
+        costs three sparse solves, where a frame's displacements by the block took one: a point then
+        gets its field in the second frame that sees it, and in its first frame its share (with the
+        other new points') comes from one product with the block and one solve, so a frame costs at
+        most one solve and a frame that follows another costs almost nothing (a CT patient's frames
+        every step: 131 ms a frame each before)."""
+        if self.remesh == "exact":
+            return None
+        N = self.n_fe
+        cheap = N == len(self.points) or self._edge_block is not None
+        if 3 * N * 3 * len(self.contacts) * 8 > tol.sim_field_bytes or not (cheap or self._block is not None):
+            return None
+        f = self._forces_scene()
+        u = np.zeros(3 * N)
+        G = None
+        for c, fc in zip(self.contacts, f, strict=True):
+            c.frames += 1
+            if c.field is not None or cheap or c.frames > 1:
+                u += self._field(c) @ fc
+                continue
+            cols, W = self._load_columns(c)  # its first frame: gathered with the other new points'
+            if G is None:
+                G = np.zeros((3 * len(self._col), 1))
+            G[cols, 0] += W @ fc
+        if G is not None:
+            uc = self._corner_response(G)
+            recover = self.bundle.edge_recovery()
+            assert recover is not None  # not cheap: a 10-node model
+            u += np.concatenate([uc[:, 0], recover.edges(uc)[:, 0]])
+        return u.reshape(-1, 3)
 
     def displacements(self, nodes=None) -> np.ndarray:
         """(m, 3) displacements (mm) of any finite-element nodes (default all N) for the current contact
@@ -663,13 +696,10 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         if not self.contacts:
             return np.zeros((len(nodes), 3))
         n = len(self.points)
-        if self._fields_apply() and (every or len(nodes) > tol.sim_row_read_nodes or nodes.max() >= n):
-            F = self._field_matrix()
-            if F is not None:  # each contact point's kept response field: one small product
-                f = self._forces_scene().ravel()
-                if every:
-                    return (F @ f).reshape(-1, 3)
-                return (F[fem.node_dofs(nodes)] @ f).reshape(-1, 3)
+        if every or len(nodes) > tol.sim_row_read_nodes or nodes.max() >= n:
+            u = self._field_displacements()  # each contact point's kept response field: small products
+            if u is not None:
+                return u if every else u[nodes]
         if nodes.size and nodes.max() >= n:
             recover = self.bundle.edge_recovery()
             if recover is None:

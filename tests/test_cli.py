@@ -253,6 +253,24 @@ def test_simulate_writes_the_force_log_plot_and_trus_frames(sample_bundle, tmp_p
     assert not (run / "trus").exists() and len(list(csv.DictReader((run / "forces.csv").open()))) == 20
 
 
+def test_simulate_sweeps_the_trus_plane_there_and_back(sample_bundle, tmp_path):
+    """--probe-sweep moves the plane a step a frame over the acquired slices and back, as a stepper does;
+    every frame is a new plane, none is the tip's."""
+    import matplotlib.image as mpimg
+
+    from brachyprep.cli.simulate import _Sweep
+
+    sweep = _Sweep(10.0, 12.0, 0.75)
+    assert [sweep.next() for _ in range(7)] == [10.0, 10.75, 11.5, 11.75, 11.0, 10.25, 10.5]
+    run = tmp_path / "run"
+    args = ["simulate", str(sample_bundle), "--hole", "D4", "--depth", "12", "--speed", "0.5"]
+    assert main([*args, "--trus-every", "2", "--probe-sweep", "1.5", "-o", str(run), "-q"]) == 0
+    summary = json.loads((run / "run.json").read_text())
+    assert summary["trus_plane"] == "sweep, 1.5 mm a frame" and summary["trus_frames"] == 12
+    frames = [mpimg.imread(f)[..., 0] for f in sorted((run / "trus").glob("frame_*.png"))]
+    assert len(frames) == 12 and all(np.abs(a - b).max() > 0 for a, b in zip(frames, frames[1:]))
+
+
 @pytest.mark.parametrize(
     "args, match",
     [
@@ -261,6 +279,8 @@ def test_simulate_writes_the_force_log_plot_and_trus_frames(sample_bundle, tmp_p
         (["--hole", "D4", "--depth", "10", "--speed", "0"], "--speed must be > 0"),
         (["--hole", "D4", "--depth", "10", "--footprint", "-1"], "--footprint MM"),
         (["--hole", "D4", "--depth", "10", "--remesh", "exact", "--contact", "footprint"], "--contact node"),
+        (["--hole", "D4", "--depth", "10", "--probe-sweep", "0.5", "--probe-z", "30"], "pass one of them"),
+        (["--hole", "D4", "--depth", "10", "--probe-sweep", "0"], "--probe-sweep must be a positive step"),
     ],
 )
 def test_simulate_bad_arguments_are_one_line_and_exit_2(sample_bundle, tmp_path, capsys, args, match):

@@ -270,7 +270,7 @@ def test_all_node_displacements_without_keeping_the_block_match_the_cached_read(
     sim = Simulator(bundle)
     list(sim.insert("D4", 30.0, 1.0))
     u_cached = sim.displacements()
-    assert sim._block is not None and sim._fs is None
+    assert sim._block is not None and all(c.field is None for c in sim.contacts)
     monkeypatch.setattr(S, "tol", Tolerances(**{**S.tol.__dict__, "sim_block_cache_bytes": 0}))
     sim._block = None
     u_cols = sim.displacements()
@@ -278,47 +278,55 @@ def test_all_node_displacements_without_keeping_the_block_match_the_cached_read(
     assert np.allclose(u_cols, u_cached, rtol=1e-12, atol=1e-15)
 
 
-@pytest.mark.parametrize("contact", ["footprint", "node"])
+@pytest.mark.parametrize("contact, edge_rows", [("footprint", True), ("node", True), ("footprint", False)])
 def test_every_nodes_displacement_from_the_response_fields_equals_the_block_and_the_edge_recovery(
-    bundle, contact, monkeypatch
+    bundle, contact, edge_rows, monkeypatch
 ):
     """A TRUS frame's displacements (every node, edge nodes included) come from each contact point's kept
     response field; they must equal the product with the block plus the edge recovery's sparse solve, as
-    points join (fields made one point at a time), for a subset of nodes, and with the block not kept."""
+    points join (fields made one point at a time), for a subset of nodes, and with the block not kept.
+    Without K^-1's edge rows (a CT-sized bundle) a point's field is made by solves in its second frame,
+    and its first frame's share comes with the other new points' from one solve."""
     import brachyprep.runtime.simulate as S
     from brachyprep.runtime.tolerances import Tolerances, tol
 
     assert bundle.element == "tet10"
     n = len(bundle.points)
     sim = Simulator(bundle, contact=contact)
-    assert not sim._fields_apply()  # a 10-node model's fields need the block's edge rows
-    sim.keep_block()
-    assert sim._edge_block is not None and sim._edge_block.shape == (3 * (sim.n_fe - n), sim._block.shape[1])
+    if edge_rows:
+        sim.keep_block()
+        assert sim._edge_block is not None
+        assert sim._edge_block.shape == (3 * (sim.n_fe - n), sim._block.shape[1])
     sub = np.array([5, 300, n - 1, n, n + 17, sim.n_fe - 1])
     plain = Tolerances(**{**tol.__dict__, "sim_field_bytes": 0})
-    checked, seen = 0, set()
+    checked, seen, deferred = 0, set(), 0
     for i, _ in enumerate(sim.insert("D4", 50.0, 1.0), start=1):
         if i % 7 or not sim.contacts:
             continue
-        u, u_sub = sim.displacements(), sim.displacements(sub)
-        fs = sim._fs
-        assert fs is not None and all(c.field is not None for c in sim.contacts)
+        u = sim.displacements()
+        if edge_rows:
+            assert all(c.field is not None for c in sim.contacts)
+        else:  # a point seen in one frame only has no field yet
+            assert all((c.field is not None) == (c.frames > 1) for c in sim.contacts)
+            deferred += sum(c.field is None for c in sim.contacts)
+        u_sub = sim.displacements(sub)
         seen.add(len(sim.contacts))
         monkeypatch.setattr(S, "tol", plain)
-        sim._fs = None
         ref = sim.displacements()  # the whole block's product, then the edge recovery
         monkeypatch.setattr(S, "tol", tol)
-        sim._fs = fs
         scale = np.abs(ref).max()
         assert scale > 0
         assert np.abs(u - ref).max() <= 1e-12 * scale and np.abs(u_sub - ref[sub]).max() <= 1e-12 * scale
         checked += 1
     assert checked >= 5 and len(seen) >= 3  # the contact set grew between the checks
+    if not edge_rows:
+        assert deferred >= 3
+        return
     # fields made from the bundle's columns (the block not kept) are the same
     kept = [c.field for c in sim.contacts]
     for c in sim.contacts:
         c.field = None
-    sim._fs, sim._block = None, None
+    sim._block = None
     monkeypatch.setattr(S, "tol", Tolerances(**{**tol.__dict__, "sim_block_cache_bytes": 0}))
     sim.displacements()
     assert sim._block is None
