@@ -19,6 +19,11 @@ report it); a real device's driver replaces its ``pose``.  What the loop does, a
   milliseconds; the loop allocates little, and collection resumes after it).
 * between ticks the thread sleeps to a little before the next tick and spins the rest (``sleep`` alone
   wakes up to ~0.1 ms late).
+* ``realtime=True`` (``--realtime``) asks the kernel to run the servo thread under SCHED_FIFO, so that
+  busy processes on its core wait for it instead of sharing the core with it; this needs
+  CAP_SYS_NICE or an RLIMIT_RTPRIO (``ulimit -r``), and without them the loop runs on the normal
+  scheduler and its report says so (``scheduling``).  ``benchmarks/bench_device_load.py`` measures both
+  beside busy processes.
 
 A tick is *missed* when its step ends after the tick's deadline (the start of the next tick); the next
 tick then starts at once with the device's latest pose (no catching up with stale poses).
@@ -28,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import os
 import sys
 import threading
 import time
@@ -42,6 +48,20 @@ __all__ = ["FakeDevice", "LoopReport", "run_loop", "main"]
 
 #: The servo thread sleeps until this long (s) before a tick, then spins (sleep wakes up late).
 SPIN_S = 2e-4
+#: SCHED_FIFO priority of the servo thread with ``realtime=True`` (1-99; above the kernel's default
+#: threaded interrupt handlers' 50 would delay the device's own interrupts).
+REALTIME_PRIORITY = 40
+
+
+def _realtime(priority: int = REALTIME_PRIORITY) -> str:
+    """Put the calling thread under SCHED_FIFO at ``priority``; returns the scheduling it runs under."""
+    if not hasattr(os, "sched_setscheduler"):
+        return "normal (this platform has no SCHED_FIFO)"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))  # 0: the calling thread
+    except OSError as exc:  # EPERM without CAP_SYS_NICE or an RLIMIT_RTPRIO
+        return f"normal (SCHED_FIFO refused: {exc.strerror}; needs CAP_SYS_NICE or ulimit -r)"
+    return f"SCHED_FIFO {priority}"
 
 
 class FakeDevice:
@@ -86,6 +106,8 @@ class LoopReport:
     step_ms: list = field(default_factory=list)
     contacts_max: int = 0
     axial_force_max: float = 0.0
+    scheduling: str = "normal"  #: the servo thread's scheduler (``realtime``)
+    tick_late_ms_max: float = 0.0  #: the latest a step started after its tick (ms): the scheduler's delay
 
     def summary(self) -> dict:
         t = np.asarray(self.step_ms) if self.step_ms else np.zeros(1)
@@ -98,15 +120,22 @@ class LoopReport:
             "step_ms_p50": round(float(np.median(t)), 3),
             "step_ms_p99": round(float(np.percentile(t, 99)), 3),
             "step_ms_max": round(float(t.max()), 3),
+            "tick_late_ms_max": round(self.tick_late_ms_max, 3),
+            "scheduling": self.scheduling,
             "contacts_max": self.contacts_max,
             "axial_force_max_N": round(self.axial_force_max, 3),
         }
 
 
-def _serve(sim: Simulator, device: FakeDevice, period: float, budget: float, report: LoopReport) -> None:
+def _serve(
+    sim: Simulator, device: FakeDevice, period: float, budget: float, report: LoopReport, realtime: bool
+) -> None:
+    if realtime:
+        report.scheduling = _realtime()
     device.start()
     tick = time.perf_counter()
     while True:
+        report.tick_late_ms_max = max(report.tick_late_ms_max, 1e3 * (time.perf_counter() - tick))
         base, R, depth, done = device.pose()
         r = sim.step(base, R, depth=depth, budget=budget)
         end = time.perf_counter()
@@ -128,9 +157,12 @@ def _serve(sim: Simulator, device: FakeDevice, period: float, budget: float, rep
             pass
 
 
-def run_loop(sim: Simulator, device: FakeDevice, rate: float = 1000.0, budget: float = 0.8) -> LoopReport:
+def run_loop(
+    sim: Simulator, device: FakeDevice, rate: float = 1000.0, budget: float = 0.8, realtime: bool = False
+) -> LoopReport:
     """Drive ``sim`` from ``device`` at ``rate`` Hz in a servo thread until the device is done; each step
-    gets ``budget`` of the period.  Returns the :class:`LoopReport`."""
+    gets ``budget`` of the period; ``realtime`` runs the servo thread under SCHED_FIFO where the process
+    may (its report's ``scheduling`` says what it got).  Returns the :class:`LoopReport`."""
     if not rate > 0 or not 0 < budget <= 1:
         raise ValueError(f"rate must be > 0 Hz and budget in (0, 1] (got {rate}, {budget})")
     report = LoopReport(rate=float(rate), prepare_s=sim.prepare(device.hole))
@@ -143,7 +175,9 @@ def run_loop(sim: Simulator, device: FakeDevice, rate: float = 1000.0, budget: f
     gc.disable()
     try:
         with threadpool_limits(limits=1):
-            th = threading.Thread(target=_serve, args=(sim, device, period, budget * period, report), daemon=True)
+            th = threading.Thread(
+                target=_serve, args=(sim, device, period, budget * period, report, realtime), daemon=True
+            )
             th.start()
             th.join()
     finally:
@@ -161,11 +195,14 @@ def main(argv=None) -> int:
     ap.add_argument("--speed", type=float, default=20.0, help="mm/s")
     ap.add_argument("--rate", type=float, default=1000.0, help="Hz")
     ap.add_argument("--needle", default="flexible", choices=("flexible", "rigid"))
+    ap.add_argument("--realtime", action="store_true", help="run the servo thread under SCHED_FIFO (if permitted)")
     args = ap.parse_args(argv)
     try:
         sim = Simulator(args.bundle, needle=args.needle)
         sim.check_path(args.hole, args.depth)
-        report = run_loop(sim, FakeDevice(sim, args.hole, args.depth, args.speed), rate=args.rate)
+        report = run_loop(
+            sim, FakeDevice(sim, args.hole, args.depth, args.speed), rate=args.rate, realtime=args.realtime
+        )
     except (BrachyprepError, ValueError) as exc:  # bad input: one line, exit 2 (as the brachyprep CLI)
         print(f"brachyprep.runtime.device: error: {exc}", file=sys.stderr)  # noqa: T201
         return 2

@@ -441,10 +441,49 @@ def test_the_device_loop_runs_a_fake_insertion_and_restores_the_collector(bundle
     assert s["contacts_max"] >= 2 and s["axial_force_max_N"] > 0.05
     assert len(sim.contacts) <= 1  # out again: released (the entry point may still hold at 0 mm)
     assert gc.isenabled()
+    assert s["scheduling"] == "normal" and s["tick_late_ms_max"] >= 0.0
     with pytest.raises(ValueError, match="rate"):
         run_loop(sim, device, rate=0.0)
     with pytest.raises(ValueError, match="speed"):
         FakeDevice(sim, "D4", depth=10.0, speed=0.0)
+
+
+def test_the_device_loop_asks_for_sched_fifo_and_says_what_it_got(bundle):
+    """realtime=True runs the servo thread under SCHED_FIFO where the process may (root, CAP_SYS_NICE or
+    an RLIMIT_RTPRIO) and on the normal scheduler otherwise, saying why; the calling thread's own
+    scheduling is left as it was."""
+    import os
+
+    from brachyprep.runtime.device import REALTIME_PRIORITY, FakeDevice, run_loop
+
+    before = os.sched_getscheduler(0)
+    sim = Simulator(bundle)
+    report = run_loop(sim, FakeDevice(sim, "D4", depth=5.0, speed=40.0), realtime=True)
+    if _probe_fifo():  # root here (CI): the thread got it
+        assert report.scheduling == f"SCHED_FIFO {REALTIME_PRIORITY}"
+    else:
+        assert report.scheduling.startswith("normal (SCHED_FIFO refused")
+    assert os.sched_getscheduler(0) == before and report.steps > 50 and report.summary()["scheduling"]
+
+
+def _probe_fifo() -> bool:
+    """Whether this process may put a thread under SCHED_FIFO (tried on a throwaway thread)."""
+    import os
+    import threading
+
+    ok = []
+
+    def probe():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            ok.append(True)
+        except OSError:
+            ok.append(False)
+
+    th = threading.Thread(target=probe)
+    th.start()
+    th.join()
+    return ok[0]
 
 
 def test_the_device_example_refuses_bad_input_in_one_line(sample_bundle, capsys):
