@@ -648,7 +648,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
             c.field = np.ascontiguousarray(u)
         return c.field
 
-    def _field_displacements(self) -> np.ndarray | None:
+    def _field_displacements(self, edges: bool = True) -> np.ndarray | None:
         """(N, 3) every finite-element node's displacement from the contact points' response fields
         (:meth:`_field`), or None where they do not apply (the exact remeshing's columns; fields that
         would not fit ``tol.sim_field_bytes``; a 10-node model whose edge rows are not kept and whose
@@ -660,12 +660,16 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         gets its field in the second frame that sees it, and in its first frame its share (with the
         other new points') comes from one product with the block and one solve, so a frame costs at
         most one solve and a frame that follows another costs almost nothing (a CT patient's frames
-        every step: 131 ms a frame each before)."""
+        every step: 131 ms a frame each before).  A request for corners only (``edges=False``, e.g. the
+        view's surfaces every move) takes the fields only where they are cheap: the block's product
+        answers it without any solve."""
         if self.remesh == "exact":
             return None
         N = self.n_fe
         cheap = N == len(self.points) or self._edge_block is not None
         if 3 * N * 3 * len(self.contacts) * 8 > tol.sim_field_bytes or not (cheap or self._block is not None):
+            return None
+        if not cheap and not edges:
             return None
         f = self._forces_scene()
         u = np.zeros(3 * N)
@@ -697,7 +701,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
             return np.zeros((len(nodes), 3))
         n = len(self.points)
         if every or len(nodes) > tol.sim_row_read_nodes or nodes.max() >= n:
-            u = self._field_displacements()  # each contact point's kept response field: small products
+            u = self._field_displacements(edges=every or nodes.max() >= n)  # the points' fields: small products
             if u is not None:
                 return u if every else u[nodes]
         if nodes.size and nodes.max() >= n:

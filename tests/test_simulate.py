@@ -321,6 +321,11 @@ def test_every_nodes_displacement_from_the_response_fields_equals_the_block_and_
     assert checked >= 5 and len(seen) >= 3  # the contact set grew between the checks
     if not edge_rows:
         assert deferred >= 3
+        # corners only (the view's surfaces every move): no field is made for them without the edge rows
+        frames = [c.frames for c in sim.contacts]
+        corners = sim.displacements(np.arange(n))
+        assert [c.frames for c in sim.contacts] == frames
+        assert np.abs(corners - sim.displacements()[:n]).max() <= 1e-12 * np.abs(corners).max()
         return
     # fields made from the bundle's columns (the block not kept) are the same
     kept = [c.field for c in sim.contacts]
