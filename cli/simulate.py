@@ -195,6 +195,7 @@ def run(args: argparse.Namespace) -> int:
                 log.warning("%s", w)
             synth = None
             trus_warm_s = 0.0
+            trus_plane: str | None = None
             if args.trus_every:
                 from brachyprep.runtime.trus import TrusSynthesizer
 
@@ -202,13 +203,15 @@ def run(args: argparse.Namespace) -> int:
                 (tmp / "trus").mkdir()
                 # the planes the run's frames will show, made before the loop: no frame stalls at a new plane
                 if args.probe_z is not None:
-                    planes = [args.probe_z]
+                    planes, trus_plane = [args.probe_z], f"z = {args.probe_z:g} mm"
                 elif args.probe_sweep is not None:
                     planes = list(synth.slice_z)  # the sweep passes them all
                     sweep = _Sweep(float(np.min(synth.slice_z)), float(np.max(synth.slice_z)), args.probe_sweep)
+                    trus_plane = f"sweep, {args.probe_sweep:g} mm a frame"
                 else:
                     tip_end = float(sim.box[0, 2]) + args.depth
                     planes = [z for z in synth.slice_z if z <= tip_end] or [synth.plane_behind(tip_end)]
+                    trus_plane = "behind the tip"
                 trus_warm_s = synth.warm(planes) + sim.keep_block()
             rows, events, step_s, trus_s = [], [], [], []
             t_prev = time.perf_counter()
@@ -290,15 +293,7 @@ def run(args: argparse.Namespace) -> int:
                 "max_relocation_mm": max(r["relocation_mm"] for r in rows),
                 "max_footprint_lost": max(r["footprint_lost"] for r in rows),
                 "step_ms_median": 1e3 * float(np.median(step_s)),
-                "trus_plane": (
-                    None
-                    if synth is None
-                    else f"z = {args.probe_z:g} mm"
-                    if args.probe_z is not None
-                    else f"sweep, {args.probe_sweep:g} mm a frame"
-                    if args.probe_sweep is not None
-                    else "behind the tip"
-                ),
+                "trus_plane": trus_plane,
                 "trus_frames": len(trus_s),
                 "trus_ms_median": 1e3 * float(np.median(trus_s)) if trus_s else None,
                 "trus_ms_max": 1e3 * float(np.max(trus_s)) if trus_s else None,

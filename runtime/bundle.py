@@ -832,7 +832,7 @@ class EdgeRecovery:
         """(N, 3) all nodes' displacements (mm) from the (n, 3) corners' (or (n, 3, m) for m fields)."""
         u = np.asarray(u_corners, float)
         flat = u.reshape(3 * self.n, -1)
-        ue = -self._lu.solve(np.asarray(self._K_ec @ flat))
+        ue = self.edges(flat)
         out = np.concatenate([flat, ue.reshape(-1, flat.shape[1])])
         return out.reshape((-1,) + u.shape[1:])
 

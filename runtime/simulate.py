@@ -591,9 +591,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         on the sample's 753), so that a frame needs no sparse solve; returns the seconds it took.
         ``brachyprep simulate`` calls it before the loop when it writes TRUS frames."""
         t0 = time.perf_counter()
-        ds = self.bundle.dataset("/fem/kinv/block")
-        if self._block is None and ds.size * 8 <= tol.sim_block_cache_bytes:
-            self._block = np.asarray(ds[()], dtype=np.float64)
+        self._kept_block()
         recover = self.bundle.edge_recovery()
         if (
             recover is not None
@@ -603,6 +601,21 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         ):
             self._edge_block = recover.edges(self._block)
         return time.perf_counter() - t0
+
+    def _kept_block(self) -> np.ndarray | None:
+        """The whole K^-1 block, read once and kept if it fits ``tol.sim_block_cache_bytes``; else None."""
+        if self._block is None:
+            ds = self.bundle.dataset("/fem/kinv/block")
+            if ds.size * 8 <= tol.sim_block_cache_bytes:
+                self._block = np.asarray(ds[()], dtype=np.float64)
+        return self._block
+
+    def _block_columns(self, cols: np.ndarray) -> np.ndarray:
+        """(3n, k) the stored block's columns ``cols`` read from the bundle (a block too big to keep)."""
+        order = np.argsort(cols)  # h5py wants the columns sorted
+        A = np.empty((3 * len(self.points), len(cols)))
+        A[:, order] = self.bundle.dataset("/fem/kinv/block")[:, cols[order]]
+        return A
 
     def _load_columns(self, c: Contact) -> tuple[np.ndarray, np.ndarray]:
         """Contact c's loaded stored-column dofs (3k,) and the map (3k, 3) from its force to theirs: its
@@ -621,10 +634,7 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         if self._block is not None:
             return self._block @ G
         cols = np.flatnonzero(np.any(G != 0.0, axis=1))
-        order = np.argsort(cols)  # h5py wants the columns sorted
-        A = np.empty((3 * len(self.points), len(cols)))
-        A[:, order] = self.bundle.dataset("/fem/kinv/block")[:, cols[order]]
-        return A @ G[cols]
+        return self._block_columns(cols) @ G[cols]
 
     def _field(self, c: Contact) -> np.ndarray:
         """(3N, 3) contact point c's response field: every finite-element node's displacement (mm, scene
@@ -717,19 +727,14 @@ class Simulator(_ContactSet, _NeedleCoupling, _ExactRemeshing):
         f = M @ f  # the forces on the loaded nodes
         cols = self._loaded_cols()
         if len(nodes) > tol.sim_row_read_nodes:
-            ds = self.bundle.dataset("/fem/kinv/block")
-            if self._block is None and ds.size * 8 <= tol.sim_block_cache_bytes:
-                self._block = np.asarray(ds[()], dtype=np.float64)  # small enough: read once, keep (keep_block)
-            if self._block is not None:
-                if len(rows) * len(cols) * tol.sim_gather_cost > self._block.size:
-                    g = np.zeros(self._block.shape[1])
+            B = self._kept_block()  # small enough: read once, keep
+            if B is not None:
+                if len(rows) * len(cols) * tol.sim_gather_cost > B.size:
+                    g = np.zeros(B.shape[1])
                     np.add.at(g, cols, f)
-                    return (self._block @ g)[rows].reshape(-1, 3)
-                return (self._block[np.ix_(rows, cols)] @ f).reshape(-1, 3)
-            order = np.argsort(cols)  # too big to keep: read just the contact columns (h5py wants them sorted)
-            A = np.empty((ds.shape[0], len(cols)))
-            A[:, order] = ds[:, cols[order]]
-            return (A[rows] @ f).reshape(-1, 3)
+                    return (B @ g)[rows].reshape(-1, 3)
+                return (B[np.ix_(rows, cols)] @ f).reshape(-1, 3)
+            return (self._block_columns(cols)[rows] @ f).reshape(-1, 3)  # too big to keep: the contact columns
         return np.vstack([self._node_rows(int(n))[:, cols] @ f for n in nodes]).reshape(-1, 3)
 
     # ------------------------------------------------------------------ geometry

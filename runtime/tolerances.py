@@ -193,11 +193,12 @@ class Tolerances:
     #: at any level (the sample: 12.2 -> 7.9 MB), and level 1 decompresses a node's rows in ~20 us and
     #: the whole block in ~40 ms (level 4: 30 us, 80 ms).
     bundle_kinv_chunk_nodes: int = 1
-    #: zlib level of the stage cache's entries (0 stores them uncompressed, in a zlib stream): level 1
-    #: halves the sample's cache (41.4 -> 23.0 MiB, K^-1's floats to 60 %, the tags to 6 %) for ~0.5 s
-    #: of compression over a cold build; higher levels gain a few percent at several times the time.
-    cache_zlib_level: int = 1
     bundle_kinv_gzip_level: int = 1
+    #: zlib level of the stage cache's entries (0 stores them uncompressed, in a zlib stream): level 1
+    #: takes the sample's cache from 36.2 to 20.4 MiB (K^-1's floats to ~60 %, the tags to ~6 %) with no
+    #: measurable change in a cold build (benchmarks/results_cache.md); higher levels gain a few percent
+    #: at several times the time.
+    cache_zlib_level: int = 1
     #: Needle mesh layers are about this many shaft diameters long (TET4 bending accuracy vs cost).
     needle_layer_diameters: float = 1.0
     #: A contact node's local frame entry (a direction cosine) changing by more than this rebuilds KW

@@ -7,8 +7,8 @@ An entry is one file ``<root>/<stage>/<key>.art``::
 
 where ``pickle`` is the pickled artifact (its sha256 is the artifact's content hash, which later
 stages' keys hold) and ``payload`` that pickle zlib-compressed at ``tol.cache_zlib_level`` (level 1:
-the sample's cache 41.4 -> 23.0 MiB for 0.5 s of compression over the build, 0.3 s of it K^-1's; a
-read decompresses in a quarter of that).  Until 0.2.0 (``BPCACHE2``) the payload was the pickle itself;
+the sample's cache 36.2 -> 20.4 MiB with no measurable change in a cold build,
+``benchmarks/results_cache.md``).  Until 0.2.0 (``BPCACHE2``) the payload was the pickle itself;
 such entries are misses (bad magic) and are rebuilt.  Writes go to a temporary file in the
 same folder (``.<key>.<random>.<pid>.tmp``) and are renamed into place, so a reader sees a whole entry
 or none; a temporary whose writer is gone (killed mid-write) and that is an hour old is removed by the next
