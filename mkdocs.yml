@@ -23,6 +23,7 @@ nav:
   - Home: index.md
   - Status: status.md
   - Command line: cli.md
+  - Cohort builds: cohort.md
   - Design: design.md
   - Scene configuration: scene.md
   - The sample patient: sample.md

@@ -25,6 +25,10 @@ __all__ = ["main", "entry", "SUBCOMMANDS"]
 #: name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "build": ("brachyprep.cli.build", "build the simulation bundle for a patient directory"),
+    "build-many": (
+        "brachyprep.cli.build_many",
+        "build a cohort of patient directories on Dask or a process pool, with one summary",
+    ),
     "stages": ("brachyprep.cli.stages", "print the build DAG"),
     "inspect": ("brachyprep.cli.inspect", "summarise the contours of a patient directory"),
     "report": ("brachyprep.cli.report", "regenerate the mesh quality report of a bundle or a build output folder"),

@@ -18,7 +18,9 @@ value, :func:`walk` visits every link once and reports:
 Also here: :func:`attributes_digest` (the SHA-256 over every attribute, stored in the root attribute
 ``attributes_sha256``), :func:`stream_digest` (a dataset's ``sha256`` computed in row blocks, so
 checking K^-1 or the tag weights never holds more than ``tol.bundle_stream_bytes`` at once), and
-:func:`range_problem` (values against the layout's ``minimum`` / ``maximum`` bounds).
+:func:`range_problem` (values against the layout's ``minimum`` / ``maximum`` bounds), and
+:func:`content_digest` (what two builds of one patient share: every dataset's stored ``sha256`` but the
+records that hold times).
 """
 
 from __future__ import annotations
@@ -31,10 +33,43 @@ import numpy as np
 
 from brachyprep.runtime.tolerances import tol
 
-__all__ = ["Walk", "walk", "attributes_digest", "stream_digest", "range_problem", "summarize", "ATTRIBUTES_DIGEST"]
+__all__ = [
+    "Walk",
+    "walk",
+    "attributes_digest",
+    "content_digest",
+    "CONTENT_EXCLUDED",
+    "stream_digest",
+    "range_problem",
+    "summarize",
+    "ATTRIBUTES_DIGEST",
+]
 
 #: the root attribute holding :func:`attributes_digest` (format 1.4.0 and later)
 ATTRIBUTES_DIGEST = "attributes_sha256"
+
+
+#: datasets left out of :func:`content_digest`: they hold when and where the bundle was written (the
+#: build's stage times, the report's time) besides what they describe
+CONTENT_EXCLUDED = ("provenance/record_json", "quality/report_json")
+
+
+def content_digest(path: Any) -> str:
+    """SHA-256 over (path, stored ``sha256``) of every dataset of the bundle at ``path`` except
+    :data:`CONTENT_EXCLUDED`: equal for two builds of the same inputs, scene and code, wherever and
+    whenever they ran (the file's own hash is not: the provenance holds its times).  Reads no data, so
+    it trusts the stored checksums (``validate`` verifies them)."""
+    import h5py
+
+    parts: list[str] = []
+    with h5py.File(path, "r") as f:
+
+        def visit(name: str, obj: Any) -> None:
+            if isinstance(obj, h5py.Dataset) and name not in CONTENT_EXCLUDED:
+                parts.append(f"{name}\0{obj.attrs.get('sha256', '')}")
+
+        f.visititems(visit)
+    return hashlib.sha256("\n".join(sorted(parts)).encode()).hexdigest()
 
 
 @dataclass

@@ -199,6 +199,9 @@ class Tolerances:
     #: measurable change in a cold build (benchmarks/results_cache.md); higher levels gain a few percent
     #: at several times the time.
     cache_zlib_level: int = 1
+    #: Seconds between tries of a cache entry's lock held by another build making the same entry (a
+    #: cohort's workers sharing one cache); the waiting build then reuses the entry.
+    cache_lock_poll_s: float = 0.2
     #: Needle mesh layers are about this many shaft diameters long (TET4 bending accuracy vs cost).
     needle_layer_diameters: float = 1.0
     #: A contact node's local frame entry (a direction cosine) changing by more than this rebuilds KW

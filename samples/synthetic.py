@@ -12,7 +12,16 @@ import numpy as np
 
 from brachyprep.samples.dicomwriter import CT_IMAGE_STORAGE, RTSTRUCT_STORAGE, US_IMAGE_STORAGE, file_dataset, uid
 
-__all__ = ["circle", "make_patient", "anatomy_patient", "ct_patient", "VARIATIONS", "VARIATION_SCENE"]
+__all__ = [
+    "circle",
+    "make_patient",
+    "anatomy_patient",
+    "ct_patient",
+    "cohort",
+    "VARIATIONS",
+    "VARIATION_SCENE",
+    "COHORT_VARIATIONS",
+]
 
 
 def circle(cx: float, cy: float, r: float, n: int = 24, phase: float = 0.0) -> np.ndarray:
@@ -351,3 +360,47 @@ def ct_patient(
     )
     (root / "scene.toml").write_text(VARIATION_SCENE)
     return root
+
+
+#: the variations a generated cohort cycles through (each builds at the defaults)
+COHORT_VARIATIONS = ("plain", "noisy", "urethra_touching", "missing_plane", "rectum_close", "bladder_touching")
+#: prepended to a light cohort patient's scene: one planned hole and 4-node tets, so K^-1 takes ~1 s
+LIGHT_SCENE = '[template]\nholes = ["D3"]\n[kinv]\nelement = "tet4"\n'
+#: appended to the scene of the cohort patient that fails meshing on purpose: a fixed patch on the prostate
+#: too small to hold one surface triangle (the mesh stage refuses it, exit 2)
+MESH_FAILURE_SCENE = '[fixed]\nmethod = "prostate_patch"\npatch_radius = 0.01\n'
+
+
+def cohort(
+    root: Path, n: int = 4, seed: int = 0, *, light: bool = True, bad: int = 0, mesh_failures: int = 0
+) -> list[Path]:
+    """Write a cohort folder: ``n`` good patients (:func:`anatomy_patient`, cycling through
+    :data:`COHORT_VARIATIONS`, seeds ``seed``, ``seed + 1``, ...), ``bad`` patients whose RTSTRUCT is cut
+    in half (the build refuses it: exit 2) and ``mesh_failures`` whose scene asks for a fixed patch no
+    surface triangle fits (the mesh stage refuses it: exit 2).  ``light``: one planned hole and 4-node
+    tets (a build in ~5 s instead of ~14 s).  Folders ``NN-<variation>``, ``bad-NN``, ``meshfail-NN``;
+    returns them."""
+    from brachyprep.samples.damage import truncate
+
+    root = Path(root)
+    out = []
+    for i in range(n + bad + mesh_failures):
+        variation = COHORT_VARIATIONS[i % len(COHORT_VARIATIONS)]
+        if i < n:
+            name = f"{i:02d}-{variation}"
+        elif i < n + bad:
+            name = f"bad-{i - n:02d}"
+        else:
+            name = f"meshfail-{i - n - bad:02d}"
+        p = anatomy_patient(root / name, variation, seed=seed + i)
+        scene = p / "scene.toml"
+        text = scene.read_text(encoding="utf-8")
+        if light:
+            text = LIGHT_SCENE + text
+        if name.startswith("meshfail"):
+            text = MESH_FAILURE_SCENE + text
+        scene.write_text(text, encoding="utf-8")
+        if name.startswith("bad"):
+            truncate(p / "RS.dcm", 0.5)
+        out.append(p)
+    return out

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import platform
 import shutil
 import signal
 import subprocess
@@ -90,7 +91,7 @@ def test_a_second_build_into_a_locked_folder_is_refused_with_the_holders_pid(sam
     with FolderLock(out):
         assert main(_cached_build_args(sample_build, out)) == 2
     err = capsys.readouterr().err
-    assert f"is being written by another brachyprep process (pid {os.getpid()})" in err
+    assert f"is being written by another brachyprep process (pid {os.getpid()} on {platform.node()})" in err
     assert not (out / "build.json").exists()
     assert main(_cached_build_args(sample_build, out)) == 0  # released: the next build runs
 

@@ -13,6 +13,10 @@ such entries are misses (bad magic) and are rebuilt.  Writes go to a temporary f
 same folder (``.<key>.<random>.<pid>.tmp``) and are renamed into place, so a reader sees a whole entry
 or none; a temporary whose writer is gone (killed mid-write) and that is an hour old is removed by the next
 save there.
+While a build makes an entry it holds the entry's lock (:meth:`ArtifactStore.claim`: a
+:class:`~brachyprep.pipeline.engine.fsutil.FileLock` ``<stage>/.<key>.lock``), so a second build that
+needs the same entry (two workers of a cohort sharing the cache, two patients with the same files) waits
+for it and reuses it instead of making it again; a killed holder's lock goes with its process.
 A truncated or corrupted entry (bad magic, wrong length, checksum mismatch,
 unpicklable) is reported, deleted and treated as a miss, never served.
 
@@ -42,14 +46,17 @@ import secrets
 import struct
 import sys
 import tempfile
+import time
 import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from brachyprep.pipeline.engine.fsutil import remove_stale_temporaries
+from brachyprep.pipeline.engine.fsutil import NO_LOCK_ERRNOS, FileLock, remove_stale_temporaries
 from brachyprep.runtime.errors import CacheError
 from brachyprep.runtime.tolerances import tol
 
@@ -264,6 +271,47 @@ class ArtifactStore:
                 pass
             return None
         return CachedArtifact(value=freeze(value), digest=digest.hex())
+
+    @contextmanager
+    def claim(self, stage: str, key: str) -> Iterator[bool]:
+        """Hold the lock of entry (stage, key) while the caller makes it; yields whether another process
+        held it first (it was making the same entry: load again before making it).  Waits, polling every
+        ``tol.cache_lock_poll_s``, as long as the holder lives.  Where the file system has no locks the
+        caller goes ahead unlocked (entries stay atomic: two makers only do the work twice)."""
+        folder = self.root / stage
+        lock = FileLock(folder / f".{key}.lock")
+        waited = False
+        made_root = not self.root.exists()
+        while True:
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+                holder = lock.try_acquire()
+            except FileNotFoundError:  # another build's clean-up removed the empty folder just now
+                continue
+            except OSError as exc:
+                if exc.errno in NO_LOCK_ERRNOS:
+                    log.debug("cache %s: no file locks (%s); making %s unlocked", self.root, exc, stage)
+                    yield waited
+                    return
+                raise CacheError(
+                    f"cannot lock cache entry {folder / key}: {exc}", hint="use --cache-dir on a writable disk"
+                ) from None
+            if holder is None:
+                break
+            if not waited:
+                log.info("stage %s: waiting for %s, which is making the same result", stage, holder)
+            waited = True
+            time.sleep(tol.cache_lock_poll_s)
+        try:
+            yield waited
+        finally:
+            lock.release()
+            # a stage that failed leaves no empty folders behind (a refused build writes only build.json)
+            for empty in (folder, self.root) if made_root else (folder,):
+                try:
+                    empty.rmdir()
+                except OSError:
+                    break
 
     def save(self, stage: str, key: str, value: Any) -> CachedArtifact:
         """Store ``value`` atomically and return it (its arrays made read-only) with its content hash."""

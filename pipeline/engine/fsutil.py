@@ -9,6 +9,7 @@ import contextlib
 import errno
 import logging
 import os
+import platform
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -25,6 +26,8 @@ __all__ = [
     "check_free_space",
     "output_error",
     "FolderLock",
+    "FileLock",
+    "NO_LOCK_ERRNOS",
     "pid_alive",
     "FS_ERRNOS",
     "remove_stale_temporaries",
@@ -95,60 +98,102 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
-class FolderLock:
-    """An exclusive lock on an output folder for one build: ``OUT/.brachyprep.lock`` holds the PID while
-    the build runs and is removed after it.
+#: flock errors that mean the file system has no locks (an NFS mount without lockd, some FUSE mounts)
+NO_LOCK_ERRNOS = {errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL}
 
-    ``fcntl.flock`` where available (released by the kernel when the process dies, so a killed build
-    never leaves a stale lock: the file it leaves is locked by no one); a second build into the same
-    folder is refused with the holder's PID.  After locking, the file must still be the one at the path
-    (a finishing build may have removed it in between), else the lock is taken again.
+
+class FileLock:
+    """An exclusive ``fcntl.flock`` on the file at ``path``, which holds ``host pid`` while locked and is
+    removed on release.
+
+    The kernel releases a flock when its process dies, so a killed holder never leaves a stale lock: the
+    file it leaves is locked by no one.  (On NFS, Linux maps flock onto the server's byte-range locks, so
+    holders on other machines see it too; the server drops a dead client's locks when its lease ends.)
+    After locking, the file must still be the one at the path (a holder that just finished may have
+    removed it in between), else the lock is taken again.  Without ``fcntl`` (not POSIX) nothing is
+    locked (documented).
     """
 
-    def __init__(self, folder: Path):
-        self.folder = Path(folder)
-        self.path = self.folder / LOCK_NAME
+    def __init__(self, path: Path):
+        self.path = Path(path)
         self._fd: int | None = None
 
-    def __enter__(self) -> FolderLock:
+    def try_acquire(self) -> str | None:
+        """Lock without waiting: None when locked, else what the holder wrote ("host pid", or "unknown").
+        OSError when the file cannot be opened or the file system has no locks (``NO_LOCK_ERRNOS``)."""
         try:
             import fcntl
-        except ImportError:  # pragma: no cover - not POSIX: no lock (documented)
-            return self
+        except ImportError:  # pragma: no cover - not POSIX
+            return None
         while True:
-            try:
-                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-            except OSError as exc:
-                raise output_error(exc, self.folder, "build lock") from None
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
+            except OSError as exc:
                 try:
-                    holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+                    holder = os.pread(fd, 256, 0).decode(errors="replace").strip() or "unknown"
                 finally:
                     os.close(fd)
-                raise OutputError(
-                    f"{self.folder} is being written by another brachyprep process (pid {holder})",
-                    hint="wait for it to finish, or build into another folder with -o",
-                ) from None
+                if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN):
+                    return holder
+                raise
             try:
                 same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
             except FileNotFoundError:
                 same = False
             if same:
                 break
-            os.close(fd)  # locked a file another build just removed: lock the current one
+            os.close(fd)  # locked a file its last holder just removed: lock the current one
         os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        os.pwrite(fd, f"{platform.node()} {os.getpid()}\n".encode(), 0)
         self._fd = fd
-        return self
+        return None
 
-    def __exit__(self, *exc) -> None:
+    def release(self) -> None:
         if self._fd is not None:
             with contextlib.suppress(OSError):
                 self.path.unlink()  # while still locked, so no one can have locked this file meanwhile
             os.close(self._fd)
             self._fd = None
+
+
+class FolderLock:
+    """An exclusive lock on an output folder for one build: ``OUT/.brachyprep.lock`` (a :class:`FileLock`)
+    holds the host and PID while the build runs and is removed after it; a second build into the same
+    folder is refused with the holder's host and PID."""
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder)
+        self.path = self.folder / LOCK_NAME
+        self._lock = FileLock(self.path)
+
+    def __enter__(self) -> FolderLock:
+        try:
+            holder = self._lock.try_acquire()
+        except OSError as exc:
+            if exc.errno in NO_LOCK_ERRNOS:
+                log.warning(
+                    "%s: the file system has no locks (%s); two builds into it would not be stopped", self.folder, exc
+                )
+                return self
+            raise output_error(exc, self.folder, "build lock") from None
+        if holder is not None:
+            raise OutputError(
+                f"{self.folder} is being written by another brachyprep process ({_holder_words(holder)})",
+                hint="wait for it to finish, or build into another folder with -o",
+            )
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._lock.release()
+
+
+def _holder_words(holder: str) -> str:
+    """ "host pid" (or a bare pid, as locks before 0.3 held) -> "pid N on host H"."""
+    parts = holder.split()
+    if len(parts) == 2:
+        return f"pid {parts[1]} on {parts[0]}"
+    return f"pid {holder}"
 
 
 def remove_stale_temporaries(folder: Path, pattern: str, *, min_age: float = 0.0) -> int:

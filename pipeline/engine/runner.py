@@ -94,6 +94,8 @@ class StageRecord:
     warnings: list[str] = field(default_factory=list)
     summary: dict[str, Any] = field(default_factory=dict)
     outputs: list[str] = field(default_factory=list)
+    #: another build sharing the cache was making this entry when this one needed it, and was waited for
+    waited: bool = False
     #: the process's peak resident memory while the stage ran (MiB; Linux, stages run one at a time),
     #: else None
     peak_rss_mb: float | None = None
@@ -270,6 +272,31 @@ def _run_build(
                 log.info("read patient files in %.2f s", time.perf_counter() - t0)
             return loaded_source[0]
 
+    def make(name: str, stage: dag.Stage, rec: StageRecord, cfg: Any) -> Any:
+        """Run the stage on its inputs and store its result (its lock held)."""
+        args = [get_source() if d == dag.SOURCE else artifacts[d] for d in stage.inputs]
+        kwargs = {}
+        if stage.sink:
+            before = dag.ancestors(name, stages)
+            with lock:
+                done = {n: dataclasses.asdict(r) for n, r in records.items() if n in before}
+            kwargs["ctx"] = BuildContext(
+                outdir=outdir, key=rec.key, scene=scene, manifest=manifest, stages=done, versions=package_versions()
+            )
+        try:
+            value = stage.func(*args, cfg, **kwargs)
+        except BrachyprepError:
+            rec.status = "failed"
+            raise
+        except Exception as exc:  # a bug, not bad input, unless the disk or the folder failed
+            rec.status = "failed"
+            if isinstance(exc, OSError) and exc.errno in FS_ERRNOS:
+                raise output_error(exc, exc.filename or outdir, f"'{name}' stage's output") from None
+            raise InternalError(f"stage '{name}' failed: {type(exc).__name__}: {exc}") from exc
+        saved = store.save(name, rec.key, value)
+        rec.digest, rec.status = saved.digest, "ran"
+        return value
+
     def run_one(name: str) -> None:
         stage = stages[name]
         rec = records[name]
@@ -278,33 +305,17 @@ def _run_build(
         t0 = time.perf_counter()
         cfg = stage.configure(scene)
         rec.key = stage_key(stage, cfg, [digests[d] for d in stage.inputs])
-        hit = None if force else store.load(name, rec.key)
-        if hit is not None and stage.sink and not (stage.intact and stage.intact(hit.value, outdir)):
-            hit = None  # the file a sink wrote is gone or changed: write it again
-        if hit is not None:
-            value, rec.digest, rec.status = hit.value, hit.digest, "cached"
-        else:
-            args = [get_source() if d == dag.SOURCE else artifacts[d] for d in stage.inputs]
-            kwargs = {}
-            if stage.sink:
-                before = dag.ancestors(name, stages)
-                with lock:
-                    done = {n: dataclasses.asdict(r) for n, r in records.items() if n in before}
-                kwargs["ctx"] = BuildContext(
-                    outdir=outdir, key=rec.key, scene=scene, manifest=manifest, stages=done, versions=package_versions()
-                )
-            try:
-                value = stage.func(*args, cfg, **kwargs)
-            except BrachyprepError:
-                rec.status = "failed"
-                raise
-            except Exception as exc:  # a bug, not bad input, unless the disk or the folder failed
-                rec.status = "failed"
-                if isinstance(exc, OSError) and exc.errno in FS_ERRNOS:
-                    raise output_error(exc, exc.filename or outdir, f"'{name}' stage's output") from None
-                raise InternalError(f"stage '{name}' failed: {type(exc).__name__}: {exc}") from exc
-            saved = store.save(name, rec.key, value)
-            rec.digest, rec.status = saved.digest, "ran"
+        hit = None if force else _usable(store.load(name, rec.key), stage, outdir)
+        with contextlib.ExitStack() as held:
+            if hit is None:
+                # another build sharing the cache may be making this very entry: wait for it and reuse it
+                rec.waited = held.enter_context(store.claim(name, rec.key))
+                if rec.waited and not force:
+                    hit = _usable(store.load(name, rec.key), stage, outdir)
+            if hit is not None:
+                value, rec.digest, rec.status = hit.value, hit.digest, "cached"
+            else:
+                value = make(name, stage, rec, cfg)
         rec.warnings = list(getattr(value, "warnings", ()) or ())
         summarise = getattr(value, "summary", None)
         rec.summary = summarise() if callable(summarise) else {}
@@ -376,6 +387,13 @@ def _run_build(
             error.build_json = path  # the failed build's record, for the CLI's --json error object
         raise error
     return BuildResult(outdir=outdir, records=records, artifacts=artifacts, build_json=path)
+
+
+def _usable(hit: Any, stage: dag.Stage, outdir: Path) -> Any:
+    """A cache hit, unless it is a sink's whose file is gone or changed (then it is written again)."""
+    if hit is not None and stage.sink and not (stage.intact and stage.intact(hit.value, outdir)):
+        return None
+    return hit
 
 
 def _reset_peak_rss() -> bool:
