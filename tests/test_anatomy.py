@@ -190,3 +190,21 @@ def test_a_touching_bladder_gmsh_cannot_mesh_is_arranged_again_with_another_cros
     # with no other crossing to try: our one line, naming what was tried, never gmsh's words
     assert "(frontal and delaunay and arrangements crossing 0.5 mm tried)" in r["refused"], r["refused"]
     assert "\n" not in r["refused"] and "(fix: " in r["refused"] and "gmsh" not in r["refused"].lower()
+
+
+@pytest.mark.slow
+def test_a_bladder_cut_to_the_prostate_s_faces_is_arranged(tmp_path):
+    """Seed 105's bladder: the tile stage cut its overlap with the prostate away, so the bladder's cut face is
+    made of the prostate's own faces: two solids sharing faces, with no overlap for the arrangement's booleans
+    to cut along, and vertices exactly on the other's surface, which the crossing moved none of (they were not
+    outside it).  The box's boundary then held those faces twice ("repeated edges") and the build stopped
+    with that error at every crossing distance.  Vertices on the other surface are moved across it too."""
+    from brachyprep.pipeline.geometry import quality
+
+    patient = anatomy_patient(tmp_path / "p", "bladder_touching", seed=105)
+    m = build(patient, outdir=tmp_path / "out", until="mesh").artifacts["mesh"]
+    moves = m.surface_report["arrangement_moves"]
+    assert moves["prostate"]["vertices_moved"] >= 1 and moves["bladder"]["vertices_moved"] >= 1
+    assert "arrangement_retries" not in m.surface_report  # the first crossing distance closes
+    q = quality.metrics(m.points, m.tets)
+    assert int(quality.outside_targets(q).sum()) <= 1 and float(q["min_dihedral"].min()) > 12.0

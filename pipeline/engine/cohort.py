@@ -425,7 +425,9 @@ def _hausdorff(st: dict) -> tuple[float | None, str, list[str]] | None:
 
     tiled = st.get("tile", {}).get("summary", {}).get("structures", {})
     msum = st.get("mesh", {}).get("summary", {})
-    adapted = msum.get("adapt", {}).get("surfaces", {}) if isinstance(msum.get("adapt"), dict) else {}
+    # the mesh report's sections sit beside the structures in its "surfaces" (MMG's: "adapt")
+    adapt = msum.get("surfaces", {}).get("adapt", msum.get("adapt"))
+    adapted = adapt.get("surfaces", {}) if isinstance(adapt, dict) else {}
     worst: tuple[float | None, str] | None = None
     gaps = []
     for name, s in tiled.items():

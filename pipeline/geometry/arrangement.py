@@ -360,7 +360,11 @@ def _check(arr: Arrangement) -> None:
         bad = [e for e in fwd if (e[1], e[0]) not in fwd]
         dup = len(fwd) != len(d)
         if bad or dup:
-            e = bad[0] if bad else d[0]
+            if bad:
+                e = bad[0]
+            else:  # where a directed edge is used twice (two patches pinch along it)
+                uniq, counts = np.unique(d, axis=0, return_counts=True)
+                e = uniq[np.argmax(counts)]
             mid = 0.5 * (arr.points[e[0]] + arr.points[e[1]])
             raise MeshingError(
                 f"the shared interfaces around '{name}' do not close ({len(bad)} open edges"
@@ -683,12 +687,16 @@ def close_wedges(
         for mover, other in ((a, b), (b, a)):
             v, (ov, of) = out[idx[mover]][1], out[idx[other]][1:]
             d = -surfcheck.clearance_inside(v, ov, of)  # > 0 outside `other`
-            near = (d > 0) & (d < min(reach[mover], reach[other]))
+            # vertices on the other's surface count too: where the tile stage cut one structure away from the
+            # other, the cut face is the other's faces, and two solids that only share faces have no overlap
+            # to cut along (generated touching bladder, seed 105: no arrangement closed)
+            near = (d > -tol.arrangement_weld) & (d < min(reach[mover], reach[other]))
             if not near.any():
                 continue
-            cp, _ = _closest(v[near], ov, of)
+            cp, nrm = _closest(v[near], ov, of)
             step = cp - v[near]
-            step /= np.maximum(np.linalg.norm(step, axis=1, keepdims=True), 1e-300)
+            length = np.linalg.norm(step, axis=1, keepdims=True)
+            step = np.where(length > tol.arrangement_weld, step / np.maximum(length, 1e-300), -nrm)
             new = cp + cross * step
             moved = np.linalg.norm(new - v[near], axis=1)
             v[near] = new

@@ -530,8 +530,12 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
             for p in arr.patches
         ]
 
+    first_arrangement: MeshingError | None = None
     if arranged:
-        arrange(tol.arrangement_cross)
+        try:
+            arrange(tol.arrangement_cross)
+        except MeshingError as e:  # not closed at this crossing distance: the retries' distances may close it
+            first_arrangement = e
     volumes = [gmshio.VolumeSpec("box", 0, tuple(1 + i for i, n in enumerate(names) if n not in inside), cfg.box_size)]
     for i, n in enumerate(names):
         volumes.append(
@@ -636,8 +640,14 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
                 arrange(cross)
             except MeshingError as e:  # this crossing's arrangement is not closed: the next one may be
                 last_error = e
-                report["arrangement_retries"].append({"cross_mm": cross, "failed": e.message})
+                report.setdefault("arrangement_retries", []).append({"cross_mm": cross, "failed": e.message})
                 continue
+        elif first_arrangement is not None:
+            last_error = first_arrangement
+            report.setdefault("arrangement_retries", []).append(
+                {"cross_mm": cross, "failed": first_arrangement.message}
+            )
+            continue
         for algorithm in tried:
             try:
                 raw = first_mesh(algorithm)
