@@ -286,3 +286,55 @@ def test_two_builds_of_the_same_files_at_once_make_each_stage_once(patients, tmp
             assert sorted(ran) == ["cached", "ran"], (stage, ran)
     digests = {content_digest(tmp_path / f"out-{p.name}" / "bundle.vtkhdf") for p in (a, b)}
     assert len(digests) == 1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scheduler", ["local", "processes"])
+def test_sigterm_stops_the_cohort_writes_its_summary_and_leaves_no_worker(patients, tmp_path, scheduler):
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "brachyprep.cli", "build-many", str(patients[0].parent), "-o", str(out),
+         "--workers", "2", "--scheduler", scheduler],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not any(out.glob("*/.brachyprep.lock")):
+        time.sleep(0.1)  # until a build holds its folder
+    assert any(out.glob("*/.brachyprep.lock"))
+    children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    assert err.strip().splitlines()[-1] == "brachyprep build-many: interrupted by SIGTERM; temporary files removed"
+    record = json.loads((out / cohort.COHORT_JSON).read_text())
+    assert record["status"] == "interrupted" and record["counts"]["not-run"] >= 1
+    time.sleep(2)
+    alive = [c for c in children if Path(f"/proc/{c}").exists()]
+    assert children and not alive, alive
+
+
+@pytest.mark.slow
+def test_a_killed_build_many_takes_its_local_workers_with_it(patients, tmp_path):
+    import subprocess
+    import sys
+
+    from brachyprep.pipeline.engine import daskplugins
+
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "brachyprep.cli", "build-many", str(patients[0].parent), "-o", str(out),
+         "--workers", "2", "-q"],
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not any(out.glob("*/.brachyprep.lock")):
+        time.sleep(0.1)
+    workers = subprocess.run(["pgrep", "-P", str(proc.pid), "-f", "spawn_main"], capture_output=True, text=True)
+    workers = workers.stdout.split()
+    assert len(workers) == 2
+    proc.kill()  # SIGKILL: no clean-up of its own; the workers (not daemonic) see their parent gone
+    proc.wait(10)
+    time.sleep(3 * daskplugins.PARENT_POLL_S + 1)
+    assert not [w for w in workers if Path(f"/proc/{w}").exists()]

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import os
 import threading
+import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -463,10 +464,32 @@ def _child(fn, args: tuple, kwargs: dict):
     keyword-only arguments do not survive pickling)."""
     global _LOCK
     _LOCK = threading.Lock()  # another thread of the parent may have held it at the fork: start free
+    _exit_with_parent()
     try:
         return ("ok", fn(*args, **kwargs))
     except MeshingError as e:
         return ("error", e.message, e.hint)
+
+
+#: seconds between the child's looks at its parent (:func:`_exit_with_parent`)
+CHILD_PARENT_POLL_S = 1.0
+
+
+def _exit_with_parent() -> None:
+    """In the child: end when the parent is gone.  A fork child of a process pool waits for its next task
+    on a pipe whose write end it holds itself, so a parent killed mid-build (SIGKILL, a cohort worker
+    stopped) left it waiting for ever, holding the parent's stdout and stderr open (a ``build-many`` run
+    under a pipe then never reached end of file).  gmsh's calls release the GIL (ctypes), so this thread
+    runs while the child meshes too."""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(CHILD_PARENT_POLL_S)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="brachyprep-parent-watch").start()
 
 
 def run_isolated(fn, *args, what: str = "meshing", **kwargs):

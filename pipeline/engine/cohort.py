@@ -44,7 +44,7 @@ from typing import Any
 from brachyprep.pipeline.engine.fsutil import FolderLock, atomic_write_text, ensure_writable
 from brachyprep.pipeline.engine.privacy import PATIENT_DIR_TOKEN, redact, site_hmac
 from brachyprep.pipeline.engine.threads import available_cores
-from brachyprep.runtime.errors import BrachyprepError, ConfigError, OutputError
+from brachyprep.runtime.errors import BrachyprepError, ConfigError, Interrupted, OutputError
 from brachyprep.runtime.version import package_version
 
 __all__ = [
@@ -603,6 +603,10 @@ class _Pool:
         """host -> worker processes there (where the scheduler tells)."""
         return {}
 
+    def cancel(self, futures: set) -> None:
+        """Stop ``futures`` (an interrupt): queued ones never start; running ones are stopped where the
+        scheduler can (a local pool's processes), else left to finish."""
+
 
 class _DaskPool(_Pool):
     def __init__(self, scheduler: str, workers: int | None, stack: contextlib.ExitStack):
@@ -640,6 +644,9 @@ class _DaskPool(_Pool):
                 )
             )
             self.client = stack.enter_context(distributed.Client(cluster))
+            from brachyprep.pipeline.engine.daskplugins import ExitWithParent
+
+            self.client.register_plugin(ExitWithParent())
         else:
             self.kind = "address"
             self.address = scheduler
@@ -691,6 +698,10 @@ class _DaskPool(_Pool):
     def submit(self, job: PatientJob) -> Any:
         return self.client.submit(run_patient, job, key=f"brachyprep-{job.label}-{job.attempt}", pure=False)
 
+    def cancel(self, futures: set) -> None:
+        # a LocalCluster's workers are then closed with it; a cluster's running builds finish on their own
+        self.client.cancel(list(futures), force=True)
+
     def wait(self, futures: set, timeout: float) -> set:
         try:
             done, _ = self._d.wait(list(futures), timeout=timeout, return_when="FIRST_COMPLETED")
@@ -715,6 +726,13 @@ class _ProcessPool(_Pool):
         self._ctx = multiprocessing.get_context("spawn")
         self._pool = self._new()
         stack.callback(lambda: self._pool.shutdown(wait=True, cancel_futures=True))
+
+    def cancel(self, futures: set) -> None:
+        for fut in futures:
+            fut.cancel()
+        # the builds running in the pool's processes: stopped (concurrent.futures has no API for it)
+        for proc in list(getattr(self._pool, "_processes", {}).values()):
+            proc.terminate()
 
     def _new(self) -> cf.ProcessPoolExecutor:
         return cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=self._ctx, initializer=_one_blas_thread)
@@ -833,7 +851,7 @@ def run_cohort(
         "options": {"force": force, "resume": resume, "jobs": jobs, "blas_threads": blas_threads},
     }
     rows: dict[str, dict] = {n: {"label": n, "status": "not-run", "attempts": 0} for n in names}
-    with FolderLock(out), _pool(scheduler, workers) as pool:
+    with FolderLock(out), _Signals() as signals, _pool(scheduler, workers) as pool:
         meta["scheduler"] = {"kind": pool.kind, "workers": pool.workers, "address": pool.address}
         if on_pool is not None:
             on_pool(pool)
@@ -862,6 +880,9 @@ def run_cohort(
         status = "interrupted"
         try:
             while queue or inflight:
+                if signals.signum is not None:  # stop: what runs is cancelled, the summary says so
+                    pool.cancel(set(inflight))
+                    break
                 while queue and len(inflight) < limit:
                     job = queue.pop(0)
                     inflight[pool.submit(job)] = job
@@ -887,15 +908,50 @@ def run_cohort(
                 progress.running = pool.running(set(inflight))
                 if on_progress is not None:
                     on_progress(progress)
-            status = "ok" if all(r["status"] in GOOD for r in rows.values()) else "failed"
+            if signals.signum is None:
+                status = "ok" if all(r["status"] in GOOD for r in rows.values()) else "failed"
         finally:
             meta.update(status=status, finished_utc=_utc(), seconds=round(time.perf_counter() - t0, 3))
             try:
                 j, h = write_summary(out, list(rows.values()), meta)
             except OSError as exc:
                 raise OutputError(f"cannot write {out / COHORT_JSON}: {exc}", hint="check the disk") from None
+    if signals.signum is not None:
+        raise Interrupted(signals.signum)
     record = json.loads(j.read_text(encoding="utf-8"))
     return CohortResult(out=out, rows=record["patients"], cohort_json=j, cohort_html=h, record=record)
+
+
+class _Signals:
+    """While the cohort runs, SIGINT and SIGTERM (main thread only) set :attr:`signum` instead of raising
+    where they land: an exception raised inside Dask's client machinery or a finaliser can be swallowed
+    (a SIGTERM left the cohort running, then dead with its summary unwritten and its workers orphaned).
+    The loop sees the flag within ``PROGRESS_EVERY_S``, cancels what runs, writes the summary, closes
+    the workers and raises :class:`~brachyprep.runtime.errors.Interrupted`.  A second signal raises at
+    once."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old: dict = {}
+
+    def _handle(self, signum: int, _frame: Any) -> None:
+        if self.signum is not None:
+            raise Interrupted(signum)
+        self.signum = signum
+        log.warning("stopping: the patients being built are cancelled and the summary written (again to stop now)")
+
+    def __enter__(self) -> _Signals:
+        import signal
+
+        if threading.current_thread() is threading.main_thread():
+            self._old = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        import signal
+
+        for sig, h in self._old.items():
+            signal.signal(sig, h)
 
 
 def _collect(pool: _Pool, fut: Any, job: PatientJob, lost: dict[str, int]) -> dict | None:
