@@ -338,3 +338,38 @@ def test_a_killed_build_many_takes_its_local_workers_with_it(patients, tmp_path)
     proc.wait(10)
     time.sleep(3 * daskplugins.PARENT_POLL_S + 1)
     assert not [w for w in workers if Path(f"/proc/{w}").exists()]
+
+
+@pytest.mark.slow
+def test_a_pool_worker_killed_mid_build_is_rescheduled(patients, references, tmp_path):
+    import subprocess
+
+    out = tmp_path / "out"
+    listing = tmp_path / "list.txt"
+    listing.write_text("".join(f"{p}\n" for p in patients[:2]))
+    killed: list[str] = []
+
+    def kill_a_worker():
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            if any(out.glob("*/.brachyprep.lock")):
+                ps = subprocess.run(
+                    ["pgrep", "-P", str(os.getpid()), "-f", "spawn_main"], capture_output=True, text=True
+                )
+                pids = ps.stdout.split()
+                if pids:
+                    os.kill(int(pids[0]), signal.SIGKILL)
+                    killed.append(pids[0])
+                    return
+            time.sleep(0.05)
+
+    t = threading.Thread(target=kill_a_worker)
+    t.start()
+    res = cohort.run_cohort(listing, out, scheduler="processes", workers=2)
+    t.join()
+    assert killed
+    rows = {r["label"]: r for r in res.rows}
+    assert res.exit_code == 0 and {r["status"] for r in rows.values()} == {"built"}
+    assert max(r["attempts"] for r in rows.values()) == 2  # the broken pool's patients ran again
+    for label, r in rows.items():
+        assert r["content_sha256"] == references[label]
