@@ -10,13 +10,13 @@ from __future__ import annotations
 import contextlib
 import os
 import threading
-import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from brachyprep.pipeline.engine.fsutil import exit_with_parent
 from brachyprep.runtime.errors import MeshingError
 
 __all__ = [
@@ -464,32 +464,17 @@ def _child(fn, args: tuple, kwargs: dict):
     keyword-only arguments do not survive pickling)."""
     global _LOCK
     _LOCK = threading.Lock()  # another thread of the parent may have held it at the fork: start free
-    _exit_with_parent()
+    # a parent killed mid-build left an idle pool child waiting for ever, holding its stdout and stderr open;
+    # gmsh's calls release the GIL (ctypes), so the watch runs while the child meshes too
+    exit_with_parent(CHILD_PARENT_POLL_S)
     try:
         return ("ok", fn(*args, **kwargs))
     except MeshingError as e:
         return ("error", e.message, e.hint)
 
 
-#: seconds between the child's looks at its parent (:func:`_exit_with_parent`)
+#: seconds between the child's looks at its parent (a child whose parent was killed ends itself)
 CHILD_PARENT_POLL_S = 1.0
-
-
-def _exit_with_parent() -> None:
-    """In the child: end when the parent is gone.  A fork child of a process pool waits for its next task
-    on a pipe whose write end it holds itself, so a parent killed mid-build (SIGKILL, a cohort worker
-    stopped) left it waiting for ever, holding the parent's stdout and stderr open (a ``build-many`` run
-    under a pipe then never reached end of file).  gmsh's calls release the GIL (ctypes), so this thread
-    runs while the child meshes too."""
-    parent = os.getppid()
-
-    def watch() -> None:
-        while True:
-            time.sleep(CHILD_PARENT_POLL_S)
-            if os.getppid() != parent:
-                os._exit(1)
-
-    threading.Thread(target=watch, daemon=True, name="brachyprep-parent-watch").start()
 
 
 def run_isolated(fn, *args, what: str = "meshing", **kwargs):

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import os
-import threading
-import time
-
 from distributed.diagnostics.plugin import WorkerPlugin
+
+from brachyprep.pipeline.engine.fsutil import exit_with_parent
 
 __all__ = ["ExitWithParent"]
 
@@ -22,12 +20,4 @@ class ExitWithParent(WorkerPlugin):
     name = "brachyprep-exit-with-parent"
 
     def setup(self, worker) -> None:
-        parent = os.getppid()
-
-        def watch() -> None:
-            while True:
-                time.sleep(PARENT_POLL_S)
-                if os.getppid() != parent:
-                    os._exit(1)
-
-        threading.Thread(target=watch, daemon=True, name="brachyprep-parent-watch").start()
+        exit_with_parent(PARENT_POLL_S)

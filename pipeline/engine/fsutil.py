@@ -29,6 +29,7 @@ __all__ = [
     "FileLock",
     "NO_LOCK_ERRNOS",
     "pid_alive",
+    "exit_with_parent",
     "FS_ERRNOS",
     "remove_stale_temporaries",
 ]
@@ -100,6 +101,25 @@ def pid_alive(pid: int) -> bool:
 
 #: flock errors that mean the file system has no locks (an NFS mount without lockd, some FUSE mounts)
 NO_LOCK_ERRNOS = {errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL}
+
+
+def exit_with_parent(poll_s: float = 1.0) -> None:
+    """End this process (``os._exit(1)``) once its parent is gone: a daemon thread looks every ``poll_s``
+    seconds.  For children nothing else ends when their parent is killed: the mesher's fork child (an idle
+    pool child waits for its next task on a pipe it holds itself) and a cohort's non-daemonic Dask
+    workers, which would otherwise build on and keep the parent's stdout and stderr open."""
+    import threading
+    import time
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="brachyprep-parent-watch").start()
 
 
 class FileLock:
