@@ -208,3 +208,23 @@ def test_a_bladder_cut_to_the_prostate_s_faces_is_arranged(tmp_path):
     assert "arrangement_retries" not in m.surface_report  # the first crossing distance closes
     q = quality.metrics(m.points, m.tets)
     assert int(quality.outside_targets(q).sum()) <= 1 and float(q["min_dihedral"].min()) > 12.0
+
+
+def test_build_json_is_strict_json_where_a_surface_misses_a_contoured_plane(tmp_path):
+    """Seed 2's urethra jumps to the capsule between two planes and the tiler caps its pieces, so its surface
+    misses two contoured planes: the tile stage's distance there is infinite, which build.json wrote as
+    ``Infinity`` (not JSON: a browser's JSON.parse and jq refuse the file).  It is null now."""
+    import json
+
+    def strict(text: str):
+        def refuse(name):
+            raise ValueError(f"not JSON: {name}")
+
+        return json.loads(text, parse_constant=refuse)
+
+    r = build(anatomy_patient(tmp_path / "p", "urethra_touching", seed=2), outdir=tmp_path / "out", until="tile")
+    assert r.records["tile"].summary["structures"]["urethra"]["hausdorff_original_mm"] == float("inf")
+    record = strict((tmp_path / "out" / "build.json").read_text())
+    urethra = record["stages"]["tile"]["summary"]["structures"]["urethra"]
+    assert urethra["hausdorff_original_mm"] is None
+    assert [p["z"] for p in urethra["planes"] if p["hausdorff_original"] is None]  # the planes it misses

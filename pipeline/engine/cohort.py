@@ -41,7 +41,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from brachyprep.pipeline.engine.fsutil import FolderLock, atomic_write_text, ensure_writable
+from brachyprep.pipeline.engine.fsutil import FolderLock, atomic_write_text, ensure_writable, finite
 from brachyprep.pipeline.engine.privacy import PATIENT_DIR_TOKEN, redact, site_hmac
 from brachyprep.pipeline.engine.threads import available_cores
 from brachyprep.runtime.errors import BrachyprepError, ConfigError, Interrupted, OutputError
@@ -437,7 +437,9 @@ def _hausdorff(st: dict) -> tuple[float | None, str, list[str]] | None:
             float(msum.get("surfaces", {}).get(name, {}).get("hausdorff_mm", 0.0) or 0.0),
             float(adapted.get(name, {}).get("hausdorff_to_tiled_mm", 0.0) or 0.0),
         )
-        h = float(s["hausdorff_original_mm"]) + to_tiled
+        # build.json writes the tile stage's infinite distance (a plane the surface misses) as null
+        h0 = s["hausdorff_original_mm"]
+        h = (float(h0) if h0 is not None else math.inf) + to_tiled
         if not math.isfinite(h):
             gaps.append(name)
         elif worst is None or worst[0] is None or h > worst[0]:
@@ -458,22 +460,9 @@ def _order(rows: list[dict]) -> list[dict]:
     return sorted(rows, key=lambda r: (rank.get(r["status"], 0), r["label"]))
 
 
-def _finite(v: Any) -> Any:
-    """``v`` with every non-finite float made None (JSON has no Infinity or NaN)."""
-    import math
-
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _finite(x) for k, x in v.items()}
-    if isinstance(v, list):
-        return [_finite(x) for x in v]
-    return v
-
-
 def write_summary(out: Path, rows: list[dict], meta: dict) -> tuple[Path, Path]:
     """``cohort.json`` and ``cohort.html`` (failures first), both written atomically."""
-    rows = [_finite(r) for r in _order(rows)]
+    rows = [finite(r) for r in _order(rows)]
     counts = {s: sum(r["status"] == s for r in rows) for s in STATUSES}
     record = {"brachyprep_cohort": 1, **meta, "counts": counts, "patients": rows}
     j = atomic_write_text(out / COHORT_JSON, json.dumps(record, indent=1, default=str, allow_nan=False) + "\n")

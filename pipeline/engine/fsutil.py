@@ -30,6 +30,7 @@ __all__ = [
     "NO_LOCK_ERRNOS",
     "pid_alive",
     "exit_with_parent",
+    "finite",
     "FS_ERRNOS",
     "remove_stale_temporaries",
 ]
@@ -279,6 +280,22 @@ def atomic_write_bytes(target: Path, data: bytes) -> Path:
 
 def atomic_write_text(target: Path, text: str) -> Path:
     return atomic_write_bytes(target, text.encode("utf-8"))
+
+
+def finite(v):
+    """``v`` with every non-finite float made None, through dicts, lists and tuples: JSON has no Infinity
+    or NaN (Python writes them, and strict readers such as a browser's ``JSON.parse`` or ``jq`` refuse the
+    file).  A stage's summary says "not measured" with it (the tile stage's distance at a contoured plane
+    its surface misses was ``Infinity`` in ``build.json``)."""
+    import math
+
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: finite(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [finite(x) for x in v]
+    return v
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:

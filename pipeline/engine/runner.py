@@ -41,6 +41,7 @@ from brachyprep.pipeline.engine.fsutil import (
     atomic_write_bytes,
     atomic_write_text,
     ensure_writable,
+    finite,
     output_error,
     remove_stale_temporaries,
 )
@@ -371,7 +372,7 @@ def _run_build(
         "warnings": [f"{n}: {w}" for n, r in records.items() for w in r.warnings],
         **(extra_record or {}),
     }
-    text = json.dumps(record, indent=1, sort_keys=False, default=str)
+    text = json.dumps(finite(record), indent=1, sort_keys=False, default=str, allow_nan=False)
     paths = {json.dumps(k)[1:-1]: json.dumps(v)[1:-1] for k, v in (redact_paths or {}).items()}
     try:
         path = atomic_write_text(outdir / BUILD_JSON, redact(text, paths) + "\n")

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from brachyprep.pipeline.engine.dag import register_stage
+from brachyprep.pipeline.engine.fsutil import finite
 from brachyprep.pipeline.engine.scene import Scene
 from brachyprep.pipeline.geometry import quality
 from brachyprep.pipeline.stages.mesh import MeshResult
@@ -610,7 +611,9 @@ def regenerate(target) -> dict:
         ident=ident,
     )
     try:
-        atomic_write_bytes(outdir / "quality.json", (json.dumps(data, indent=1) + "\n").encode())
+        atomic_write_bytes(
+            outdir / "quality.json", (json.dumps(finite(data), indent=1, allow_nan=False) + "\n").encode()
+        )
         atomic_write_bytes(outdir / "quality.html", page)
     except OSError as exc:
         raise output_error(exc, outdir, "quality report") from None
@@ -620,7 +623,11 @@ def regenerate(target) -> dict:
 def _outputs(r: QualityReport, scene: Scene | None = None) -> dict[str, bytes]:
     """The files, identified as they are written (this build's scene SHA-256, version, date)."""
     data, page = identify(r.data, r.html, {"scene_sha256": scene.digest} if scene is not None else {})
-    return {"quality.json": (json.dumps(data, indent=1) + "\n").encode(), "quality.html": page, "mesh.npz": r.npz}
+    return {
+        "quality.json": (json.dumps(finite(data), indent=1, allow_nan=False) + "\n").encode(),
+        "quality.html": page,
+        "mesh.npz": r.npz,
+    }
 
 
 @register_stage("report", inputs=("renumber", "mesh"), configure=configure, version="2", outputs=_outputs)
