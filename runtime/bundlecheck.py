@@ -51,25 +51,20 @@ ATTRIBUTES_DIGEST = "attributes_sha256"
 
 #: datasets left out of :func:`content_digest`: they hold when and where the bundle was written (the
 #: build's stage times, the report's time) besides what they describe
-CONTENT_EXCLUDED = ("provenance/record_json", "quality/report_json")
+CONTENT_EXCLUDED = ("/provenance/record_json", "/quality/report_json")
 
 
 def content_digest(path: Any) -> str:
-    """SHA-256 over (path, stored ``sha256``) of every dataset of the bundle at ``path`` except
-    :data:`CONTENT_EXCLUDED`: equal for two builds of the same inputs, scene and code, wherever and
-    whenever they ran (the file's own hash is not: the provenance holds its times).  Reads no data, so
-    it trusts the stored checksums (``validate`` verifies them)."""
+    """SHA-256 over (path, stored ``sha256``) of every dataset :func:`walk` finds in the bundle at ``path``
+    except :data:`CONTENT_EXCLUDED`, and over the problems it reports: equal for two builds of the same
+    inputs, scene and code, wherever and whenever they ran (the file's own hash is not: the provenance
+    holds its times).  Reads no data, so it trusts the stored checksums (``validate`` verifies them)."""
     import h5py
 
-    parts: list[str] = []
     with h5py.File(path, "r") as f:
-
-        def visit(name: str, obj: Any) -> None:
-            if isinstance(obj, h5py.Dataset) and name not in CONTENT_EXCLUDED:
-                parts.append(f"{name}\0{obj.attrs.get('sha256', '')}")
-
-        f.visititems(visit)
-    return hashlib.sha256("\n".join(sorted(parts)).encode()).hexdigest()
+        w = walk(f)
+        parts = [f"{p}\0{ds.attrs.get('sha256', '')}" for p, ds in w.datasets.items() if p not in CONTENT_EXCLUDED]
+    return hashlib.sha256("\n".join(sorted(parts) + w.problems).encode()).hexdigest()
 
 
 @dataclass

@@ -189,19 +189,18 @@ def labels(dirs: list[Path], anonymise: bool) -> list[str]:
     Two folders of one name are refused (their outputs would share a folder)."""
     if anonymise:
         return ["p" + site_hmac(str(d.resolve()).encode())[0][:ANON_DIGITS] for d in dirs]
-    names = [d.name for d in dirs]
     seen: dict[str, Path] = {}
-    for d, n in zip(dirs, names):
-        if n in seen and seen[n].resolve() != d.resolve():
+    for d in dirs:
+        n = d.name
+        if n in seen:
+            if seen[n].resolve() == d.resolve():
+                raise ConfigError(f"the patient list names '{n}' twice", hint="list each folder once")
             raise ConfigError(
                 f"two patient folders are named '{n}' ({seen[n]} and {d}): their outputs would share OUT/{n}",
                 hint="rename one, or use --anonymise (labels from each folder's path)",
             )
         seen[n] = d
-    dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:
-        raise ConfigError(f"the patient list names '{dup[0]}' twice", hint="list each folder once")
-    return names
+    return list(seen)
 
 
 # ---------------------------------------------------------------------------------------------- the worker
@@ -260,27 +259,29 @@ def _build(job: PatientJob) -> None:
     )
 
 
-def _host() -> str:
-    """The worker's host as the Dask scheduler names it (its address's host), else this machine's name."""
-    try:
-        from distributed import get_worker
-
-        address = get_worker().address
-        return address.split("://", 1)[-1].rsplit(":", 1)[0]
-    except (ImportError, ValueError):
-        import platform
-
-        return platform.node()
-
-
-def _worker() -> str:
-    """The Dask worker's address, else this process's id (the benchmark's peak memory per worker)."""
+def _dask_address() -> str | None:
+    """The address of the Dask worker running this task ("tcp://host:port"), or None outside Dask."""
     try:
         from distributed import get_worker
 
         return str(get_worker().address)
     except (ImportError, ValueError):
-        return f"pid {os.getpid()}"
+        return None
+
+
+def _host() -> str:
+    """The worker's host as the Dask scheduler names it (its address's host), else this machine's name."""
+    address = _dask_address()
+    if address is None:
+        import platform
+
+        return platform.node()
+    return address.split("://", 1)[-1].rsplit(":", 1)[0]
+
+
+def _worker() -> str:
+    """The Dask worker's address, else this process's id (the benchmark's peak memory per worker)."""
+    return _dask_address() or f"pid {os.getpid()}"
 
 
 def _jobs(job: PatientJob) -> int:
@@ -318,8 +319,7 @@ def up_to_date(job: PatientJob) -> bool:
     from brachyprep.pipeline.adapters.dicomio import PatientDir
     from brachyprep.pipeline.engine import dag
     from brachyprep.pipeline.engine.build import load_stages, resolve_scene
-    from brachyprep.pipeline.engine.runner import BUILD_JSON, stage_key
-    from brachyprep.pipeline.engine.scene import canonical_json
+    from brachyprep.pipeline.engine.runner import BUILD_JSON, manifest_digest, stage_key
     from brachyprep.runtime.bundle import BUNDLE_FILE_NAME, validate
 
     out = Path(job.outdir)
@@ -339,9 +339,7 @@ def up_to_date(job: PatientJob) -> bool:
         return False
     if rec.get("scene", {}).get("sha256") != scene.digest:
         return False
-    import hashlib
-
-    source_digest = hashlib.sha256(canonical_json(manifest).encode()).hexdigest()
+    source_digest = manifest_digest(manifest)
     if rec.get("inputs", {}).get("sha256") != source_digest:
         return False
     stages = load_stages()

@@ -160,6 +160,11 @@ def stage_key(stage: dag.Stage, cfg: Any, input_digests: list[str]) -> str:
     return hashlib.sha256(canonical_json(payload).encode()).hexdigest()
 
 
+def manifest_digest(manifest: list[dict[str, Any]]) -> str:
+    """The source node's content hash: SHA-256 of the input files' manifest (``extract``'s cache key holds it)."""
+    return hashlib.sha256(canonical_json(manifest).encode()).hexdigest()
+
+
 def _wants_scene(outputs) -> bool:
     """A stage's ``outputs`` may take the scene as a second argument, to identify the files it writes
     (the quality report's scene SHA-256) without making its cached value depend on the whole scene."""
@@ -258,7 +263,7 @@ def _run_build(
 
     t_build = time.perf_counter()
     manifest = source.manifest()
-    source_digest = hashlib.sha256(canonical_json(manifest).encode()).hexdigest()
+    source_digest = manifest_digest(manifest)
     records = {n: StageRecord(n) for n in order}
     artifacts: dict[str, Any] = {}
     digests: dict[str, str] = {dag.SOURCE: source_digest}

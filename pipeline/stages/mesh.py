@@ -530,12 +530,6 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
             for p in arr.patches
         ]
 
-    first_arrangement: MeshingError | None = None
-    if arranged:
-        try:
-            arrange(tol.arrangement_cross)
-        except MeshingError as e:  # not closed at this crossing distance: the retries' distances may close it
-            first_arrangement = e
     volumes = [gmshio.VolumeSpec("box", 0, tuple(1 + i for i, n in enumerate(names) if n not in inside), cfg.box_size)]
     for i, n in enumerate(names):
         volumes.append(
@@ -626,28 +620,24 @@ def mesh(surfaces: SurfaceSet, placement: TemplatePlacement, cfg: MeshConfig) ->
         mmg_surfaces.append((arr2, box_tris))
         return mesh_, rep_, arr2, info
 
-    # gmsh on the first algorithm, then the fallback; where both fail on an arrangement, the arrangement is made
-    # again with the next crossing distance (tol.arrangement_cross_retries) and both are tried on it
+    # the arrangement at the first crossing distance, gmsh on the first algorithm, then the fallback; where the
+    # arrangement does not close or both fail on it, it is made again with the next crossing distance
+    # (tol.arrangement_cross_retries) and both are tried on it
     crossings = [tol.arrangement_cross, *(tol.arrangement_cross_retries if arranged else ())]
     last_error = MeshingError("no mesher was run")
     tried = [cfg.algorithm] if cfg.fallback in ("none", cfg.algorithm) else [cfg.algorithm, cfg.fallback]
     for attempt, cross in enumerate(crossings):
         failed: list[str] = []
         raw = None
-        if attempt:
-            log.info("mesh: no mesh of the arrangement; making it again with a %g mm crossing", cross)
+        if arranged:
+            if attempt:
+                log.info("mesh: no mesh of the arrangement; making it again with a %g mm crossing", cross)
             try:
                 arrange(cross)
             except MeshingError as e:  # this crossing's arrangement is not closed: the next one may be
                 last_error = e
                 report.setdefault("arrangement_retries", []).append({"cross_mm": cross, "failed": e.message})
                 continue
-        elif first_arrangement is not None:
-            last_error = first_arrangement
-            report.setdefault("arrangement_retries", []).append(
-                {"cross_mm": cross, "failed": first_arrangement.message}
-            )
-            continue
         for algorithm in tried:
             try:
                 raw = first_mesh(algorithm)
